@@ -1,0 +1,32 @@
+# bevhil: two commands do all the set-up on a fresh machine.
+#   make demo   - builds .venv and runs the main job on the embedded default
+#   make test   - builds .venv (and the system tools the tests use) and runs the whole suite
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+
+.PHONY: demo test test-fast sysdeps bench clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[test]'
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(VENV)/bin/bevhil simulate --config configs/paper-2010.toml --scenario hill-up \
+	    --out runs/demo/trace.csv --plot runs/demo/fig.png
+
+# System packages the test suite drives for real (installed only where missing; needs root).
+sysdeps:
+	@bash scripts/install-sysdeps
+
+test: $(STAMP) sysdeps
+	$(PY) -m pytest -m "not vcan"
+
+bench: $(STAMP)
+	for b in bench/bench_*.py; do $(PY) $$b || exit 1; done
+
+clean:
+	rm -rf $(VENV) build src/*.egg-info .pytest_cache

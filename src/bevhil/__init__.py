@@ -1,0 +1,15 @@
+"""bevhil: a real-time HIL plant simulator of a battery electric vehicle powertrain on CAN."""
+
+__version__ = "0.1.0"
+
+from bevhil.errors import BevhilError, BusError, ConfigError, DbcError, DeadlineError, ScenarioError
+
+__all__ = [
+    "BevhilError",
+    "BusError",
+    "ConfigError",
+    "DbcError",
+    "DeadlineError",
+    "ScenarioError",
+    "__version__",
+]

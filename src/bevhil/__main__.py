@@ -1,0 +1,5 @@
+import sys
+
+from bevhil.cli import main
+
+sys.exit(main())
