@@ -16,6 +16,7 @@ import sys
 # Subcommand name -> module under bevhil.cli. Imported only when used.
 SUBCOMMANDS = {
     "simulate": "simulate",
+    "install-systemd": "install_systemd",
 }
 
 
