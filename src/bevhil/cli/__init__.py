@@ -15,6 +15,7 @@ import sys
 
 # Subcommand name -> module under bevhil.cli. Imported only when used.
 SUBCOMMANDS = {
+    "vcan-run": "vcan_run",
     "simulate": "simulate",
     "install-systemd": "install_systemd",
 }

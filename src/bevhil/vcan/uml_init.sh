@@ -113,6 +113,10 @@ printf '%s\n' "$EPOCHREALTIME" > "$JOB/started"
     # The command gets exactly the caller's environment, not the kernel's.
     for var in $(compgen -e); do unset "$var"; done
     . "$JOB/env.sh"
+    if ! command -v -- "${argv[0]}" > /dev/null; then
+        printf 'vcan-run: %s: command not found in the guest (PATH=%s)\n' "${argv[0]}" "$PATH" >&4
+        exit 127
+    fi
     if [ "$uid" != 0 ]; then
         exec "$setpriv" --reuid="$uid" --regid="$gid" --groups="${groups:-$gid}" -- \
             "${argv[@]}" </dev/null >&3 2>&4 3>&- 4>&-
