@@ -17,6 +17,7 @@ import sys
 SUBCOMMANDS = {
     "vcan-run": "vcan_run",
     "simulate": "simulate",
+    "jitter": "jitter",
     "install-systemd": "install_systemd",
 }
 
