@@ -274,12 +274,14 @@ def check_signal_map(db, path: str | os.PathLike[str],
             raise DbcError(f'{where}: expected a sender other than "{plant_node}", '
                            f'but got "{",".join(senders)}"')
         if mspec.cyclic:
-            if msg.cycle_time is None:
+            attrs = msg.dbc.attributes if msg.dbc is not None else {}
+            attr = attrs.get("GenMsgCycleTime")
+            if attr is None:
                 raise DbcError(f'{where}: expected attribute "GenMsgCycleTime", '
                                f"but it is missing")
-            if msg.cycle_time <= 0:
+            if not (msg.cycle_time or 0) > 0:
                 raise DbcError(f'{where}: expected "GenMsgCycleTime" > 0 ms, '
-                               f"but got {msg.cycle_time}")
+                               f"but got {attr.value}")
         sigs = {s.name: s for s in msg.signals}
         for sig_name, sspec in mspec.signals.items():
             sig = sigs.get(sig_name)
