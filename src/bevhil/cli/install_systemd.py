@@ -207,7 +207,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p = subparsers.add_parser(
         "install-systemd",
         help="install the bevhil@.service unit, networkd files and a config",
-        description=__doc__.splitlines()[0],
+        description="Install the bevhil@.service systemd unit, systemd-networkd files for "
+        "can0/vcan0, the bevhil system user and a config /etc/bevhil/NAME.toml under --prefix.",
     )
     p.add_argument("--prefix", type=Path, default=Path("/"), help="install root (default /)")
     p.add_argument(
