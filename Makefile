@@ -22,8 +22,11 @@ demo: $(STAMP)
 sysdeps:
 	@bash scripts/install-sysdeps
 
+# Host tests, then the vcan group in one guest (scripts/vcan-run, docs/vcan.md).
+# pytest exits 5 when it collects nothing: only for the vcan group is that a pass.
 test: $(STAMP) sysdeps
 	$(PY) -m pytest -m "not vcan"
+	scripts/vcan-run -- $(PY) -m pytest -m vcan || [ $$? -eq 5 ]
 
 bench: $(STAMP)
 	for b in bench/bench_*.py; do $(PY) $$b || exit 1; done
