@@ -139,3 +139,18 @@ def test_codec_metadata(codec):
     assert codec.control_modes == frozenset({0, 1, 2})
     assert set(codec.message_names) == set(SIGNAL_MAP)
     assert isinstance(codec, Codec)
+
+
+def test_numpy_input_same_bytes(codec):
+    import numpy as np
+    enc = codec.encoder("MotorStatus")
+    values = [1234.5, -150.3, 200.1, 350.5, 7.0]
+    assert enc.encode(np.array(values)) == enc.encode(values)
+
+
+def test_from_file(dbc_path):
+    codec = Codec.from_file(dbc_path)
+    assert codec.cycle_times_ms["MotorCommand"] == 10
+    assert "PlantControl" not in codec.cycle_times_ms
+    cmd, grade, soc = codec.decoder("PlantControl").decode(bytes.fromhex("0126020000000000"))
+    assert (cmd, grade, soc) == (1, pytest.approx(5.5), 0.0)

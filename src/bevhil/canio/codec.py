@@ -30,8 +30,10 @@ import enum
 import math
 from collections.abc import Sequence
 
+import numpy as np
+
 from bevhil.canio.checksum import CRC8_INIT, CRC8_TABLE, CRC8_XOROUT
-from bevhil.canio.dbc import SIGNAL_MAP, signal_range
+from bevhil.canio.dbc import SIGNAL_MAP, cycle_times_ms, load_and_check, signal_range
 from bevhil.errors import DbcError
 
 __all__ = [
@@ -198,7 +200,13 @@ class MessageEncoder:
         self.nonfinite_count = 0
 
     def encode(self, values: Sequence[float]) -> bytes:
-        """Encode physical ``values`` (in :attr:`signal_names` order) into ``dlc`` bytes."""
+        """Encode physical ``values`` (in :attr:`signal_names` order) into ``dlc`` bytes.
+
+        ``values`` may be a list, a tuple or a 1-D numpy array (converted with ``tolist``:
+        Python floats compare and round several times faster than numpy scalars).
+        """
+        if type(values) is np.ndarray:
+            values = values.tolist()
         if len(values) != self._n:
             raise ValueError(f'encoder "{self.name}": expected {self._n} values, '
                              f"but got {len(values)}")
@@ -309,6 +317,8 @@ class Codec:
 
     def __init__(self, db):
         self.db = db
+        #: ``{message name: cycle time in ms}`` of the cyclic messages, for the scheduler.
+        self.cycle_times_ms = cycle_times_ms(db)
         self._msgs = {m.name: m for m in db.messages}
         self._decoders: dict[int, MessageDecoder] = {}
         for m in db.messages:
@@ -328,6 +338,12 @@ class Codec:
         sig = {s.name: s for s in cmd.signals}
         #: Physical interval each command signal can carry, ``{name: (lo, hi)}``.
         self.command_ranges = {n: signal_range(sig[n]) for n in COMMAND_SIGNALS}
+
+    @classmethod
+    def from_file(cls, path) -> Codec:
+        """Load ``path`` strictly, check it against SIGNAL_MAP, and build the codec."""
+        db, _ = load_and_check(path)
+        return cls(db)
 
     @property
     def message_names(self) -> tuple[str, ...]:
