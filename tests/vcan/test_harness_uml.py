@@ -1,7 +1,8 @@
 """Real runs of scripts/vcan-run on the host: each test boots a guest (about 2 s).
 
-Where the kernel has vcan the harness runs natively and these tests check that
-path instead; the process-cleanup tests then check the command, not a guest.
+``--mode uml`` forces the guest even where the host kernel has vcan: these tests
+are about the guest's life cycle. Native mode is tested inside the guest, by the
+vcan-marked tests in test_harness_can.py.
 """
 
 from __future__ import annotations
@@ -18,12 +19,12 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
-VCAN_RUN = str(ROOT / "scripts" / "vcan-run")
+VCAN_RUN = [str(ROOT / "scripts" / "vcan-run"), "--mode", "uml"]
 
 
 @pytest.fixture(autouse=True)
 def _needs_linux_uml():
-    if shutil.which("linux.uml") or Path("/sys/class/net/vcan0").exists():
+    if shutil.which("linux.uml"):
         return
     reason = "linux.uml not installed (Debian: apt-get install user-mode-linux kmod)"
     if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
@@ -68,7 +69,7 @@ def harness_env(job_base: Path, **extra: str) -> dict[str, str]:
 
 def test_exit_status_and_output():
     proc = subprocess.run(
-        [VCAN_RUN, "--", "sh", "-c", "ip link show vcan0 && exit 7"],
+        [*VCAN_RUN, "--", "sh", "-c", "ip link show vcan0 && exit 7"],
         capture_output=True,
         timeout=60,
     )
@@ -92,7 +93,7 @@ def test_cwd_env_interfaces_and_exact_bytes(tmp_path, job_base):
     )
     env = harness_env(job_base, BEVHIL_WEIRD=weird, PYTHONPATH="/nowhere", VIRTUAL_ENV=str(ROOT / ".venv"))
     proc = subprocess.run(
-        [VCAN_RUN, "--interfaces", "vcan0,vcan1", "--", sys.executable, "-c", script],
+        [*VCAN_RUN, "--interfaces", "vcan0,vcan1", "--", sys.executable, "-c", script],
         cwd=tmp_path,
         env=env,
         capture_output=True,
@@ -115,7 +116,7 @@ def test_cwd_env_interfaces_and_exact_bytes(tmp_path, job_base):
 def test_timeout_kills_the_guest(job_base):
     t0 = time.monotonic()
     proc = subprocess.run(
-        [VCAN_RUN, "--timeout", "4", "--", "sleep", "60"],
+        [*VCAN_RUN, "--timeout", "4", "--", "sleep", "60"],
         env=harness_env(job_base),
         capture_output=True,
         text=True,
@@ -123,7 +124,7 @@ def test_timeout_kills_the_guest(job_base):
     )
     elapsed = time.monotonic() - t0
     assert proc.returncode == 124
-    assert "timed out after 4 s: killed the" in proc.stderr
+    assert "timed out after 4 s: killing the guest" in proc.stderr
     assert 4 <= elapsed < 12
     assert_nothing_left(job_base)
     assert list(job_base.iterdir()) == []
@@ -131,7 +132,7 @@ def test_timeout_kills_the_guest(job_base):
 
 def _start_and_wait_ready(job_base: Path) -> subprocess.Popen:
     proc = subprocess.Popen(
-        [VCAN_RUN, "--", "sh", "-c", "echo ready; exec sleep 60"],
+        [*VCAN_RUN, "--", "sh", "-c", "echo ready; exec sleep 60"],
         env=harness_env(job_base),
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,

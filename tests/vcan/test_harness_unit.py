@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import os
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -218,4 +217,37 @@ def test_cli_run_exits_125_with_the_reason(capsys):
     assert capsys.readouterr().err == (
         "error: linux.uml (--linux-uml): expected an executable file, "
         "but '/nonexistent/linux.uml' is not one\n"
+    )
+
+
+def test_guest_that_stops_without_status_says_so(tmp_path):
+    # A stand-in for linux.uml that "boots" (prints to its console) and dies: the
+    # harness must report the missing status with the console's last lines.
+    fake = tmp_path / "linux.uml"
+    fake.write_text("#!/bin/sh\necho 'Kernel panic - not syncing: test'\nexit 134\n")
+    fake.chmod(0o755)
+    opts = HarnessOptions(command=("true",), mode="uml", linux_uml=str(fake))
+    with pytest.raises(VcanHarnessError) as info:
+        harness.run(opts)
+    message = str(info.value)
+    assert message.startswith("guest: expected the command's exit status in ")
+    assert message.endswith(
+        "/status, but the guest stopped without one (linux.uml exit status 134); "
+        "console log tail:\nKernel panic - not syncing: test"
+    )
+
+
+def test_guest_init_error_is_reported(tmp_path):
+    # A stand-in whose "guest init" fails the way uml_init.sh reports it.
+    fake = tmp_path / "linux.uml"
+    fake.write_text(
+        "#!/bin/sh\nfor a; do case $a in init=*) job=${a#init=}; job=${job%/init.sh};; esac; done\n"
+        "echo 'kernel module /x/vcan.ko: expected a file, but it does not exist' > \"$job/init-error\"\n"
+    )
+    fake.chmod(0o755)
+    with pytest.raises(VcanHarnessError) as info:
+        harness.run(HarnessOptions(command=("true",), mode="uml", linux_uml=str(fake)))
+    assert str(info.value) == (
+        "guest init: expected vcan up and the command started, but got: "
+        "kernel module /x/vcan.ko: expected a file, but it does not exist"
     )

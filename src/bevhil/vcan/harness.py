@@ -411,21 +411,33 @@ class _Stopped(Exception):
         self.signum = signum
 
 
-@contextlib.contextmanager
-def _stop_on_signals() -> Iterator[None]:
-    """Turn SIGTERM, SIGINT and SIGHUP into :class:`_Stopped` (main thread only)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
+class _SignalGuard:
+    """While active, the first SIGTERM, SIGINT or SIGHUP raises :class:`_Stopped`.
 
-    def handler(signum: int, frame: object) -> None:
-        raise _Stopped(signum)
+    Set ``cleaning = True`` before killing the child: signals that arrive during the
+    clean-up (a second Ctrl-C) are then ignored, so they cannot cut it short.
+    Signal handlers can only be installed from the main thread; elsewhere this does
+    nothing (the caller's own handling applies).
+    """
 
-    previous = {s: signal.signal(s, handler) for s in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)}
-    try:
-        yield
-    finally:
-        for s, h in previous.items():
+    SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
+
+    def __init__(self) -> None:
+        self.cleaning = False
+        self._previous: dict[int, object] = {}
+
+    def _handler(self, signum: int, frame: object) -> None:
+        if not self.cleaning:
+            self.cleaning = True
+            raise _Stopped(signum)
+
+    def __enter__(self) -> _SignalGuard:
+        if threading.current_thread() is threading.main_thread():
+            self._previous = {s: signal.signal(s, self._handler) for s in self.SIGNALS}
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for s, h in self._previous.items():
             signal.signal(s, h)
 
 
@@ -572,23 +584,21 @@ def run_uml(options: HarnessOptions, stdout_fd: int = 1, stderr_fd: int = 2) -> 
             for t in relays:
                 t.start()
             outcome: int | None = None
-            try:
-                with _stop_on_signals():
+            with _SignalGuard() as guard:
+                try:
                     if not _wait_exit(proc.pid, options.timeout):
-                        log.error(
-                            "timed out after %g s: killed the guest (pid %d)", options.timeout, proc.pid
-                        )
                         outcome = EXIT_TIMEOUT
-            except _Stopped as stop:
-                log.error(
-                    "stopped by %s: killed the guest (pid %d)", signal.Signals(stop.signum).name, proc.pid
-                )
-                outcome = 128 + stop.signum
-            finally:
-                # Also on a normal power-off: SIGKILL any UML helper left in the group.
-                _kill_group(proc)
-                for t in relays:
-                    t.join(timeout=5.0)
+                        log.error("timed out after %g s: killing the guest (pid %d)", options.timeout, proc.pid)
+                except _Stopped as stop:
+                    outcome = 128 + stop.signum
+                    name = signal.Signals(stop.signum).name
+                    log.error("stopped by %s: killing the guest (pid %d)", name, proc.pid)
+                finally:
+                    guard.cleaning = True
+                    # Also after a normal power-off: SIGKILL any UML helper left in the group.
+                    _kill_group(proc)
+                    for t in relays:
+                        t.join(timeout=5.0)
         if outcome is not None:
             return outcome
         return _guest_status(job_dir, proc.returncode, console, launched)
@@ -630,25 +640,24 @@ def run_native(options: HarnessOptions) -> int:
         proc = subprocess.Popen(cmd, cwd=options.cwd, env=env)
     except OSError as exc:
         raise VcanHarnessError(f"{options.command[0]}: expected a command to run, but got {exc}") from exc
-    try:
-        with _stop_on_signals():
+    with _SignalGuard() as guard:
+        try:
             if _wait_exit(proc.pid, options.timeout):
                 return proc.wait()
-            log.error("timed out after %g s: killed the command (pid %d)", options.timeout, proc.pid)
-            outcome = EXIT_TIMEOUT
-    except _Stopped as stop:
-        log.error("stopped by %s: stopping the command (pid %d)", signal.Signals(stop.signum).name, proc.pid)
-        outcome = 128 + stop.signum
-        first = stop.signum
-    else:
-        first = signal.SIGTERM
-    if not _exited(proc.pid):
-        with contextlib.suppress(ProcessLookupError):
-            os.kill(proc.pid, first)
-        if not _wait_exit(proc.pid, _KILL_GRACE_S):
+            outcome, first = EXIT_TIMEOUT, signal.SIGTERM
+            log.error("timed out after %g s: killing the command (pid %d)", options.timeout, proc.pid)
+        except _Stopped as stop:
+            outcome, first = 128 + stop.signum, stop.signum
+            name = signal.Signals(stop.signum).name
+            log.error("stopped by %s: passing it on to the command (pid %d)", name, proc.pid)
+        guard.cleaning = True
+        if not _exited(proc.pid):
             with contextlib.suppress(ProcessLookupError):
-                os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
+                os.kill(proc.pid, first)
+            if not _wait_exit(proc.pid, _KILL_GRACE_S):
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
     return outcome
 
 
