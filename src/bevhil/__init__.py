@@ -13,3 +13,13 @@ __all__ = [
     "ScenarioError",
     "__version__",
 ]
+
+
+def simulate(*args, **kwargs):
+    """Offline simulation; see :func:`bevhil.sim.offline.simulate`."""
+    from bevhil.sim.offline import simulate as _simulate
+
+    return _simulate(*args, **kwargs)
+
+
+__all__.append("simulate")

@@ -1,0 +1,98 @@
+"""Fixed-step classical Runge-Kutta (RK4) on the plant, in place, no allocation.
+
+Each (sub)step takes the control sample (:func:`~bevhil.plant.model.prepare`) at its start
+and holds it over its four stages. ``work`` is a preallocated ``(6, NX)`` float64 array:
+rows 0-3 hold k1..k4, row 4 the stage state, row 5 the state at the start of the step (for
+the roll-back guard). ``c`` is the control-sample buffer (NC), ``y`` the outputs (NY).
+Rows of ``work`` are addressed by index, never sliced, so the hot loop creates no array
+views (each view costs reference-count traffic).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from bevhil._jit import njit
+from bevhil.plant.indices import FLAG_NONFINITE, NX, NY, X_SOC, Y_FLAGS
+from bevhil.plant.model import NC, dynamics, prepare
+
+STEP_OK = 0
+STEP_NONFINITE = 1  # the step produced a non-finite state; it was rolled back
+
+
+def make_buffers() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Preallocated (c, work, y) for :func:`rk4_step` and :func:`plant_step`."""
+    return np.zeros(NC), np.zeros((6, NX)), np.zeros(NY)
+
+
+@njit
+def rk4_substep(t, h, x, u, p, gx, gy, c, work, k1, k2, k3, k4, xs, y, write_y):
+    """One RK4 step of size ``h`` (s) from ``t``; ``x`` advanced in place.
+
+    ``k1``..``k4``, ``xs`` are scratch vectors (NX). With ``write_y`` the outputs at ``t``
+    (the first stage) are written into ``y``.
+    """
+    n = x.shape[0]
+    prepare(t, x, u, p, gx, gy, c)
+    dynamics(t, x, c, p, gx, gy, k1, y, write_y, False)
+    for i in range(n):
+        xs[i] = x[i] + 0.5 * h * k1[i]
+    dynamics(t + 0.5 * h, xs, c, p, gx, gy, k2, y, False, False)
+    for i in range(n):
+        xs[i] = x[i] + 0.5 * h * k2[i]
+    dynamics(t + 0.5 * h, xs, c, p, gx, gy, k3, y, False, False)
+    for i in range(n):
+        xs[i] = x[i] + h * k3[i]
+    dynamics(t + h, xs, c, p, gx, gy, k4, y, False, False)
+    for i in range(n):
+        x[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+
+
+@njit
+def rk4_step(t, h, nsub, x, u, p, gx, gy, c, work, y, write_y):
+    """Advance ``x`` by ``h`` seconds in ``nsub`` equal RK4 substeps, in place.
+
+    Guards: SOC is clamped to [0, 1]; if any state becomes non-finite the step is rolled
+    back to its start state and ``STEP_NONFINITE`` is returned (the caller goes to its safe
+    state); otherwise ``STEP_OK``. With ``write_y``, ``y`` holds the outputs at ``t``.
+    """
+    n = x.shape[0]
+    k1 = work[0]
+    k2 = work[1]
+    k3 = work[2]
+    k4 = work[3]
+    xs = work[4]
+    x0 = work[5]
+    for i in range(n):
+        x0[i] = x[i]
+    hs = h / nsub
+    for j in range(nsub):
+        rk4_substep(t + j * hs, hs, x, u, p, gx, gy, c, work, k1, k2, k3, k4, xs, y,
+                    write_y and j == 0)
+    for i in range(n):
+        if not math.isfinite(x[i]):
+            for m in range(n):
+                x[m] = x0[m]
+            return STEP_NONFINITE
+    if x[X_SOC] < 0.0:
+        x[X_SOC] = 0.0
+    elif x[X_SOC] > 1.0:
+        x[X_SOC] = 1.0
+    return STEP_OK
+
+
+@njit
+def plant_step(t, h, nsub, x, u, p, gx, gy, c, work, y):
+    """The real-time loop's call: one step from ``t``, then the outputs ``y`` at ``t + h``.
+
+    Returns the :func:`rk4_step` status; on ``STEP_NONFINITE`` the state is the last good
+    one and ``y[Y_FLAGS]`` carries ``FLAG_NONFINITE``.
+    """
+    status = rk4_step(t, h, nsub, x, u, p, gx, gy, c, work, y, False)
+    prepare(t + h, x, u, p, gx, gy, c)
+    dynamics(t + h, x, c, p, gx, gy, work[0], y, True, False)
+    if status != STEP_OK:
+        y[Y_FLAGS] = float(int(y[Y_FLAGS]) | FLAG_NONFINITE)
+    return status

@@ -1,0 +1,93 @@
+"""Chen & Rincon-Mora Li-ion cell (TCL PL-383562) scaled to an N_s x N_p pack.
+
+Cell functions are model.md "SOC functions" (Chen & Rincon-Mora 2006, eqs. 2-6) with SOC in
+0..1 and results in V, ohm, F. Pack scaling is Seaman & McPhee 2010, sec. 2.1: open-circuit
+voltage x N_s, resistors x N_s/N_p, capacitors x N_p/N_s, capacity-circuit current I_p/N_p.
+"""
+
+from __future__ import annotations
+
+import math
+
+from bevhil._jit import njit
+
+
+@njit
+def cell_voc(soc):
+    """Open-circuit voltage, V."""
+    return -1.031 * math.exp(-35.0 * soc) + 3.685 + 0.2156 * soc - 0.1178 * soc**2 + 0.3201 * soc**3
+
+
+@njit
+def cell_rs(soc):
+    """Series resistance R_s, ohm."""
+    return 0.1562 * math.exp(-24.37 * soc) + 0.07446
+
+
+@njit
+def cell_rts(soc):
+    """Short transient resistance R_ts, ohm."""
+    return 0.3208 * math.exp(-29.14 * soc) + 0.04669
+
+
+@njit
+def cell_cts(soc):
+    """Short transient capacitance C_ts, F."""
+    return -752.9 * math.exp(-13.51 * soc) + 703.6
+
+
+@njit
+def cell_rtl(soc):
+    """Long transient resistance R_tl, ohm."""
+    return 6.603 * math.exp(-155.2 * soc) + 0.04984
+
+
+@njit
+def cell_ctl(soc):
+    """Long transient capacitance C_tl, F."""
+    return -6056.0 * math.exp(-27.12 * soc) + 4475.0
+
+
+@njit
+def pack_current_for_power(e_v, r_ohm, p_w):
+    """Pack current for a terminal power demand, closed form (model.md, Power controller).
+
+    Solves ``(E - R*I)*I = P`` for the root nearest zero, in the cancellation-free form
+    ``I = 2P / (E + sqrt(E^2 - 4RP))``; E is the pack's Thevenin source voltage (V), R its
+    series resistance (ohm), P the power out of the terminals (W, negative = charging).
+    Returns ``(I, feasible)``: when ``P > E^2/(4R)`` the pack cannot deliver it and the
+    current at maximum power, ``E/(2R)``, is returned with ``feasible = False``.
+    """
+    if not (e_v > 0.0):
+        return 0.0, False
+    disc = e_v * e_v - 4.0 * r_ohm * p_w
+    if disc < 0.0:
+        return e_v / (2.0 * r_ohm), False
+    return 2.0 * p_w / (e_v + math.sqrt(disc)), True
+
+
+@njit
+def cell_params_taylor(soc, out, o):
+    """The six cell functions and their SOC derivatives at ``soc``, into ``out[o:o+12]``.
+
+    Layout: (V_oc, dV_oc), (R_s, dR_s), (R_ts, dR_ts), (C_ts, dC_ts), (R_tl, dR_tl),
+    (C_tl, dC_tl); units V, ohm, F and per unit SOC.
+    """
+    e = math.exp(-35.0 * soc)
+    out[o + 0] = -1.031 * e + 3.685 + 0.2156 * soc - 0.1178 * soc**2 + 0.3201 * soc**3
+    out[o + 1] = 35.0 * 1.031 * e + 0.2156 - 2.0 * 0.1178 * soc + 3.0 * 0.3201 * soc**2
+    e = math.exp(-24.37 * soc)
+    out[o + 2] = 0.1562 * e + 0.07446
+    out[o + 3] = -24.37 * 0.1562 * e
+    e = math.exp(-29.14 * soc)
+    out[o + 4] = 0.3208 * e + 0.04669
+    out[o + 5] = -29.14 * 0.3208 * e
+    e = math.exp(-13.51 * soc)
+    out[o + 6] = -752.9 * e + 703.6
+    out[o + 7] = 13.51 * 752.9 * e
+    e = math.exp(-155.2 * soc)
+    out[o + 8] = 6.603 * e + 0.04984
+    out[o + 9] = -155.2 * 6.603 * e
+    e = math.exp(-27.12 * soc)
+    out[o + 10] = -6056.0 * e + 4475.0
+    out[o + 11] = 27.12 * 6056.0 * e

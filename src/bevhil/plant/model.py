@@ -1,0 +1,375 @@
+"""The composed powertrain: battery -> converter -> DC PM motor -> gear -> vehicle.
+
+A plant step has two parts, as in the real converter, whose controller is digital:
+
+``prepare`` (once per step, at the step's start, like the converter's control sample)
+    computes into ``c`` the limits and the motor current reference, held over the step:
+    1. pack current window [I_lo, I_hi]: SOC guards and the maximum-power point E/(2R)
+       (always), and when ``p[P_LIMITS_ON]`` the pack current ratings, the cell voltage
+       window and the converter current rating;
+    2. that window as pack power (and the converter power rating) turned into a motor
+       current window through the steady-state power balance (converter.py);
+    3. the current reference (torque: T/k; speed: a PI sampled each step; off: 0) clipped to
+       it and, with limits on, to the motor's peak current and peak power;
+    4. the friction brake's share of a negative torque the motor cannot give.
+    It also samples the six cell functions with their SOC derivatives (battery.py) so the
+    stages evaluate them as a first-order Taylor series in SOC about the step's start: over
+    one 1 ms step SOC moves < 1e-5, so the neglected term 1/2 f'' dSOC^2 is below 1e-12
+    relative (docs/model.md), far under RK4's own error.
+
+``dynamics`` (each RK4 stage) evaluates the continuous equations: the pack current for the
+motor-side power in closed form, the two RC circuits and SOC, the current loop, eq. 1-3 for
+the shaft and the vehicle, and the energy accounts. With ``exact`` it evaluates the cell
+functions at the stage's own SOC instead (used by the solve_ivp reference and tests).
+"""
+
+from __future__ import annotations
+
+import math
+
+from bevhil._jit import njit
+from bevhil.plant.battery import cell_params_taylor, pack_current_for_power
+from bevhil.plant.converter import converter_loss, motor_current_window
+from bevhil.plant.indices import *  # noqa: F401,F403  (named indices are the API here)
+from bevhil.plant.motor import terminal_voltage
+from bevhil.plant.tables import interp
+from bevhil.plant.vehicle import equivalent_inertia, road_forces
+
+# ---- the per-step control sample c ----
+C_S0 = 0  # SOC the Taylor series is taken about
+C_VOC = 1  # pack open-circuit voltage and d/dSOC, V
+C_DVOC = 2
+C_RS = 3  # pack series resistance and d/dSOC, ohm
+C_DRS = 4
+C_ATS = 5  # 1 / C_ts,pack and d/dSOC, 1/F
+C_DATS = 6
+C_BTS = 7  # 1 / (R_ts C_ts) and d/dSOC, 1/s
+C_DBTS = 8
+C_ATL = 9
+C_DATL = 10
+C_BTL = 11
+C_DBTL = 12
+C_GTS = 13  # 1 / R_ts,pack, 1/ohm (loss account)
+C_GTL = 14
+C_IREF = 15  # motor current reference, A
+C_FBRAKE = 16  # friction-brake force magnitude, N
+C_ILO = 17  # pack current window, A
+C_IHI = 18
+C_FLAGS = 19  # flags raised by prepare
+C_DZ = 20  # speed-loop integrator rate over this step, A/s
+C_GRADE = 21  # grade override (NaN = table), rad
+C_INV_JEQ = 22  # 1 / equivalent inertia, 1/(kg m^2)
+C_PCUR = 23  # pack current demand (battery-only mode), A
+C_MODE = 24
+C_INV_TAU = 25  # 1 / tau_c, 1/s
+C_DSOC = 26  # -1 / (N_p * capacity), 1/(A s)
+C_R_G = 27  # tyre radius / gear ratio, m
+C_G_LO = 28  # the terrain-table segment the step starts in: [lo, hi) in t (s) or position (m)
+C_G_HI = 29
+C_G_A0 = 30  # grade at lo, rad, and slope per s or per m
+C_G_SLOPE = 31
+C_G_SIN = 32  # sin of the grade when the segment is flat
+C_TMP = 33  # 12 slots of scratch for the exact cell functions
+NC = C_TMP + 12
+
+
+@njit
+def _grade_segment(q, gx, gy, c):
+    """Cache the table segment holding ``q`` so stages inside it skip the lookup."""
+    n = gx.shape[0]
+    if n == 1 or q < gx[0]:
+        c[C_G_LO] = -math.inf
+        c[C_G_HI] = gx[0] if n > 1 else math.inf
+        c[C_G_A0] = gy[0]
+        c[C_G_SLOPE] = 0.0
+    elif q >= gx[n - 1]:
+        c[C_G_LO] = gx[n - 1]
+        c[C_G_HI] = math.inf
+        c[C_G_A0] = gy[n - 1]
+        c[C_G_SLOPE] = 0.0
+    else:
+        lo = 0
+        hi = n - 1
+        while hi - lo > 1:
+            mid = (lo + hi) >> 1
+            if gx[mid] <= q:
+                lo = mid
+            else:
+                hi = mid
+        c[C_G_LO] = gx[lo]
+        c[C_G_HI] = gx[lo + 1]
+        c[C_G_A0] = gy[lo]
+        c[C_G_SLOPE] = (gy[lo + 1] - gy[lo]) / (gx[lo + 1] - gx[lo])
+    c[C_G_SIN] = math.sin(c[C_G_A0])
+
+
+@njit
+def grade_at(q, gx, gy, c):
+    """(grade rad, sin grade) at ``q`` (s or m): from the cached segment when inside it."""
+    if c[C_G_LO] <= q < c[C_G_HI]:
+        if c[C_G_SLOPE] == 0.0:
+            return c[C_G_A0], c[C_G_SIN]
+        a = c[C_G_A0] + c[C_G_SLOPE] * (q - c[C_G_LO])
+        return a, math.sin(a)
+    a = interp(q, gx, gy)
+    return a, math.sin(a)
+
+
+@njit
+def _pack_coeffs(ns, npar, c, base):
+    """Pack-scaled coefficients (value, d/dSOC) from the cell functions in ``c[C_TMP:]``."""
+    o = C_TMP
+    voc, dvoc, rs, drs, rts, drts, cts, dcts, rtl, drtl, ctl, dctl = (
+        c[o], c[o + 1], c[o + 2], c[o + 3], c[o + 4], c[o + 5], c[o + 6], c[o + 7], c[o + 8],
+        c[o + 9], c[o + 10], c[o + 11])
+    sr = ns / npar
+    c[base + 0] = ns * voc
+    c[base + 1] = ns * dvoc
+    c[base + 2] = sr * rs
+    c[base + 3] = sr * drs
+    c[base + 4] = sr / cts
+    c[base + 5] = -sr * dcts / (cts * cts)
+    tau = rts * cts
+    c[base + 6] = 1.0 / tau
+    c[base + 7] = -(drts * cts + rts * dcts) / (tau * tau)
+    c[base + 8] = sr / ctl
+    c[base + 9] = -sr * dctl / (ctl * ctl)
+    tau = rtl * ctl
+    c[base + 10] = 1.0 / tau
+    c[base + 11] = -(drtl * ctl + rtl * dctl) / (tau * tau)
+    return rts, rtl
+
+
+@njit
+def prepare(t, x, u, p, gx, gy, c):
+    """The per-step control sample (limits, current reference, cell coefficients) into ``c``."""
+    flags = 0
+    ns = p[P_NS]
+    npar = p[P_NP]
+    limits = p[P_LIMITS_ON] > 0.5
+    soc = x[X_SOC]
+    s = min(max(soc, 0.0), 1.0)
+    c[C_S0] = s
+    cell_params_taylor(s, c, C_TMP)
+    rts, rtl = _pack_coeffs(ns, npar, c, C_VOC)
+    c[C_GTS] = npar / (ns * rts)
+    c[C_GTL] = npar / (ns * rtl)
+    r_s = c[C_RS]
+    e_th = c[C_VOC] - x[X_VTS] - x[X_VTL]
+
+    # 1. pack current window
+    i_hi = e_th / (2.0 * r_s)
+    i_lo = -math.inf
+    if soc <= p[P_SOC_MIN]:
+        i_hi = 0.0
+        flags |= FLAG_SOC_LOW
+    if soc >= p[P_SOC_MAX]:
+        i_lo = 0.0
+        flags |= FLAG_SOC_HIGH
+    if limits:
+        v_i_hi = (e_th - ns * p[P_VCELL_MIN]) / r_s
+        v_i_lo = (e_th - ns * p[P_VCELL_MAX]) / r_s
+        rate_hi = min(p[P_IDIS_MAX], p[P_CONV_IMAX])
+        rate_lo = -min(p[P_ICHG_MAX], p[P_CONV_IMAX])
+        if v_i_hi < min(i_hi, rate_hi):
+            flags |= FLAG_VCELL_LOW
+        if v_i_lo > max(i_lo, rate_lo):
+            flags |= FLAG_VCELL_HIGH
+        i_hi = min(i_hi, v_i_hi, rate_hi)
+        i_lo = max(i_lo, v_i_lo, rate_lo)
+    i_hi = max(i_hi, 0.0)
+    i_lo = min(i_lo, 0.0)
+    c[C_IHI] = i_hi
+    c[C_ILO] = i_lo
+    p_hi = (e_th - r_s * i_hi) * i_hi
+    p_lo = -math.inf if math.isinf(i_lo) else (e_th - r_s * i_lo) * i_lo
+    if limits:
+        p_hi = min(p_hi, p[P_CONV_PMAX])
+        p_lo = max(p_lo, -p[P_CONV_PMAX])
+
+    # 2. motor current window from the pack-side power window
+    k = p[P_K]
+    omega = x[X_OMEGA]
+    im_lo, im_hi = motor_current_window(
+        p_lo, p_hi, k * omega, p[P_RA] + p[P_CONV_C], p[P_CONV_B], p[P_CONV_A])
+
+    # 3. motor current reference
+    mode = u[U_MODE]
+    c[C_MODE] = mode
+    i_unsat = 0.0
+    err_w = 0.0
+    if mode == MODE_TORQUE:
+        i_unsat = u[U_TORQUE] / k
+    elif mode == MODE_SPEED:
+        err_w = u[U_SPEED] - omega
+        i_unsat = p[P_SPD_KP] * err_w + x[X_ZSPD]
+    m_lo = im_lo
+    m_hi = im_hi
+    if limits:
+        ipk = p[P_IPEAK]
+        if omega != 0.0:
+            ipk = min(ipk, p[P_PPEAK] / (k * abs(omega)))
+        m_hi = min(m_hi, ipk)
+        m_lo = max(m_lo, -ipk)
+    i_ref = i_unsat
+    if i_ref > m_hi:
+        i_ref = m_hi
+        flags |= FLAG_MOTOR_LIMIT if m_hi < im_hi else FLAG_POWER_LIMIT
+    elif i_ref < m_lo:
+        i_ref = m_lo
+        flags |= FLAG_MOTOR_LIMIT if m_lo > im_lo else FLAG_POWER_LIMIT
+    c[C_IREF] = i_ref
+    # speed-loop integrator, conditional anti-windup
+    c[C_DZ] = 0.0
+    if mode == MODE_SPEED and not ((i_unsat > m_hi and err_w > 0.0)
+                                   or (i_unsat < m_lo and err_w < 0.0)):
+        c[C_DZ] = p[P_SPD_KI] * err_w
+
+    # 4. friction brake takes the negative torque the motor cannot give
+    f_brake = 0.0
+    if u[U_BRAKE_BLEND] > 0.5 and mode == MODE_TORQUE:
+        short_nm = u[U_TORQUE] - k * i_ref
+        if short_nm < 0.0:
+            f_brake = min(-short_nm * p[P_GEAR] / p[P_RADIUS], p[P_BRAKE_MAX])
+    c[C_FBRAKE] = f_brake
+    c[C_GRADE] = u[U_GRADE]
+    c[C_PCUR] = u[U_PACK_CURRENT]
+    c[C_INV_JEQ] = 1.0 / equivalent_inertia(p[P_JA], p[P_MASS], p[P_RADIUS], p[P_GEAR])
+    c[C_INV_TAU] = 1.0 / p[P_TAU_I]
+    c[C_DSOC] = -1.0 / (npar * p[P_CAP_AS])
+    c[C_R_G] = p[P_RADIUS] / p[P_GEAR]
+    _grade_segment(x[X_POS] if p[P_GRADE_BY_DIST] > 0.5 else t, gx, gy, c)
+    c[C_FLAGS] = float(flags)
+
+
+@njit
+def dynamics(t, x, c, p, gx, gy, dx, y, write_y, exact):
+    """Derivatives of ``x`` into ``dx`` at time ``t`` (s) for the held sample ``c``.
+
+    With ``write_y`` also the outputs into ``y``. No allocation.
+    """
+    ns = p[P_NS]
+    npar = p[P_NP]
+    s = min(max(x[X_SOC], 0.0), 1.0)
+    if exact:
+        o = C_TMP
+        cell_params_taylor(s, c, o)
+        voc = ns * c[o]
+        sr = ns / npar
+        r_s = sr * c[o + 2]
+        a_ts = sr / c[o + 6]
+        b_ts = 1.0 / (c[o + 4] * c[o + 6])
+        a_tl = sr / c[o + 10]
+        b_tl = 1.0 / (c[o + 8] * c[o + 10])
+        g_ts = 1.0 / (sr * c[o + 4])
+        g_tl = 1.0 / (sr * c[o + 8])
+        da_ts = -sr * c[o + 7] / (c[o + 6] * c[o + 6])
+        da_tl = -sr * c[o + 11] / (c[o + 10] * c[o + 10])
+    else:
+        ds = s - c[C_S0]
+        voc = c[C_VOC] + c[C_DVOC] * ds
+        r_s = c[C_RS] + c[C_DRS] * ds
+        a_ts = c[C_ATS] + c[C_DATS] * ds
+        b_ts = c[C_BTS] + c[C_DBTS] * ds
+        a_tl = c[C_ATL] + c[C_DATL] * ds
+        b_tl = c[C_BTL] + c[C_DBTL] * ds
+        g_ts = c[C_GTS]
+        g_tl = c[C_GTL]
+        da_ts = c[C_DATS]
+        da_tl = c[C_DATL]
+    vts = x[X_VTS]
+    vtl = x[X_VTL]
+    e_th = voc - vts - vtl
+
+    # current loop, motor voltage, converter and pack current
+    k = p[P_K]
+    ra = p[P_RA]
+    im = x[X_IM]
+    omega = x[X_OMEGA]
+    i_ref = c[C_IREF]
+    di = (i_ref - im) * c[C_INV_TAU]  # closed current loop (motor.current_derivative)
+    vm = terminal_voltage(im, di, omega, ra, p[P_LA], k)
+    p_conv = converter_loss(im, p[P_CONV_A], p[P_CONV_B], p[P_CONV_C])
+    flags = int(c[C_FLAGS])
+    if c[C_MODE] == MODE_PACK_CURRENT:
+        ip = c[C_PCUR]
+        p_pack = (e_th - r_s * ip) * ip
+    else:
+        p_pack = vm * im + p_conv
+        ip, feasible = pack_current_for_power(e_th, r_s, p_pack)
+        if not feasible:
+            flags |= FLAG_POWER_LIMIT
+    if ip > c[C_IHI]:
+        ip = c[C_IHI]
+        flags |= FLAG_PACK_I_LIMIT
+    elif ip < c[C_ILO]:
+        ip = c[C_ILO]
+        flags |= FLAG_PACK_I_LIMIT
+    v_t = e_th - r_s * ip
+
+    dsoc = ip * c[C_DSOC]
+    dx[X_SOC] = dsoc
+    dx[X_VTS] = a_ts * ip - b_ts * vts
+    dx[X_VTL] = a_tl * ip - b_tl * vtl
+
+    # mechanics (eq. 1 and 3)
+    r_g = c[C_R_G]
+    v = omega * r_g
+    alpha = c[C_GRADE]
+    if math.isnan(alpha):
+        alpha, sin_a = grade_at(x[X_POS] if p[P_GRADE_BY_DIST] > 0.5 else t, gx, gy, c)
+    else:
+        sin_a = math.sin(alpha)
+    mass = p[P_MASS]
+    f_grav = mass * p[P_G] * sin_a
+    f_res = 0.0
+    if p[P_CRR] > 0.0 or p[P_CDA] > 0.0:
+        f_grav, f_res = road_forces(v, alpha, mass, p[P_G], p[P_CRR], p[P_CDA],
+                                    p[P_RHO_AIR], p[P_V_EPS])
+    f_brake = 0.0
+    if c[C_FBRAKE] > 0.0:
+        f_brake = c[C_FBRAKE] * math.tanh(v / p[P_V_EPS])
+    tau_load = (f_grav + f_res + f_brake) * r_g
+
+    dx[X_IM] = di
+    dx[X_OMEGA] = (k * im - tau_load) * c[C_INV_JEQ]
+    dx[X_POS] = v
+    dx[X_ELEV] = v * sin_a
+    dx[X_ZSPD] = c[C_DZ]
+    dx[X_E_PACK] = v_t * ip
+    dx[X_E_CU] = ra * im * im
+    dx[X_E_CONV] = p_conv
+    dx[X_E_BRAKE] = f_brake * v
+    dx[X_E_RES] = f_res * v
+    dx[X_E_BATT] = r_s * ip * ip + vts * vts * g_ts + vtl * vtl * g_tl
+    dx[X_E_CHEM] = voc * ip
+    # C = 1/a, so dC/dt = -(da/dSOC) dSOC/dt / a^2
+    dx[X_E_CVAR] = -0.5 * dsoc * (da_ts * vts * vts / (a_ts * a_ts)
+                                   + da_tl * vtl * vtl / (a_tl * a_tl))
+
+    if write_y:
+        y[Y_PACK_V] = v_t
+        y[Y_PACK_I] = ip
+        y[Y_MOTOR_V] = vm
+        y[Y_MOTOR_I] = im
+        y[Y_OMEGA] = omega
+        y[Y_TORQUE] = k * im
+        y[Y_SPEED] = v
+        y[Y_GRADE] = alpha
+        y[Y_I_REF] = i_ref
+        y[Y_FLAGS] = float(flags)
+        y[Y_IDIS_LIM] = c[C_IHI]
+        y[Y_ICHG_LIM] = -c[C_ILO]
+        y[Y_BRAKE_F] = c[C_FBRAKE]
+        y[Y_P_PACK] = p_pack
+        y[Y_VOC] = voc
+        y[Y_VCELL] = v_t / ns
+        y[Y_P_CONV] = p_conv
+        y[Y_E_CAP] = 0.5 * (vts * vts / a_ts + vtl * vtl / a_tl)
+
+
+@njit
+def evaluate(t, x, u, p, gx, gy, c, dx, y):
+    """Control sample, derivatives and outputs at one point (tests, recorders)."""
+    prepare(t, x, u, p, gx, gy, c)
+    dynamics(t, x, c, p, gx, gy, dx, y, True, False)

@@ -1,0 +1,67 @@
+"""Paper-style figures (Seaman & McPhee 2010, Figs. 4-7) from offline traces."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_traces(traces: Sequence, path: str | os.PathLike) -> Path:
+    """Figs. 5-7 equivalents: speed vs desired (Fig. 5), SOC (Figs. 6-7), grade and
+    elevation, pack voltage and current; every trace overlaid. A pulse-discharge trace
+    gives the Fig. 4 cell-voltage plot instead."""
+    plt = _pyplot()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cell_only = [tr for tr in traces if tr.scenario.name == "pulse-discharge"]
+    vehicle = [tr for tr in traces if tr.scenario.name != "pulse-discharge"]
+    if cell_only and not vehicle:
+        fig, ax = plt.subplots(figsize=(8, 4.5))
+        for tr in cell_only:
+            ax.plot(tr["t_s"], tr["cell_voltage_v"], label="modelled cell")
+        ax.set(xlabel="Time (s)", ylabel="Voltage (V)", ylim=(3.0, 4.2),
+               title="Pulsed constant-current discharge of one cell (cf. paper Fig. 4)")
+        ax.grid(True, alpha=0.3)
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        return path
+    fig, axes = plt.subplots(3, 2, figsize=(12, 10), sharex=True)
+    ax_v, ax_soc, ax_grade, ax_elev, ax_u, ax_i = axes.ravel()
+    for tr in vehicle:
+        lab = tr.scenario.name
+        t = tr["t_s"]
+        line, = ax_v.plot(t, tr["vehicle_speed_m_s"], label=f"{lab} actual")
+        ax_v.plot(t, tr["desired_speed_m_s"], "--", color=line.get_color(), alpha=0.6,
+                  label=f"{lab} desired")
+        ax_soc.plot(t, 100.0 * tr["soc"], label=lab)
+        ax_grade.plot(t, np.degrees(tr["grade_rad"]), label=lab)
+        ax_elev.plot(t, tr["elevation_m"], label=lab)
+        ax_u.plot(t, tr["pack_voltage_v"], label=lab)
+        ax_i.plot(t, tr["pack_current_a"], label=lab)
+    ax_v.set(ylabel="Velocity (m/s)", title="Drive cycle: speed vs time (cf. Fig. 5)")
+    ax_soc.set(ylabel="State of charge (%)", title="State of charge (cf. Figs. 6-7)")
+    ax_grade.set(ylabel="Grade (deg)", title="Terrain")
+    ax_elev.set(ylabel="Elevation (m)", title="Elevation")
+    ax_u.set(ylabel="Pack voltage (V)", xlabel="Time (s)", title="Pack terminal voltage")
+    ax_i.set(ylabel="Pack current (A), + = discharge", xlabel="Time (s)", title="Pack current")
+    for ax in axes.ravel():
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

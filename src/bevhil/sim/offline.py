@@ -1,0 +1,164 @@
+"""Offline simulation: the Python API over the many-steps kernel.
+
+>>> import bevhil
+>>> tr = bevhil.simulate("configs/paper-2010.toml", "hill-up")
+>>> tr["soc"][-1], tr.energy_balance()["residual_rel"]
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from bevhil.config import Config, load_config, with_overrides
+from bevhil.errors import ScenarioError
+from bevhil.plant import indices as ix
+from bevhil.plant.params import build_params, initial_state, substeps_for
+from bevhil.sim.driver import NS, driver_gains
+from bevhil.sim.kernel import run_offline
+from bevhil.sim.scenarios import KIND_PACK_CURRENT, Scenario, get_scenario
+from bevhil.sim.trace import COL, NCOL, TRACE_COLUMNS
+
+
+@dataclass
+class Trace:
+    """A simulated run: ``data`` is (rows x columns) float64; ``trace[name]`` is a column."""
+
+    data: np.ndarray
+    config: Config
+    scenario: Scenario
+    step_s: float
+    substeps: int
+    wall_s: float
+    params: np.ndarray
+    completed: bool = True
+    columns: tuple[str, ...] = field(default=TRACE_COLUMNS)
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.data[:, COL[name]]
+
+    def __len__(self) -> int:
+        return self.data.shape[0]
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.data[-1, 0])
+
+    @property
+    def real_time_factor(self) -> float:
+        return self.duration_s / self.wall_s if self.wall_s > 0 else math.inf
+
+    def energy_balance(self) -> dict[str, float]:
+        """Pack terminal energy against where it went, J (first to last row)."""
+        p = self.params
+        j_eq = p[ix.P_JA] + p[ix.P_MASS] * (p[ix.P_RADIUS] / p[ix.P_GEAR]) ** 2
+        w = self["motor_speed_rad_s"]
+        i = self["motor_current_a"]
+        kinetic = 0.5 * j_eq * (w[-1] ** 2 - w[0] ** 2)
+        potential = p[ix.P_MASS] * p[ix.P_G] * (self["elevation_m"][-1] - self["elevation_m"][0])
+        magnetic = 0.5 * p[ix.P_LA] * (i[-1] ** 2 - i[0] ** 2)
+
+        def d(name):
+            c = self[name]
+            return float(c[-1] - c[0])
+
+        pack = d("e_pack_j")
+        parts = {
+            "kinetic_j": float(kinetic), "potential_j": float(potential),
+            "copper_j": d("e_copper_j"), "converter_j": d("e_converter_j"),
+            "brake_j": d("e_brake_j"), "resistance_j": d("e_resist_j"),
+            "magnetic_j": float(magnetic),
+        }
+        total = sum(parts.values())
+        residual = pack - total
+        scale = max(abs(pack), sum(abs(v) for v in parts.values()), 1e-9)
+        return {"pack_terminal_j": pack, **parts, "residual_j": residual,
+                "residual_rel": residual / scale}
+
+    def battery_balance(self) -> dict[str, float]:
+        """The pack's own balance, J: chemical energy (integral of V_oc I) against terminal
+        energy + internal losses + the change of RC capacitor energy, less the part that
+        moves with the SOC-dependent capacitance (V I = d(CV^2/2)/dt - C'V^2/2 + V^2/R)."""
+        def d(name):
+            c = self[name]
+            return float(c[-1] - c[0])
+
+        chem = d("e_chemical_j")
+        parts = {"pack_terminal_j": d("e_pack_j"), "internal_loss_j": d("e_battery_loss_j"),
+                 "capacitor_j": d("cap_energy_j"), "capacitance_change_j": -d("e_cap_var_j")}
+        residual = chem - sum(parts.values())
+        scale = max(abs(chem), sum(abs(v) for v in parts.values()), 1e-9)
+        return {"chemical_j": chem, **parts, "residual_j": residual,
+                "residual_rel": residual / scale}
+
+    def to_csv(self, path: str | os.PathLike) -> None:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        with open(path, "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(self.columns)
+            for row in self.data:
+                w.writerow([f"{v:.10g}" for v in row])
+
+
+def prepare(config: Config | str | os.PathLike | None, scenario: str | Scenario,
+            grade_index: str | None = None) -> tuple[Config, Scenario]:
+    """Resolve config and scenario; apply the scenario's config needs (single cell, limits)."""
+    if config is None:
+        cfg = Config()
+    elif isinstance(config, Config):
+        cfg = config
+    else:
+        cfg = load_config(config)
+    gi = grade_index or cfg.terrain.grade_index
+    sc = get_scenario(scenario, gi) if isinstance(scenario, str) else scenario
+    over = {}
+    if sc.single_cell:
+        over["battery"] = {"cells_series": 1, "cells_parallel": 1}
+    if sc.force_limits:
+        over["limits"] = {"enabled": True}
+    if sc.initial_soc is not None:
+        over.setdefault("battery", {})["initial_soc"] = sc.initial_soc
+    if over:
+        cfg = with_overrides(cfg, **over)
+    return cfg, sc
+
+
+def simulate(config: Config | str | os.PathLike | None = None, scenario: str | Scenario = "hill-up",
+             *, step_s: float | None = None, record_every_s: float | None = None,
+             driver_period_s: float | None = None, grade_index: str | None = None,
+             initial_soc: float | None = None) -> Trace:
+    """Simulate a scenario offline and return its :class:`Trace`.
+
+    ``step_s`` defaults to the scenario's (pulse-discharge: 0.1 s) or the config's
+    ``simulation.step_s``; ``record_every_s`` to one row per step (pulse-discharge: 1 s);
+    ``driver_period_s`` to ``driver.period_s`` (rounded to a whole number of steps).
+    """
+    cfg, sc = prepare(config, scenario, grade_index)
+    h = step_s or sc.default_step_s or cfg.simulation.step_s
+    if not (h > 0 and math.isfinite(h)):
+        raise ScenarioError(f"step_s: expected a number > 0, but got {h}")
+    nsteps = int(round(sc.duration_s / h))
+    rec_s = record_every_s or (1.0 if sc.kind == KIND_PACK_CURRENT else h)
+    rec_every = max(1, int(round(rec_s / h)))
+    drv_s = driver_period_s or cfg.driver.period_s
+    drv_every = max(1, int(round(drv_s / h)))
+    g = driver_gains(cfg)
+    g[5] = drv_every * h  # the PID's own dt is the real sample period
+    nsub = substeps_for(h, cfg, motor_active=sc.kind != KIND_PACK_CURRENT)
+    p = build_params(cfg, grade_by_distance=sc.grade_by_distance)
+    x = initial_state(cfg, initial_soc)
+    ds = np.zeros(NS)
+    nrows = (nsteps + rec_every - 1) // rec_every + 1
+    out = np.zeros((nrows, NCOL))
+    blend = 1.0 if cfg.vehicle.friction_brake else 0.0
+    t0 = time.perf_counter()
+    rows, done = run_offline(x, p, sc.grade_x, sc.grade_rad, sc.cycle_t, sc.cycle_v, sc.kind,
+                             blend, g, ds, h, nsub, nsteps, drv_every, rec_every, out)
+    wall = time.perf_counter() - t0
+    return Trace(out[:rows], cfg, sc, h, nsub, wall, p, completed=(done == nsteps))
