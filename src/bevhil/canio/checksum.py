@@ -7,7 +7,7 @@ This is AUTOSAR ``Crc_CalculateCRC8`` with ``Crc_StartValue8 = 0xFF`` on a first
 Two implementations share one 256-entry table:
 
 * :func:`crc8_j1850` -- pure Python over any bytes-like object (about 0.5 us for 7 bytes);
-* :func:`crc8_j1850_nb` -- ``numba.njit(cache=True)`` over a ``uint8`` array, for kernels
+* :func:`crc8_j1850_nb` -- ``bevhil._jit.njit`` over a ``uint8`` array, for kernels
   that already hold frames as arrays.
 
 Reference: SAE J1850 (2006) section 5.4.1; AUTOSAR SWS CRC Library (R22-11) section 7.2.1.1;
@@ -16,7 +16,7 @@ catalogue entry CRC-8/SAE-J1850 in Greg Cook's "Catalogue of parametrised CRC al
 
 from __future__ import annotations
 
-import numba
+from bevhil._jit import njit
 import numpy as np
 
 __all__ = [
@@ -76,7 +76,7 @@ def crc8_j1850_bitwise(data: bytes | bytearray | memoryview) -> int:
     return crc ^ CRC8_XOROUT
 
 
-@numba.njit(cache=True)
+@njit
 def crc8_j1850_nb(data, n):  # pragma: no cover - compiled
     """CRC-8 SAE J1850 of ``data[0:n]`` (``data`` a uint8 array); returns an int in 0..255."""
     crc = 0xFF

@@ -25,7 +25,7 @@ from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numba
+from bevhil._jit import njit
 import numpy as np
 
 from bevhil.errors import BevhilError, ConfigError, DbcError
@@ -238,7 +238,7 @@ class _ReadState:
 _FL_EXT, _FL_TX, _FL_ERR, _FL_RTR = 1, 2, 4, 8
 
 
-@numba.njit(cache=True)
+@njit
 def _parse_candump(b, pos, ids, sec, nsec, flags):
     """Parse candump ``-L`` lines from ``b[pos:]`` (uint8) into the output arrays.
 

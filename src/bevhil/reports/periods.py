@@ -37,7 +37,7 @@ has :data:`HIST_SUB_BINS` (512) bins (relative resolution <= 1/512, about 0.2 %)
 up to 2**27 us (134 s); beyond is one overflow bin.  A reported percentile is
 the bin's midpoint clamped to the exact min and max.
 
-Numerical kernels are ``numba.njit(cache=True)`` functions on flat arrays with
+Numerical kernels are ``bevhil._jit.njit`` functions on flat arrays with
 named column indices; this module's Python layer only maps keys to slots.
 """
 
@@ -47,7 +47,7 @@ import logging
 import math
 from collections.abc import Mapping
 
-import numba
+from bevhil._jit import njit
 import numpy as np
 
 log = logging.getLogger(__name__)
@@ -105,7 +105,7 @@ def key_of(arbitration_id: int, extended: bool = False, tx: bool = False) -> int
 # --------------------------------------------------------------------------- kernels
 
 
-@numba.njit(cache=True)
+@njit
 def _hist_bin(lat_us):
     """Histogram bin of a lateness in microseconds (>= 0)."""
     v = np.int64(lat_us + 0.5)
@@ -122,7 +122,7 @@ def _hist_bin(lat_us):
     return b
 
 
-@numba.njit(cache=True)
+@njit
 def _record_lateness(s, lat, fs, ist, hist):
     """Add one lateness sample ``lat`` (s) to slot ``s``."""
     ist[s, I_LAT_N] += 1
@@ -134,7 +134,7 @@ def _record_lateness(s, lat, fs, ist, hist):
     hist[s, _hist_bin(lat * 1e6)] += 1
 
 
-@numba.njit(cache=True)
+@njit
 def _nominal_step(s, t, fs, ist, hist, window):
     """Nominal-period statistics of slot ``s`` for a frame at ``t`` (s).
 
@@ -187,7 +187,7 @@ def _nominal_step(s, t, fs, ist, hist, window):
             fs[s, F_WMIN] = np.inf
 
 
-@numba.njit(cache=True)
+@njit
 def _estimate_and_replay(s, fs, ist, hist, buf, window):
     """Fix slot ``s``'s nominal period as the median buffered period, then replay."""
     n = ist[s, I_NBUF]
@@ -203,7 +203,7 @@ def _estimate_and_replay(s, fs, ist, hist, buf, window):
         _nominal_step(s, buf[s, i], fs, ist, hist, window)
 
 
-@numba.njit(cache=True)
+@njit
 def _add_frames(slots, ts, fs, ist, hist, buf, window):
     """Feed frames (slot index, timestamp in s since origin) in arrival order."""
     nbuf_max = buf.shape[1]
@@ -241,7 +241,7 @@ def _add_frames(slots, ts, fs, ist, hist, buf, window):
                 _estimate_and_replay(s, fs, ist, hist, buf, window)
 
 
-@numba.njit(cache=True)
+@njit
 def _finish_estimates(fs, ist, hist, buf, window):
     for j in range(fs.shape[0]):
         if ist[j, I_ESTIMATING] == 1:
