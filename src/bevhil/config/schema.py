@@ -113,6 +113,7 @@ class Loop:
     command_timeout_s: float = num(0.1, lo=0.005, hi=10.0)
     recover_count: int = integer(3, lo=1, hi=100)
     status_window_s: float = num(0.1, lo=0.01, hi=10.0)
+    max_rx_per_cycle: int = integer(64, lo=1, hi=10000, doc="frames drained per cycle, at most")
 
 
 @dataclass(frozen=True)
