@@ -111,6 +111,7 @@ def test_cwd_env_interfaces_and_exact_bytes(tmp_path, job_base):
     assert {"lo", "vcan0", "vcan1"} <= set(info["ifaces"])
     assert info["tty"] == [False, False]  # the caller's streams are pipes: so are the command's
     assert list(job_base.iterdir()) == []  # job dir removed
+    assert_nothing_left(job_base)  # also after a normal power-off
 
 
 def test_timeout_kills_the_guest(job_base):

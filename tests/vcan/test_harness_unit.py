@@ -149,9 +149,12 @@ def test_uml_command_pins_last_cpu_and_ties_guest_to_caller(tmp_path):
     )
     if harness.shutil.which("setpriv"):
         assert cmd[1:3] == ["--pdeathsig", "TERM"]
-    if harness.shutil.which("taskset"):
-        i = cmd.index("-c")
-        assert cmd[i + 1] == str(max(os.sched_getaffinity(0)))
+    i = cmd.index("/bin/bash")
+    assert cmd[i + 1 : i + 4] == ["-c", harness._GROUP_WRAPPER, "bevhil-vcan-guest"]
+    taskset = harness.shutil.which("taskset")
+    if taskset:
+        i = cmd.index(taskset)
+        assert cmd[i + 1 : i + 3] == ["-c", str(max(os.sched_getaffinity(0)))]
     tail = cmd[cmd.index("/usr/bin/linux.uml") :]
     assert tail[1:5] == ["mem=1G", "rootfstype=hostfs", "rw", f"init={tmp_path}/init.sh"]
     for word in ("con0=null,fd:9", "con1=null,fd:5", "con2=null,fd:6", f"uml_dir={tmp_path}/uml"):

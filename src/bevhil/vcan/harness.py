@@ -12,9 +12,10 @@ The guest:
 
 - is pinned to the last CPU this process may use (``taskset``): system calls are
   about 5x cheaper than unpinned;
-- runs in its own process group, tied to this process by ``setpriv --pdeathsig
-  TERM`` (on SIGTERM UML also kills the helper processes it forks), and is killed
-  as a group on SIGTERM, SIGINT, SIGHUP, a timeout, or when this process ends;
+- runs in its own process group, led by a small bash wrapper tied to this process
+  by ``setpriv --pdeathsig TERM``; SIGTERM, SIGINT or SIGHUP to this process, a
+  timeout, or this process's death kill that group with SIGKILL (UML forks helper
+  processes, which it does not reliably take down itself);
 - writes the command's stdout and stderr through raw guest ttys to pipes that this
   process copies, unchanged, to its own fds 1 and 2;
 - reads everything else from a job directory (``guest init``: ``uml_init.sh``).
@@ -81,6 +82,14 @@ _IFNAME = re.compile(r"[A-Za-z0-9_.-]{1,15}\Z")
 _MEM = re.compile(r"[1-9][0-9]*[KMG]?\Z")
 _ARPHRD_CAN = 280  # /sys/class/net/<if>/type of a CAN interface
 _KILL_GRACE_S = 3.0
+# Runs "$@" (taskset ... linux.uml ...) and, on SIGTERM or SIGHUP, SIGKILLs UML's
+# process group and its own. UML's main process makes itself a group leader (its
+# helpers follow it there), so killing the wrapper's group alone misses them. After
+# a normal exit, helpers left in UML's group are killed too.
+_GROUP_WRAPPER = (
+    'uml=; trap \'[ -n "$uml" ] && kill -KILL -- "-$uml" 2>/dev/null; kill -KILL 0\' TERM HUP; '
+    '"$@" & uml=$!; wait "$uml"; rc=$?; kill -KILL -- "-$uml" 2>/dev/null; exit "$rc"'
+)
 
 
 class VcanHarnessError(BevhilError):
@@ -380,6 +389,10 @@ def uml_command(
         prefix += [setpriv, "--pdeathsig", "TERM"]
     else:
         log.warning("setpriv (util-linux) not found: the guest will outlive a SIGKILL of vcan-run")
+    # UML forks helper processes and does not reliably take them down when it gets
+    # SIGTERM (seen under load), so a wrapper gets the pdeathsig and our SIGTERM and
+    # turns them into SIGKILL of UML's process group and its own.
+    prefix += ["/bin/bash", "-c", _GROUP_WRAPPER, "bevhil-vcan-guest"]
     taskset, cpu = shutil.which("taskset"), last_cpu()
     if taskset and cpu is not None:
         prefix += [taskset, "-c", str(cpu)]
