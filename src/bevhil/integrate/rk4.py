@@ -4,7 +4,7 @@ Each (sub)step takes the control sample (:func:`~bevhil.plant.model.prepare`) at
 and holds it over its four stages. ``work`` is a preallocated ``(6, NX)`` float64 array:
 rows 0-3 hold k1..k4, row 4 the stage state, row 5 the state at the start of the step (for
 the roll-back guard). ``c`` is the control-sample buffer (NC), ``y`` the outputs (NY).
-Rows of ``work`` are addressed by index, never sliced, so the hot loop creates no array
+Hot loops pass the rows as separate vectors (:func:`rk4_advance`) so they create no array
 views (each view costs reference-count traffic).
 """
 
@@ -28,7 +28,7 @@ def make_buffers() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 @njit
-def rk4_substep(t, h, x, u, p, gx, gy, c, work, k1, k2, k3, k4, xs, y, write_y):
+def rk4_substep(t, h, x, u, p, gx, gy, c, k1, k2, k3, k4, xs, y, write_y):
     """One RK4 step of size ``h`` (s) from ``t``; ``x`` advanced in place.
 
     ``k1``..``k4``, ``xs`` are scratch vectors (NX). With ``write_y`` the outputs at ``t``
@@ -51,25 +51,21 @@ def rk4_substep(t, h, x, u, p, gx, gy, c, work, k1, k2, k3, k4, xs, y, write_y):
 
 
 @njit
-def rk4_step(t, h, nsub, x, u, p, gx, gy, c, work, y, write_y):
+def rk4_advance(t, h, nsub, x, u, p, gx, gy, c, k1, k2, k3, k4, xs, x0, y, write_y):
     """Advance ``x`` by ``h`` seconds in ``nsub`` equal RK4 substeps, in place.
 
-    Guards: SOC is clamped to [0, 1]; if any state becomes non-finite the step is rolled
-    back to its start state and ``STEP_NONFINITE`` is returned (the caller goes to its safe
-    state); otherwise ``STEP_OK``. With ``write_y``, ``y`` holds the outputs at ``t``.
+    ``k1``..``k4``, ``xs``, ``x0`` are scratch vectors (NX), passed separately so a hot loop
+    makes no array views. Guards: SOC is clamped to [0, 1]; if any state becomes non-finite
+    the step is rolled back to its start state (kept in ``x0``) and ``STEP_NONFINITE`` is
+    returned (the caller goes to its safe state); otherwise ``STEP_OK``. With ``write_y``,
+    ``y`` holds the outputs at ``t``.
     """
     n = x.shape[0]
-    k1 = work[0]
-    k2 = work[1]
-    k3 = work[2]
-    k4 = work[3]
-    xs = work[4]
-    x0 = work[5]
     for i in range(n):
         x0[i] = x[i]
     hs = h / nsub
     for j in range(nsub):
-        rk4_substep(t + j * hs, hs, x, u, p, gx, gy, c, work, k1, k2, k3, k4, xs, y,
+        rk4_substep(t + j * hs, hs, x, u, p, gx, gy, c, k1, k2, k3, k4, xs, y,
                     write_y and j == 0)
     for i in range(n):
         if not math.isfinite(x[i]):
@@ -81,6 +77,13 @@ def rk4_step(t, h, nsub, x, u, p, gx, gy, c, work, y, write_y):
     elif x[X_SOC] > 1.0:
         x[X_SOC] = 1.0
     return STEP_OK
+
+
+@njit
+def rk4_step(t, h, nsub, x, u, p, gx, gy, c, work, y, write_y):
+    """:func:`rk4_advance` with the scratch vectors as the rows of ``work`` (6, NX)."""
+    return rk4_advance(t, h, nsub, x, u, p, gx, gy, c, work[0], work[1], work[2], work[3],
+                       work[4], work[5], y, write_y)
 
 
 @njit

@@ -103,10 +103,16 @@ def _grade_segment(q, gx, gy, c):
     c[C_G_SIN] = math.sin(c[C_G_A0])
 
 
-@njit
+@njit(inline="always")
 def grade_at(q, gx, gy, c):
-    """(grade rad, sin grade) at ``q`` (s or m): from the cached segment when inside it."""
-    if c[C_G_LO] <= q < c[C_G_HI]:
+    """(grade rad, sin grade) at ``q`` (s or m): from the cached segment when inside it.
+
+    The segment the step started in is closed at its end: a stage at exactly the end of the
+    step (t + h on a table breakpoint) takes the left limit, so a terrain step that falls on
+    a step boundary is integrated exactly on both sides instead of leaking 1/6 of the new
+    grade into the step before it.
+    """
+    if c[C_G_LO] <= q <= c[C_G_HI]:
         if c[C_G_SLOPE] == 0.0:
             return c[C_G_A0], c[C_G_SIN]
         a = c[C_G_A0] + c[C_G_SLOPE] * (q - c[C_G_LO])
@@ -242,16 +248,34 @@ def prepare(t, x, u, p, gx, gy, c):
     c[C_FLAGS] = float(flags)
 
 
-@njit
+@njit(inline="always")
 def dynamics(t, x, c, p, gx, gy, dx, y, write_y, exact):
     """Derivatives of ``x`` into ``dx`` at time ``t`` (s) for the held sample ``c``.
 
-    With ``write_y`` also the outputs into ``y``. No allocation.
+    With ``write_y`` also the outputs into ``y``. No allocation. Every input is read into a
+    local before the first store, so the compiler keeps them in registers.
     """
     ns = p[P_NS]
-    npar = p[P_NP]
-    s = min(max(x[X_SOC], 0.0), 1.0)
+    soc = x[X_SOC]
+    vts = x[X_VTS]
+    vtl = x[X_VTL]
+    im = x[X_IM]
+    omega = x[X_OMEGA]
+    pos = x[X_POS]
+    k = p[P_K]
+    ra = p[P_RA]
+    la = p[P_LA]
+    conv_a = p[P_CONV_A]
+    conv_b = p[P_CONV_B]
+    conv_c = p[P_CONV_C]
+    i_ref = c[C_IREF]
+    i_lo = c[C_ILO]
+    i_hi = c[C_IHI]
+    f_brake_mag = c[C_FBRAKE]
+    r_g = c[C_R_G]
+    s = min(max(soc, 0.0), 1.0)
     if exact:
+        npar = p[P_NP]
         o = C_TMP
         cell_params_taylor(s, c, o)
         voc = ns * c[o]
@@ -277,20 +301,13 @@ def dynamics(t, x, c, p, gx, gy, dx, y, write_y, exact):
         g_tl = c[C_GTL]
         da_ts = c[C_DATS]
         da_tl = c[C_DATL]
-    vts = x[X_VTS]
-    vtl = x[X_VTL]
     e_th = voc - vts - vtl
 
-    # current loop, motor voltage, converter and pack current
-    k = p[P_K]
-    ra = p[P_RA]
-    im = x[X_IM]
-    omega = x[X_OMEGA]
-    i_ref = c[C_IREF]
-    di = (i_ref - im) * c[C_INV_TAU]  # closed current loop (motor.current_derivative)
-    vm = terminal_voltage(im, di, omega, ra, p[P_LA], k)
-    p_conv = converter_loss(im, p[P_CONV_A], p[P_CONV_B], p[P_CONV_C])
-    flags = int(c[C_FLAGS])
+    # current loop (motor.current_derivative), motor voltage (eq. 2), converter, pack current
+    di = (i_ref - im) * c[C_INV_TAU]
+    vm = ra * im + la * di + k * omega
+    p_conv = converter_loss(im, conv_a, conv_b, conv_c)
+    flags = 0
     if c[C_MODE] == MODE_PACK_CURRENT:
         ip = c[C_PCUR]
         p_pack = (e_th - r_s * ip) * ip
@@ -299,25 +316,20 @@ def dynamics(t, x, c, p, gx, gy, dx, y, write_y, exact):
         ip, feasible = pack_current_for_power(e_th, r_s, p_pack)
         if not feasible:
             flags |= FLAG_POWER_LIMIT
-    if ip > c[C_IHI]:
-        ip = c[C_IHI]
+    if ip > i_hi:
+        ip = i_hi
         flags |= FLAG_PACK_I_LIMIT
-    elif ip < c[C_ILO]:
-        ip = c[C_ILO]
+    elif ip < i_lo:
+        ip = i_lo
         flags |= FLAG_PACK_I_LIMIT
     v_t = e_th - r_s * ip
-
     dsoc = ip * c[C_DSOC]
-    dx[X_SOC] = dsoc
-    dx[X_VTS] = a_ts * ip - b_ts * vts
-    dx[X_VTL] = a_tl * ip - b_tl * vtl
 
-    # mechanics (eq. 1 and 3)
-    r_g = c[C_R_G]
+    # mechanics (eqs. 1 and 3)
     v = omega * r_g
     alpha = c[C_GRADE]
-    if math.isnan(alpha):
-        alpha, sin_a = grade_at(x[X_POS] if p[P_GRADE_BY_DIST] > 0.5 else t, gx, gy, c)
+    if alpha != alpha:  # NaN: from the terrain table
+        alpha, sin_a = grade_at(pos if p[P_GRADE_BY_DIST] > 0.5 else t, gx, gy, c)
     else:
         sin_a = math.sin(alpha)
     mass = p[P_MASS]
@@ -327,15 +339,20 @@ def dynamics(t, x, c, p, gx, gy, dx, y, write_y, exact):
         f_grav, f_res = road_forces(v, alpha, mass, p[P_G], p[P_CRR], p[P_CDA],
                                     p[P_RHO_AIR], p[P_V_EPS])
     f_brake = 0.0
-    if c[C_FBRAKE] > 0.0:
-        f_brake = c[C_FBRAKE] * math.tanh(v / p[P_V_EPS])
+    if f_brake_mag > 0.0:
+        f_brake = f_brake_mag * math.tanh(v / p[P_V_EPS])
     tau_load = (f_grav + f_res + f_brake) * r_g
+    inv_jeq = c[C_INV_JEQ]
+    dz = c[C_DZ]
 
+    dx[X_SOC] = dsoc
+    dx[X_VTS] = a_ts * ip - b_ts * vts
+    dx[X_VTL] = a_tl * ip - b_tl * vtl
     dx[X_IM] = di
-    dx[X_OMEGA] = (k * im - tau_load) * c[C_INV_JEQ]
+    dx[X_OMEGA] = (k * im - tau_load) * inv_jeq
     dx[X_POS] = v
     dx[X_ELEV] = v * sin_a
-    dx[X_ZSPD] = c[C_DZ]
+    dx[X_ZSPD] = dz
     dx[X_E_PACK] = v_t * ip
     dx[X_E_CU] = ra * im * im
     dx[X_E_CONV] = p_conv
@@ -357,10 +374,10 @@ def dynamics(t, x, c, p, gx, gy, dx, y, write_y, exact):
         y[Y_SPEED] = v
         y[Y_GRADE] = alpha
         y[Y_I_REF] = i_ref
-        y[Y_FLAGS] = float(flags)
-        y[Y_IDIS_LIM] = c[C_IHI]
-        y[Y_ICHG_LIM] = -c[C_ILO]
-        y[Y_BRAKE_F] = c[C_FBRAKE]
+        y[Y_FLAGS] = float(flags | int(c[C_FLAGS]))
+        y[Y_IDIS_LIM] = i_hi
+        y[Y_ICHG_LIM] = -i_lo
+        y[Y_BRAKE_F] = f_brake_mag
         y[Y_P_PACK] = p_pack
         y[Y_VOC] = voc
         y[Y_VCELL] = v_t / ns

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from bevhil._jit import njit
-from bevhil.integrate.rk4 import STEP_OK, rk4_step
+from bevhil.integrate.rk4 import STEP_OK, rk4_advance
 from bevhil.plant.indices import (
     MODE_PACK_CURRENT, MODE_TORQUE, NU, NX, NY, P_GEAR, P_RADIUS, U_BRAKE_BLEND, U_GRADE,
     U_MODE, U_PACK_CURRENT, U_TORQUE, X_E_BRAKE, X_E_CONV, X_E_CU, X_E_PACK, X_E_RES, X_ELEV,
@@ -19,36 +19,36 @@ from bevhil.sim.scenarios import KIND_PACK_CURRENT
 
 
 @njit
-def _record(row, t, x, u, v_des, ybuf):
-    """One trace row from the state and the outputs ``ybuf`` at ``t``."""
-    row[0] = t
-    row[1] = x[X_SOC]
-    row[2] = ybuf[Y_PACK_V]
-    row[3] = ybuf[Y_PACK_I]
-    row[4] = ybuf[Y_MOTOR_V]
-    row[5] = ybuf[Y_MOTOR_I]
-    row[6] = ybuf[Y_OMEGA]
-    row[7] = ybuf[Y_TORQUE]
-    row[8] = ybuf[Y_SPEED]
-    row[9] = v_des
-    row[10] = x[X_POS]
-    row[11] = x[X_ELEV]
-    row[12] = ybuf[Y_GRADE]
-    row[13] = u[U_TORQUE]
-    row[14] = ybuf[Y_BRAKE_F]
-    row[15] = ybuf[Y_VCELL]
-    row[16] = x[X_VTS]
-    row[17] = x[X_VTL]
-    row[18] = x[X_E_PACK]
-    row[19] = x[X_E_CU]
-    row[20] = x[X_E_CONV]
-    row[21] = x[X_E_BRAKE]
-    row[22] = x[X_E_RES]
-    row[23] = ybuf[Y_FLAGS]
-    row[24] = x[X_E_BATT]
-    row[25] = x[X_E_CHEM]
-    row[26] = x[X_E_CVAR]
-    row[27] = ybuf[Y_E_CAP]
+def _record(out, r, t, x, u, v_des, ybuf):
+    """Trace row ``r`` of ``out`` from the state and the outputs ``ybuf`` at ``t``."""
+    out[r, 0] = t
+    out[r, 1] = x[X_SOC]
+    out[r, 2] = ybuf[Y_PACK_V]
+    out[r, 3] = ybuf[Y_PACK_I]
+    out[r, 4] = ybuf[Y_MOTOR_V]
+    out[r, 5] = ybuf[Y_MOTOR_I]
+    out[r, 6] = ybuf[Y_OMEGA]
+    out[r, 7] = ybuf[Y_TORQUE]
+    out[r, 8] = ybuf[Y_SPEED]
+    out[r, 9] = v_des
+    out[r, 10] = x[X_POS]
+    out[r, 11] = x[X_ELEV]
+    out[r, 12] = ybuf[Y_GRADE]
+    out[r, 13] = u[U_TORQUE]
+    out[r, 14] = ybuf[Y_BRAKE_F]
+    out[r, 15] = ybuf[Y_VCELL]
+    out[r, 16] = x[X_VTS]
+    out[r, 17] = x[X_VTL]
+    out[r, 18] = x[X_E_PACK]
+    out[r, 19] = x[X_E_CU]
+    out[r, 20] = x[X_E_CONV]
+    out[r, 21] = x[X_E_BRAKE]
+    out[r, 22] = x[X_E_RES]
+    out[r, 23] = ybuf[Y_FLAGS]
+    out[r, 24] = x[X_E_BATT]
+    out[r, 25] = x[X_E_CHEM]
+    out[r, 26] = x[X_E_CVAR]
+    out[r, 27] = ybuf[Y_E_CAP]
 
 
 @njit
@@ -64,7 +64,12 @@ def run_offline(x, p, gx, gy, ct, cv, kind, brake_blend, g, ds, h, nsub, nsteps,
     u = np.zeros(NU)
     u[U_GRADE] = np.nan
     u[U_BRAKE_BLEND] = brake_blend
-    work = np.zeros((6, NX))
+    k1 = np.zeros(NX)
+    k2 = np.zeros(NX)
+    k3 = np.zeros(NX)
+    k4 = np.zeros(NX)
+    xs = np.zeros(NX)
+    x0 = np.zeros(NX)
     ybuf = np.zeros(NY)
     c = np.zeros(NC)
     if kind == KIND_PACK_CURRENT:
@@ -83,18 +88,19 @@ def run_offline(x, p, gx, gy, ct, cv, kind, brake_blend, g, ds, h, nsub, nsteps,
             else:
                 u[U_TORQUE] = driver_update(v_des, x[X_OMEGA] * r_over_g, g, ds)
         rec = i % rec_every == 0
-        if rk4_step(t, h, nsub, x, u, p, gx, gy, c, work, ybuf, rec) != STEP_OK:
+        if rk4_advance(t, h, nsub, x, u, p, gx, gy, c, k1, k2, k3, k4, xs, x0, ybuf,
+                       rec) != STEP_OK:
             return rows, i
         if rec:
             # outputs at t come from the step's first stage; the state row is the pre-step
-            # state, still in work[5]
-            _record(out[rows], t, work[5], u, v_des, ybuf)
+            # state, kept in x0
+            _record(out, rows, t, x0, u, v_des, ybuf)
             rows += 1
     t = nsteps * h
     if rows < out.shape[0]:
         v_des = interp(t, ct, cv) if kind != KIND_PACK_CURRENT else u[U_PACK_CURRENT]
         prepare(t, x, u, p, gx, gy, c)
-        dynamics(t, x, c, p, gx, gy, work[0], ybuf, True, False)
-        _record(out[rows], t, x, u, v_des, ybuf)
+        dynamics(t, x, c, p, gx, gy, k1, ybuf, True, False)
+        _record(out, rows, t, x, u, v_des, ybuf)
         rows += 1
     return rows, nsteps
