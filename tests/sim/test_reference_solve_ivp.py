@@ -246,14 +246,13 @@ def test_hill_up_before_the_hill(hill_up_runs):
     assert e["motor_speed_rad_s"][0] < 1e-4, msg
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "bevhil bug: the RK4 stage at a step's end t+h = 9.5 s (20.5 s) reads the grade AFTER "
-    "the step (tables.interp is right-continuous and model.grade_at falls back to it outside "
-    "the cached segment), so the step 9.499->9.5 s already carries 1/6 of the hill's torque "
-    "(and 20.499->20.5 s loses 1/6): an O(h) speed error (6.27e-3 rad/s) the PID turns into 0.14 V "
-    "(9.51 s) and 0.31 V (20.51 s) of pack voltage; SOC stays within 6.9e-7. See test_grade_step_leaks_into_previous_step."))
 def test_hill_up_whole_run(hill_up_runs):
-    """The issue's criterion: SOC within 0.01 %-points, pack voltage within 10 mV, 0..30 s."""
+    """The issue's criterion: SOC within 0.01 %-points, pack voltage within 10 mV, 0..30 s.
+
+    Observed: SOC 1.55e-8, pack voltage 1.66e-4 V (5.62 s), speed 7.4e-8 rad/s. Before the
+    grade-step fix (model.grade_at, see test_grade_step_is_not_read_early): pack voltage
+    0.306 V at 20.51 s, 0.136 V at 9.51 s, speed 6.27e-3 rad/s at 9.50 and 20.50 s.
+    """
     _, ref, tr, rows, _ = hill_up_runs
     e = _errors(ref, tr, rows)
     msg = "max |bevhil - reference| on 0..30 s: " + _fmt(e)
@@ -263,31 +262,15 @@ def test_hill_up_whole_run(hill_up_runs):
     assert e["motor_speed_rad_s"][0] < 0.01, msg
 
 
-def test_hill_up_whole_run_loose(hill_up_runs):
-    """Until the grade-step bug is fixed: the whole run agrees at the bug's size.
-
-    Observed: SOC 6.85e-7, pack voltage 0.306 V (20.51 s), speed 6.27e-3 rad/s (20.50 s).
-    """
-    _, ref, tr, rows, _ = hill_up_runs
-    e = _errors(ref, tr, rows)
-    msg = "max |bevhil - reference| on 0..30 s: " + _fmt(e)
-    print(msg)
-    assert e["soc"][0] < 1e-4, msg  # the SOC criterion holds even with the bug
-    assert e["pack_voltage_v"][0] < 0.5, msg
-    assert e["motor_speed_rad_s"][0] < 0.05, msg
-
-
-@pytest.mark.xfail(strict=True, reason=(
-    "bevhil bug: model.grade_at falls back to tables.interp (right-continuous) for a stage "
-    "at the step's end t+h = 9.5 s, outside the segment prepare cached ([0, 9.5)), and gets "
-    "8 degrees instead of the step's own 0"))
-def test_grade_step_leaks_into_previous_step():
+def test_grade_step_is_not_read_early():
     """The k4 stage of the step 9.499 -> 9.5 s must use that step's grade (0, the left limit).
 
-    Observed: it gets 8 degrees, so the step carries h/6 of the hill: the speed is off by
+    Regression: it got 8 degrees (model.grade_at fell back to the right-continuous
+    tables.interp at q == the cached segment's end), so the step carried h/6 of the hill:
+    the speed was off by
     h/6 * m g sin(8 deg) (R/rho) / J_eq = 6.27e-3 rad/s right after it (measured against
     the reference: 6.272e-3 rad/s at 9.50 s and again at 20.50 s), which the driver's P term
-    (1000 N*m per m/s) turns into 0.22 N*m of torque request and 0.14 V (0.31 V at 20.51 s)
+    (1000 N*m per m/s) turned into 0.22 N*m of torque request and 0.14 V (0.31 V at 20.51 s)
     of pack voltage.
     """
     from bevhil.config import load_config
@@ -316,7 +299,7 @@ def test_grade_step_leaks_into_previous_step():
 
 def test_plant_meets_criterion_with_grade_held_per_step(hill_up_runs):
     """bevhil's own RK4 plant step with the grade held over each step (u[U_GRADE]) meets the
-    issue's criterion: the whole-run disagreement is the grade lookup alone.
+    issue's criterion independently of the terrain-table lookup (this located the bug).
 
     Same loop as sim/kernel.run_offline (driver every 10 steps, output held), driven from
     Python, with the grade of each step's interval put in the override.
