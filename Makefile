@@ -24,9 +24,15 @@ sysdeps:
 
 # Host tests, then the vcan group in one guest (scripts/vcan-run, docs/vcan.md).
 # pytest exits 5 when it collects nothing: only for the vcan group is that a pass.
+# Where vcan cannot be brought up at all (vcan-run exits 125 and says why), the vcan group
+# is skipped with that reason on a developer's machine and fails under CI=true.
 test: $(STAMP) sysdeps
 	$(PY) -m pytest -m "not vcan"
-	scripts/vcan-run -- $(PY) -m pytest -m vcan || [ $$? -eq 5 ]
+	@rc=0; scripts/vcan-run -- $(PY) -m pytest -m vcan || rc=$$?; \
+	if [ $$rc -eq 5 ]; then rc=0; fi; \
+	if [ $$rc -eq 125 ] && [ "$${CI:-}" != "true" ]; then \
+	    echo "make test: vcan group SKIPPED: vcan0 cannot be brought up here (see above)"; rc=0; fi; \
+	exit $$rc
 
 bench: $(STAMP)
 	for b in bench/bench_*.py; do $(PY) $$b || exit 1; done
