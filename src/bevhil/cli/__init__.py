@@ -19,6 +19,7 @@ SUBCOMMANDS = {
     "simulate": "simulate",
     "jitter": "jitter",
     "install-systemd": "install_systemd",
+    "sweep": "sweep",
 }
 
 
