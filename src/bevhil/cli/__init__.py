@@ -20,6 +20,8 @@ SUBCOMMANDS = {
     "jitter": "jitter",
     "install-systemd": "install_systemd",
     "sweep": "sweep",
+    "run": "run",
+    "check-config": "check_config",
 }
 
 

@@ -1,0 +1,134 @@
+"""``bevhil run``: the HIL plant on a CAN bus in soft real time.
+
+Bus settings: --interface/--channel/--bitrate over $CAN_INTERFACE/$CAN_CHANNEL/$CAN_BITRATE
+over the config's [bus] over python-can's config files. A live one-line status (state,
+SOC, pack V and I, speed, lateness) is shown ~5 times a second when stdout is a terminal,
+nothing otherwise. SIGTERM or Ctrl-C stops cleanly: files flushed, exit 0. The run
+directory is printed at the end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+
+def add_parser(sub) -> argparse.ArgumentParser:
+    p = sub.add_parser("run", help="run the HIL plant on a CAN bus in real time",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", default=None, help="configuration TOML (default: built-in "
+                   "defaults, the paper's car)")
+    p.add_argument("--interface", default=None, help="python-can interface (socketcan, "
+                   "virtual, ...)")
+    p.add_argument("--channel", default=None, help="python-can channel (can0, vcan0, ...)")
+    p.add_argument("--bitrate", type=int, default=None, help="bit/s (default: config, 500000)")
+    p.add_argument("--duration", type=float, default=None,
+                   help="seconds to run (default: until SIGTERM/Ctrl-C)")
+    p.add_argument("--record", default=None, metavar="DIR",
+                   help="run directory (default: runs/<UTC date-time>)")
+    p.add_argument("--no-record", action="store_true", help="do not record")
+    p.add_argument("--rate-hz", type=float, default=None, help="loop rate, 100..5000 Hz")
+    p.add_argument("--fifo", type=int, default=None, metavar="PRIO",
+                   help="SCHED_FIFO priority 1..99 (0: normal scheduling)")
+    p.add_argument("--cpu", type=int, action="append", default=None, metavar="N",
+                   help="pin the loop thread to CPU N (repeatable)")
+    p.add_argument("--can-log", default=None, help="CAN log file name in the run directory "
+                   "(suffix picks the format: .asc .blf .log .csv; default: config)")
+    return p
+
+
+def _status_line(snap: dict) -> str:
+    return (f"{snap['state']:<10} SOC {snap['soc'] * 100:6.2f} %  {snap['pack_v']:7.2f} V "
+            f"{snap['pack_i']:8.2f} A  {snap['speed_kmh']:7.2f} km/h  "
+            f"late max {snap['late_max_s'] * 1e6:7.1f} us  overruns {snap['overruns']}")
+
+
+def run(args) -> int:
+    from bevhil.canio.bus import open_bus, resolve_bus_settings
+    from bevhil.config import Config, load_config
+    from bevhil.rt.loop import HilLoop
+    from bevhil.rt.realtime import RealtimeRequest
+    from bevhil.rt.recorder import Recorder
+    from bevhil.rt.sdnotify import Notifier
+
+    cfg = load_config(args.config) if args.config else Config()
+    notifier = Notifier.from_environment(unset_environment=True)
+    settings = resolve_bus_settings({"interface": args.interface, "channel": args.channel,
+                                     "bitrate": args.bitrate}, cfg.bus)
+    lp = cfg.loop
+    rate = args.rate_hz if args.rate_hz is not None else lp.rate_hz
+    req = RealtimeRequest(
+        fifo_priority=lp.sched_fifo_priority if args.fifo is None else args.fifo,
+        cpus=tuple(args.cpu) if args.cpu else tuple(lp.cpu_affinity),
+        lock_memory=lp.lock_memory, freeze_gc=lp.freeze_gc)
+    recorder = None
+    run_dir = None
+    if not args.no_record:
+        run_dir = Path(args.record or Path("runs") / time.strftime("%Y%m%d-%H%M%S", time.gmtime()))
+        recorder = Recorder(run_dir, can_log=args.can_log or cfg.recording.can_log,
+                            period_s=1.0 / rate,
+                            flush_interval_s=cfg.recording.flush_interval_s)
+    stop_evt = threading.Event()
+    loop_box: list = []
+
+    def on_signal(signum, frame):  # runs in the main (loop) thread between bytecodes
+        stop_evt.set()
+        if loop_box:
+            loop_box[0].request_stop(signal.Signals(signum).name)
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    bus = None
+    try:
+        # Build everything (DBC check, codec) before opening the bus: errors come early.
+        from bevhil.canio.codec import Codec
+        from bevhil.canio.dbc import load_and_check
+        from bevhil.canio.dbcpath import resolve_dbc_path
+
+        dbc_path = resolve_dbc_path(cfg.bus.dbc, cfg.source)
+        codec = Codec(load_and_check(dbc_path)[0])
+        rx_ids = (codec.command_frame_id, codec.decoder("PlantControl").frame_id)
+        bus = open_bus(settings, rx_ids)
+        loop = HilLoop(cfg, bus, codec=codec, recorder=recorder, notifier=notifier,
+                       realtime=req, rate_hz=rate, duration_s=args.duration,
+                       meta={"bus_settings": settings.to_dict(), "dbc": str(dbc_path),
+                             "argv": sys.argv})
+        loop_box.append(loop)
+        if stop_evt.is_set():
+            loop.request_stop("signal before start")
+        display = None
+        if sys.stdout.isatty():
+            display = threading.Thread(target=_display, args=(loop, stop_evt),
+                                       name="bevhil-status", daemon=True)
+            display.start()  # before the loop raises its priority
+        try:
+            res = loop.run()
+        finally:
+            stop_evt.set()
+            if display is not None:
+                display.join(1.0)
+                sys.stdout.write("\n")
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        if bus is not None:
+            bus.shutdown()
+        notifier.close()
+    print(f"{res.cycles} cycles, {res.overruns} overruns, {res.skipped} skipped, "
+          f"rx {res.rx_frames}, tx {res.tx_frames}; stopped: {res.stop_reason}; "
+          f"final state {res.final_state}")
+    if run_dir is not None:
+        print(f"run directory: {run_dir}")
+    return 0
+
+
+def _display(loop, stop_evt: threading.Event) -> None:
+    out = sys.stdout
+    while not stop_evt.wait(0.2):
+        if loop.state.name == "INIT":
+            continue
+        out.write("\r" + _status_line(loop.snapshot()) + "\x1b[K")
+        out.flush()
