@@ -16,6 +16,8 @@ import numpy as np
 
 from bevhil._jit import njit
 from bevhil.plant.indices import FLAG_NONFINITE, NX, NY, X_SOC, Y_FLAGS
+from bevhil.plant.indices import NP as NP_
+from bevhil.plant.indices import NU as NU_
 from bevhil.plant.model import NC, dynamics, prepare
 
 STEP_OK = 0
@@ -99,3 +101,41 @@ def plant_step(t, h, nsub, x, u, p, gx, gy, c, work, y):
     if status != STEP_OK:
         y[Y_FLAGS] = float(int(y[Y_FLAGS]) | FLAG_NONFINITE)
     return status
+
+
+# ---- one packed buffer: the real-time loop's call from Python ----
+# numba's dispatcher wraps every array argument of a call from Python in a small
+# reference-count record (a malloc and a free per argument per call). The real-time loop
+# therefore keeps all plant arrays in one float64 buffer and passes only that.
+def packed_layout(ngrade: int) -> dict[str, tuple[int, int]]:
+    """Offsets and lengths in the packed buffer: x, u, p, c, work (6*NX), y, gx, gy."""
+    sizes = (("x", NX), ("u", NU_), ("p", NP_), ("c", NC), ("work", 6 * NX), ("y", NY),
+             ("gx", ngrade), ("gy", ngrade))
+    out, off = {}, 0
+    for name, n in sizes:
+        out[name] = (off, n)
+        off += n
+    out["total"] = (off, 0)
+    return out
+
+
+@njit
+def plant_step_packed(t, h, nsub, ngrade, buf):
+    """:func:`plant_step` on the arrays packed in ``buf`` (layout :func:`packed_layout`)."""
+    from_ = 0
+    x = buf[from_:from_ + NX]
+    from_ += NX
+    u = buf[from_:from_ + NU_]
+    from_ += NU_
+    p = buf[from_:from_ + NP_]
+    from_ += NP_
+    c = buf[from_:from_ + NC]
+    from_ += NC
+    work = buf[from_:from_ + 6 * NX].reshape((6, NX))
+    from_ += 6 * NX
+    y = buf[from_:from_ + NY]
+    from_ += NY
+    gx = buf[from_:from_ + ngrade]
+    from_ += ngrade
+    gy = buf[from_:from_ + ngrade]
+    return plant_step(t, h, nsub, x, u, p, gx, gy, c, work, y)

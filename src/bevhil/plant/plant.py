@@ -11,7 +11,7 @@ import math
 import numpy as np
 
 from bevhil.config import Config
-from bevhil.integrate.rk4 import STEP_OK, make_buffers, plant_step
+from bevhil.integrate.rk4 import STEP_OK, packed_layout, plant_step_packed
 from bevhil.plant import indices as ix
 from bevhil.plant.params import build_params, initial_state, substeps_for
 from bevhil.sim.scenarios import Scenario, get_scenario
@@ -34,12 +34,24 @@ class Plant:
             terrain = get_scenario("hard")  # flat road; grade comes from overrides
         self.terrain = terrain
         self.p = build_params(cfg, grade_by_distance=terrain.grade_by_distance)
-        self.gx = np.ascontiguousarray(terrain.grade_x, dtype=np.float64)
-        self.gy = np.ascontiguousarray(terrain.grade_rad, dtype=np.float64)
-        self.x = initial_state(cfg)
-        self.u = np.zeros(ix.NU)
+        # every array lives in one buffer so a step from Python passes a single array
+        self._ngrade = int(len(terrain.grade_x))
+        lay = packed_layout(self._ngrade)
+        self.buf = np.zeros(lay["total"][0])
+
+        def view(name):
+            off, n = lay[name]
+            return self.buf[off:off + n]
+
+        self.x, self.u, p, self.c, self.y = (view(n) for n in ("x", "u", "p", "c", "y"))
+        self.work = view("work").reshape(6, ix.NX)
+        self.gx, self.gy = view("gx"), view("gy")
+        p[:] = self.p
+        self.p = p
+        self.gx[:] = terrain.grade_x
+        self.gy[:] = terrain.grade_rad
+        self.x[:] = initial_state(cfg)
         self.u[ix.U_GRADE] = math.nan
-        self.c, self.work, self.y = make_buffers()
         self.t = 0.0
         self.nonfinite_steps = 0
         self.refresh()
@@ -74,8 +86,7 @@ class Plant:
     # ---- stepping ----
     def step(self) -> bool:
         """Advance one step; returns False if the step was rolled back (non-finite state)."""
-        status = plant_step(self.t, self.step_s, self.substeps, self.x, self.u, self.p,
-                            self.gx, self.gy, self.c, self.work, self.y)
+        status = plant_step_packed(self.t, self.step_s, self.substeps, self._ngrade, self.buf)
         self.t += self.step_s
         if status != STEP_OK:
             self.nonfinite_steps += 1
