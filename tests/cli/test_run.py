@@ -133,13 +133,14 @@ def test_sigterm_sd_notify_and_complete_files(tmp_path, notify_listener):
     assert meta["recording"]["dropped_frames"] == 0
 
 
-def test_sigkill_leaves_readable_files(tmp_path, notify_listener):
+@pytest.mark.parametrize("log", ["can.log", "can.blf"])
+def test_sigkill_leaves_readable_files(tmp_path, notify_listener, log):
     run_dir = tmp_path / "run"
     env = dict(os.environ, NOTIFY_SOCKET=notify_listener.address)
     notify_listener.start()
     proc = subprocess.Popen([*BEVHIL, "run", "--interface", "virtual", "--channel",
                              uuid.uuid4().hex, "--record", str(run_dir), "--can-log",
-                             "can.log"], env=env, stdout=subprocess.DEVNULL,
+                             log], env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     try:
         notify_listener.wait_for("READY", "1", timeout=60)
@@ -151,7 +152,7 @@ def test_sigkill_leaves_readable_files(tmp_path, notify_listener):
     finally:
         if proc.poll() is None:
             proc.kill()
-    msgs = list(can.LogReader(str(run_dir / "can.log")))
+    msgs = list(can.LogReader(str(run_dir / log)))
     assert len(msgs) > 0
     _, timing = read_timing(run_dir / "timing.bin")
     assert timing.shape[0] > 0

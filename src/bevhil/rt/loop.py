@@ -56,7 +56,8 @@ from bevhil.config import Config
 from bevhil.plant import indices as ix
 from bevhil.plant.plant import Plant
 from bevhil.rt.clock import MonotonicClock
-from bevhil.rt.realtime import RealtimeRequest, RealtimeResult, apply_realtime, restore
+from bevhil.rt.realtime import (RealtimeRequest, RealtimeResult, apply_realtime, restore,
+                                set_thread_fifo)
 from bevhil.rt.schedule import Scheduler
 from bevhil.rt.sdnotify import LoopStatus, Notifier, WatchdogPinger
 from bevhil.rt.tracerow import fill_trace_row
@@ -280,6 +281,11 @@ class HilLoop:
         res = self.result
         self.rt = apply_realtime(self.realtime_request)
         res.realtime = self.rt.to_dict()
+        rec = self.recorder
+        if self.rt.scheduler == "SCHED_FIFO" and rec is not None and rec.native_id:
+            wp = max(1, self.rt.fifo_priority - 10)
+            if set_thread_fifo(rec.native_id, wp, "recorder writer thread"):
+                res.realtime["writer_fifo_priority"] = wp
         if self.recorder is not None:
             self.recorder.write_meta({"realtime": res.realtime})
         self._pinger = WatchdogPinger(self.notifier)

@@ -151,3 +151,16 @@ def restore(res: RealtimeResult) -> None:
             os.sched_setscheduler(0, policy, param)
         except OSError as exc:  # pragma: no cover
             log.warning("restoring the scheduling policy: %s", exc)
+
+
+def set_thread_fifo(tid: int, priority: int, what: str) -> bool:
+    """Put another thread (kernel id ``tid``) under SCHED_FIFO ``priority``; logs a warning
+    naming ``what`` on failure. Used for the recorder's writer: below the loop, but above
+    normal tasks, so it is never preempted by them while it holds the GIL the loop needs."""
+    try:
+        os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+        return True
+    except OSError as exc:
+        log.warning("%s: SCHED_FIFO priority %d: %s", what, priority,
+                    _why(exc, "needs CAP_SYS_NICE"))
+        return False

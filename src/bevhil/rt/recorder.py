@@ -74,6 +74,7 @@ class Recorder:
         self.error: BaseException | None = None
         self.meta: dict = {}
         self._started = False
+        self._channels: dict = {}
 
     # ---- paths ----
     @property
@@ -170,6 +171,7 @@ class Recorder:
         period = min(0.02, self.flush_interval_s / 4)
         last_flush = time.monotonic()
         logger = self._logger
+        log_frame = self._log_frame
         try:
             while True:
                 self._wake.wait(period)
@@ -186,8 +188,7 @@ class Recorder:
                     elif type(item) is tuple:
                         self._write_rows(item)
                     else:
-                        logger.on_message_received(item)
-                        self.frames_logged += 1
+                        log_frame(item)
                     n += 1
                     if n % 200 == 0:
                         time.sleep(0)  # let the loop thread have the GIL
@@ -198,6 +199,23 @@ class Recorder:
             self.error = exc
             log.error("recorder: writing %s failed: %s; recording stopped", self.dir, exc)
             self._q = deque(maxlen=1)  # stop growing; loop keeps running
+
+    def _log_frame(self, msg) -> None:
+        ch = msg.channel
+        if ch is not None and type(ch) is not int:
+            ok = self._channels.get(ch)
+            if ok is None:  # BLF/ASC store a small channel number: names like
+                n = can.util.channel2int(ch)  # "vcan0" map to 0, others would overflow
+                ok = self._channels[ch] = n is not None and 0 <= n < 255
+            if not ok:
+                msg.channel = None
+        self._logger.on_message_received(msg)
+        self.frames_logged += 1
+
+    @property
+    def native_id(self) -> int | None:
+        """Kernel thread id of the writer thread (to set its scheduling)."""
+        return None if self._thread is None else self._thread.native_id
 
     def _write_rows(self, item) -> None:
         buf, arr, n = item
@@ -229,8 +247,7 @@ class Recorder:
             if type(item) is tuple:
                 self._write_rows(item)
             elif item is not _FLUSH and item is not _STOP:
-                self._logger.on_message_received(item)
-                self.frames_logged += 1
+                self._log_frame(item)
         self._logger.stop()
         self._trace_fh.close()
         self._timing_fh.close()

@@ -1,0 +1,244 @@
+"""HIL loop timing on the virtual bus against cyclictest (prints numbers; asserts nothing).
+
+In one run, one after the other, with the same period and scheduling:
+
+1. ``cyclictest -m -i <period us> -l <cycles> -q -h 2000 [-p PRIO] [-a CPU]``: the
+   machine's own wake-up latency (the baseline);
+2. the quiet loop: ``HilLoop`` at ``--rate`` on python-can's virtual bus for ``--seconds``,
+   a scripted ECU thread sending MotorCommand every 10 ms: wake lateness p50/p99/p99.9/max,
+   compute p99, deadline misses (overruns) %, the p99 ratio loop / cyclictest, and
+   command-to-response (a command's AliveCounter appearing in CommandCounterEcho of
+   MotorStatus, measured on the ECU side) against the bound 2 periods + MotorStatus period;
+3. the same with a flood of ``--flood`` frames/s of unrelated ids (0x400..0x4FF) from
+   another thread on the same bus: deadline misses against the quiet run.
+
+Usage: ``.venv/bin/python bench/bench_loop.py [--seconds 60] [--fifo 80] [--cpu 1]``
+(``--fifo 0`` for normal scheduling). Numbers go into docs/performance.md by hand.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import re
+import shutil
+import subprocess
+import tempfile
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import can
+import numpy as np
+
+from bevhil.canio.codec import Codec
+from bevhil.canio.dbcpath import resolve_dbc_path
+from bevhil.config import Config
+from bevhil.config.load import with_overrides
+from bevhil.rt.loop import HilLoop
+from bevhil.rt.realtime import RealtimeRequest
+from bevhil.rt.recorder import Recorder
+from bevhil.rt.timing import TC, read_timing
+
+
+def pct(a, qs=(50, 99, 99.9)):
+    return [float(np.percentile(a, q)) for q in qs] if len(a) else [math.nan] * len(qs)
+
+
+def cyclictest(seconds: float, period_us: int, prio: int, cpu: int | None) -> dict:
+    exe = shutil.which("cyclictest")
+    if exe is None:
+        return {"error": "cyclictest not installed (Debian package rt-tests)"}
+    loops = int(seconds * 1e6 / period_us)
+    cmd = [exe, "-m", "-i", str(period_us), "-l", str(loops), "-q", "-h", "2000"]
+    if prio > 0:
+        cmd += ["-p", str(prio)]
+    if cpu is not None:
+        cmd += ["-a", str(cpu)]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=seconds * 3 + 60)
+    hist = np.zeros(2000, dtype=np.int64)
+    over = 0
+    mx = None
+    for line in r.stdout.splitlines():
+        m = re.match(r"^(\d{6}) (\d+)", line)
+        if m:
+            us = int(m.group(1))
+            if us < hist.size:
+                hist[us] = int(m.group(2))
+        elif line.startswith("# Histogram Overflows:"):
+            over = int(line.split(":")[1].split()[0])
+        elif line.startswith("# Max Latencies:"):
+            mx = int(line.split(":")[1].split()[0])
+    total = hist.sum() + over
+    if total == 0:
+        return {"error": f"no histogram from {' '.join(cmd)}: {r.stderr.strip()[:200]}"}
+    cum = np.cumsum(hist)
+
+    def q(p):
+        idx = np.searchsorted(cum, p / 100 * total)
+        return float(idx) if idx < hist.size else math.inf
+
+    return {"cmd": " ".join(cmd), "n": int(total), "p50": q(50), "p99": q(99),
+            "p999": q(99.9), "max": float(mx) if mx is not None else math.nan,
+            "overflows": over}
+
+
+class Ecu(threading.Thread):
+    def __init__(self, channel, codec, torque=20.0):
+        super().__init__(name="ecu", daemon=True)
+        self.bus = can.Bus(interface="virtual", channel=channel)
+        self.enc = codec.encoder("MotorCommand")
+        self.codec = codec
+        self.torque = torque
+        self.stop = threading.Event()
+        self.sent_at = {}  # counter -> time of the latest send
+        self.latencies = []
+        self.last_echo = None
+
+    def run(self):
+        counter = 0
+        due = time.monotonic()
+        status_id = self.codec.encoder("MotorStatus").frame_id
+        dec = self.codec.decoder("MotorStatus", ("CommandCounterEcho",))
+        while not self.stop.is_set():
+            data = self.enc.encode([self.torque, 0.0, 1, 1, counter])
+            self.bus.send(can.Message(arbitration_id=self.enc.frame_id, data=data,
+                                      is_extended_id=False))
+            self.sent_at[counter] = time.monotonic()
+            counter = (counter + 1) % 16
+            due += 0.01
+            while (left := due - time.monotonic()) > 0:
+                msg = self.bus.recv(left)
+                if msg is None or msg.arbitration_id != status_id:
+                    continue
+                echo = dec.decode(msg.data)[0]
+                if echo != self.last_echo and echo in self.sent_at:
+                    self.latencies.append(time.monotonic() - self.sent_at.pop(echo))
+                self.last_echo = echo
+        self.bus.shutdown()
+
+
+class Flood(threading.Thread):
+    def __init__(self, channel, rate):
+        super().__init__(name="flood", daemon=True)
+        self.bus = can.Bus(interface="virtual", channel=channel)
+        self.rate = rate
+        self.stop = threading.Event()
+        self.sent = 0
+
+    def run(self):
+        per_ms = self.rate / 1000.0
+        due = time.monotonic()
+        acc = 0.0
+        i = 0
+        while not self.stop.is_set():
+            acc += per_ms
+            while acc >= 1.0:
+                self.bus.send(can.Message(arbitration_id=0x400 + (i & 0xFF), data=bytes(8),
+                                          is_extended_id=False))
+                i += 1
+                acc -= 1.0
+            self.sent = i
+            due += 0.001
+            left = due - time.monotonic()
+            if left > 0:
+                time.sleep(left)
+        self.bus.shutdown()
+
+
+def run_loop(seconds, rate, prio, cpu, flood_rate, workdir, codec):
+    channel = f"bench-{uuid.uuid4().hex}"
+    cfg = with_overrides(Config(), loop={"rate_hz": rate, "command_timeout_s": 1.0})
+    bus = can.Bus(interface="virtual", channel=channel)
+    ecu = Ecu(channel, codec)
+    flood = Flood(channel, flood_rate) if flood_rate else None
+    run_dir = Path(workdir) / ("flood" if flood_rate else "quiet")
+    rec = Recorder(run_dir, can_log="can.blf", period_s=1.0 / rate)
+    loop = HilLoop(cfg, bus, codec=codec, recorder=rec, duration_s=seconds,
+                   realtime=RealtimeRequest(fifo_priority=prio,
+                                            cpus=(cpu,) if cpu is not None else (),
+                                            freeze_gc=True))
+    loop.prepare()
+    ecu.start()
+    if flood:
+        flood.start()
+    try:
+        res = loop.run()
+    finally:
+        ecu.stop.set()
+        if flood:
+            flood.stop.set()
+        ecu.join(5)
+        if flood:
+            flood.join(5)
+        bus.shutdown()
+    _, d = read_timing(run_dir / "timing.bin")
+    late = d[:, TC["late_s"]] * 1e6
+    comp = d[:, TC["compute_s"]] * 1e6
+    deadlines = res.last_cycle + 1
+    return {"res": res, "late": late, "comp": comp, "deadlines": deadlines,
+            "miss_pct": 100.0 * res.overruns / max(1, deadlines),
+            "lat_cmd": np.array(ecu.latencies) * 1e3, "rx": res.rx_frames,
+            "flood_sent": flood.sent if flood else 0, "rt": res.realtime}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--rate", type=float, default=1000.0)
+    ap.add_argument("--fifo", type=int, default=80, help="SCHED_FIFO priority (0: normal)")
+    ap.add_argument("--cpu", type=int, default=None)
+    ap.add_argument("--flood", type=float, default=5000.0, help="frames/s of unrelated ids")
+    args = ap.parse_args()
+    period_us = int(round(1e6 / args.rate))
+    codec = Codec.from_file(resolve_dbc_path(Config().bus.dbc))
+    print(f"machine: {os.uname().release}, {os.cpu_count()} CPUs, load "
+          f"{os.getloadavg()[0]:.2f}; {args.seconds:g} s per run at {args.rate:g} Hz, "
+          f"SCHED_FIFO {args.fifo or 'off'}, CPU {args.cpu if args.cpu is not None else 'any'}")
+    ct = cyclictest(args.seconds, period_us, args.fifo, args.cpu)
+    with tempfile.TemporaryDirectory(prefix="bench-loop-") as tmp:
+        quiet = run_loop(args.seconds, args.rate, args.fifo, args.cpu, 0, tmp, codec)
+        flood = run_loop(args.seconds, args.rate, args.fifo, args.cpu, args.flood, tmp, codec)
+    print(f"scheduling obtained: {quiet['rt']['scheduler']} prio {quiet['rt']['fifo_priority']}"
+          f"; errors: {quiet['rt']['errors'] or 'none'}")
+    print()
+    print(f"{'wake lateness, us':<28}{'p50':>9}{'p99':>9}{'p99.9':>9}{'max':>10}")
+    if "error" in ct:
+        print(f"{'cyclictest':<28} {ct['error']}")
+    else:
+        print(f"{'cyclictest':<28}{ct['p50']:9.1f}{ct['p99']:9.1f}{ct['p999']:9.1f}"
+              f"{ct['max']:10.1f}   ({ct['n']} samples; {ct['cmd']})")
+    for name, r in (("bevhil loop (quiet)", quiet), ("bevhil loop (flood)", flood)):
+        p50, p99, p999 = pct(r["late"])
+        print(f"{name:<28}{p50:9.1f}{p99:9.1f}{p999:9.1f}{r['late'].max():10.1f}")
+    q99 = pct(quiet["late"])[1]
+    if "error" not in ct and ct["p99"] > 0:
+        print(f"ratio of p99s loop/cyclictest: {q99 / ct['p99']:.2f} "
+              f"(goal <= 2; cyclictest p99 {ct['p99']:.0f} us)")
+    print()
+    for name, r in (("quiet", quiet), ("flood", flood)):
+        res = r["res"]
+        c50, c99, c999 = pct(r["comp"])
+        print(f"{name}: compute p50 {c50:.1f} us, p99 {c99:.1f} us, p99.9 {c999:.1f} us, "
+              f"max {r['comp'].max():.1f} us (goal p99 <= 150); deadline misses "
+              f"{res.overruns} of {r['deadlines']} = {r['miss_pct']:.4f} % (goal <= 0.01 %), "
+              f"skipped {res.skipped}; rx {r['rx']}"
+              + (f" (flood sent {r['flood_sent']})" if r["flood_sent"] else ""))
+    print(f"extra deadline misses under the flood: "
+          f"{flood['res'].overruns - quiet['res'].overruns:+d} "
+          f"({flood['miss_pct']:.4f} % vs {quiet['miss_pct']:.4f} %)")
+    print()
+    bound = 2 * 1e3 / args.rate + 10.0
+    for name, r in (("quiet", quiet), ("flood", flood)):
+        lat = r["lat_cmd"]
+        if lat.size:
+            p50, p99 = pct(lat, (50, 99))
+            print(f"command-to-response ({name}): p50 {p50:.2f} ms, p99 {p99:.2f} ms, "
+                  f"max {lat.max():.2f} ms over {lat.size} commands; bound {bound:.1f} ms "
+                  f"(2 periods + MotorStatus 10 ms): p99 {'within' if p99 <= bound else 'OVER'}")
+
+
+if __name__ == "__main__":
+    main()
