@@ -22,6 +22,8 @@ SUBCOMMANDS = {
     "sweep": "sweep",
     "run": "run",
     "check-config": "check_config",
+    "ecu": "ecu",
+    "report": "report",
 }
 
 

@@ -1,0 +1,81 @@
+"""report.html: one self-contained page (figure inline as base64, no external resources)."""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+from pathlib import Path
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return "–"
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return html.escape(str(v))
+
+
+def _dist_row(name: str, d: dict, unit: str) -> str:
+    cells = "".join(f"<td>{_fmt(d.get(k))}</td>" for k in
+                    ("count", "min", "avg", "p50", "p90", "p99", "p99_9", "max"))
+    return f"<tr><th>{html.escape(name)} ({unit})</th>{cells}</tr>"
+
+
+def render_html(rep: dict, png: Path) -> str:
+    loop = rep["loop"]
+    img = base64.b64encode(Path(png).read_bytes()).decode("ascii")
+    head = ("<tr><th></th><th>count</th><th>min</th><th>avg</th><th>p50</th><th>p90</th>"
+            "<th>p99</th><th>p99.9</th><th>max</th></tr>")
+    msg_rows = []
+    for m in rep["messages"]:
+        per = m.get("period") or {}
+        lat = m.get("lateness_us") or {}
+        msg_rows.append(
+            "<tr>" + "".join(f"<td>{_fmt(v)}</td>" for v in (
+                m.get("name") or "", m.get("id_hex"), m.get("direction"), m.get("count"),
+                None if m.get("nominal_period_s") is None else m["nominal_period_s"] * 1e3,
+                None if per.get("mean_s") is None else per["mean_s"] * 1e3,
+                None if per.get("std_s") is None else per["std_s"] * 1e3,
+                None if per.get("min_s") is None else per["min_s"] * 1e3,
+                None if per.get("max_s") is None else per["max_s"] * 1e3,
+                m.get("outside_10pct"), lat.get("p99"), lat.get("max"))) + "</tr>")
+    cl = rep["command_latency"]
+    run = rep.get("run") or {}
+    settings = json.dumps({k: run[k] for k in run if k not in ("config",)}, indent=2,
+                          default=str)
+    return f"""<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8"><title>bevhil run report</title>
+<style>
+body {{ font-family: sans-serif; margin: 2em; color: #222; }}
+table {{ border-collapse: collapse; margin: 1em 0; }}
+td, th {{ border: 1px solid #bbb; padding: 3px 8px; text-align: right; }}
+th {{ background: #eee; }} pre {{ background: #f6f6f6; padding: 1em; overflow-x: auto; }}
+img {{ max-width: 100%; }}
+</style></head><body>
+<h1>bevhil run report</h1>
+<p>Run directory: <code>{html.escape(rep["run_dir"])}</code>. Loop period
+{loop["period_s"] * 1e3:.3g} ms, {loop["cycles"]} cycles, {loop["duration_s"]:.3f} s.</p>
+<h2>Loop timing</h2>
+<p>Lateness is wake time minus deadline, truncated to µs, as cyclictest reports it.</p>
+<table>{head}{_dist_row("wake lateness", loop["lateness_us"], "µs")}
+{_dist_row("compute", loop["compute_us"], "µs")}</table>
+<p>Overruns: {loop["overruns"]["count"]}. Deadline misses: {loop["deadline_misses"]["count"]}
+({100 * loop["deadline_misses"]["fraction"]:.4f} % of deadlines).
+Frames in: {loop["frames_in"]}, out: {loop["frames_out"]}.</p>
+<h2>Command to response</h2>
+<p>{cl["commands"]} commands, {cl["echoed"]} echoed in CommandCounterEcho; bound
+{_fmt(None if cl["bound_s"] is None else cl["bound_s"] * 1e3)} ms (2 loop periods + the
+MotorStatus period); within bound at p99: {_fmt(cl["within_bound"])}.</p>
+<table>{head}{_dist_row("latency", cl["latency_ms"], "ms")}</table>
+<h2>Messages</h2>
+<table><tr><th>name</th><th>id</th><th>dir</th><th>frames</th><th>nominal (ms)</th>
+<th>mean (ms)</th><th>std (ms)</th><th>min (ms)</th><th>max (ms)</th><th>outside ±10%</th>
+<th>lateness p99 (µs)</th><th>lateness max (µs)</th></tr>
+{"".join(msg_rows)}</table>
+<h2>Figures</h2>
+<img alt="lateness histogram, timeline and message periods" src="data:image/png;base64,{img}">
+<h2>Run settings</h2>
+<pre>{html.escape(settings)}</pre>
+</body></html>
+"""
