@@ -48,9 +48,10 @@ def run_dask(spec: Spec, scheduler: str | None = None, n_workers: int | None = N
                 raise DaskUnavailableError(
                     f"dask: expected a scheduler at {scheduler}, but got {exc}") from None
         else:
+            # processes: TCP on loopback only; threads: in-process comms (no sockets)
+            net = {"host": "127.0.0.1"} if processes else {}
             cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1,
-                                   processes=processes, host="127.0.0.1",
-                                   dashboard_address=None)
+                                   processes=processes, dashboard_address=None, **net)
             own.append(cluster)
             client = Client(cluster)
         own.insert(0, client)
