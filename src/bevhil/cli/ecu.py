@@ -1,0 +1,85 @@
+"""``bevhil ecu``: the reference ECU, a separate CAN node that drives the plant.
+
+It waits for the plant's PlantStatus, tracks the scenario's drive cycle with the speed PID
+(MotorCommand every 10 ms: Torque mode, Enable 1, AliveCounter, CRC-8), derates for the
+BatteryLimits, and ends with a summary line and exit 0 at the scenario's end (after a few
+Enable=0 commands). No plant within --start-timeout, or a plant in SafeState or Fault,
+is a one-line error and a non-zero exit.
+
+Bus settings: --interface/--channel/--bitrate over $CAN_INTERFACE/$CAN_CHANNEL/$CAN_BITRATE
+over the config's [bus] over python-can's config files (as ``bevhil run``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import threading
+
+from bevhil.sim.scenarios import SCENARIO_NAMES
+
+_SPEED_SCENARIOS = tuple(n for n in SCENARIO_NAMES if n != "pulse-discharge")
+
+
+def add_parser(sub) -> argparse.ArgumentParser:
+    p = sub.add_parser("ecu", help="run the reference ECU (drive-cycle tracking) on a CAN bus",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", default=None, help="configuration TOML: [driver] gains, "
+                   "[vehicle] gear and tyre radius, [bus] (default: built-in, the paper's car)")
+    p.add_argument("--scenario", default="hill-up", choices=_SPEED_SCENARIOS,
+                   help="drive cycle to track (default hill-up)")
+    p.add_argument("--interface", default=None, help="python-can interface (socketcan, ...)")
+    p.add_argument("--channel", default=None, help="python-can channel (can0, vcan0, ...)")
+    p.add_argument("--bitrate", type=int, default=None, help="bit/s (default: config, 500000)")
+    p.add_argument("--record", default=None, metavar="DIR",
+                   help="write ecu.csv and ecu-summary.json into DIR")
+    p.add_argument("--start-timeout", type=float, default=5.0, metavar="S",
+                   help="seconds to wait for the plant's PlantStatus (default 5)")
+    p.add_argument("--grade-index", choices=("time", "distance"), default=None,
+                   help="terrain indexing of the scenario (default: config)")
+    return p
+
+
+def run(args) -> int:
+    from bevhil.canio.bus import open_bus, resolve_bus_settings
+    from bevhil.config import Config, load_config
+    from bevhil.ecu.node import EcuError, EcuNode
+    from bevhil.sim.scenarios import get_scenario
+
+    cfg = load_config(args.config) if args.config else Config()
+    scenario = get_scenario(args.scenario, args.grade_index or cfg.terrain.grade_index)
+    settings = resolve_bus_settings({"interface": args.interface, "channel": args.channel,
+                                     "bitrate": args.bitrate}, cfg.bus)
+    stop = threading.Event()
+    got: list[int] = []
+
+    def on_signal(signum, frame):
+        got.append(signum)
+        stop.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    bus = None
+    try:
+        from bevhil.canio.codec import Codec
+        from bevhil.canio.dbcpath import resolve_dbc_path
+
+        codec = Codec.from_file(resolve_dbc_path(cfg.bus.dbc, cfg.source))  # before the bus
+        probe = EcuNode.status_ids(codec)
+        bus = open_bus(settings, probe)
+        node = EcuNode(cfg, scenario, bus, codec=codec, record_dir=args.record,
+                       start_timeout_s=args.start_timeout)
+        summary = node.run(stop)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        if bus is not None:
+            bus.shutdown()
+    if summary.commands_sent:
+        print(summary.line())
+    if args.record:
+        print(f"ECU record: {args.record}")
+    if summary.error:
+        raise EcuError(summary.error)
+    if got and summary.end_reason == "stopped":
+        return 128 + got[0]
+    return 0
