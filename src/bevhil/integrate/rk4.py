@@ -29,7 +29,7 @@ def make_buffers() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.zeros(NC), np.zeros((6, NX)), np.zeros(NY)
 
 
-@njit
+@njit(inline="always")
 def rk4_substep(t, h, x, u, p, gx, gy, c, k1, k2, k3, k4, xs, y, write_y):
     """One RK4 step of size ``h`` (s) from ``t``; ``x`` advanced in place.
 
@@ -69,11 +69,13 @@ def rk4_advance(t, h, nsub, x, u, p, gx, gy, c, k1, k2, k3, k4, xs, x0, y, write
     for j in range(nsub):
         rk4_substep(t + j * hs, hs, x, u, p, gx, gy, c, k1, k2, k3, k4, xs, y,
                     write_y and j == 0)
+    total = 0.0
     for i in range(n):
-        if not math.isfinite(x[i]):
-            for m in range(n):
-                x[m] = x0[m]
-            return STEP_NONFINITE
+        total += x[i]  # NaN or inf anywhere makes the sum non-finite
+    if not math.isfinite(total):
+        for m in range(n):
+            x[m] = x0[m]
+        return STEP_NONFINITE
     if x[X_SOC] < 0.0:
         x[X_SOC] = 0.0
     elif x[X_SOC] > 1.0:

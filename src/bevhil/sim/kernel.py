@@ -79,15 +79,22 @@ def run_offline(x, p, gx, gy, ct, cv, kind, brake_blend, g, ds, h, nsub, nsteps,
     rows = 0
     v_des = 0.0
     r_over_g = p[P_RADIUS] / p[P_GEAR]
+    drv_left = 0  # countdowns instead of i % every: no integer division per step
+    rec_left = 0
     for i in range(nsteps):
         t = i * h
-        if i % drv_every == 0:
+        if drv_left == 0:
+            drv_left = drv_every
             v_des = interp(t, ct, cv)
             if kind == KIND_PACK_CURRENT:
                 u[U_PACK_CURRENT] = v_des
             else:
                 u[U_TORQUE] = driver_update(v_des, x[X_OMEGA] * r_over_g, g, ds)
-        rec = i % rec_every == 0
+        drv_left -= 1
+        rec = rec_left == 0
+        if rec:
+            rec_left = rec_every
+        rec_left -= 1
         if rk4_advance(t, h, nsub, x, u, p, gx, gy, c, k1, k2, k3, k4, xs, x0, ybuf,
                        rec) != STEP_OK:
             return rows, i
