@@ -94,7 +94,6 @@ def test_cli_end_to_end(tmp_path, capsys):
     assert main(["sweep", str(spec), "--out", str(out)]) == 0
     cap = capsys.readouterr()
     assert "5 configurations in" in cap.out
-    assert cap.err.splitlines()[-1] == cap.err.splitlines()[-1]  # plain lines, no bar
     assert "sweep: 5/5 configurations (100%)" in cap.err and "\r" not in cap.err
     assert (out / "results.csv").exists() and (out / "pareto.png").exists()
     rows = list(csv.DictReader(open(out / "results.csv")))

@@ -9,14 +9,10 @@ spec order at the end. Needs ``pip install "dask[distributed]"``.
 
 from __future__ import annotations
 
-import logging
-
 from bevhil.errors import BevhilError
 from bevhil.sweep.results import Results
 from bevhil.sweep.runner import Progress, assemble, chunks, evaluate_chunk
 from bevhil.sweep.spec import Spec
-
-log = logging.getLogger(__name__)
 
 
 class DaskUnavailableError(BevhilError):

@@ -7,7 +7,6 @@ columns. The same function is the Dask task (:mod:`bevhil.sweep.dask_runner`).
 
 from __future__ import annotations
 
-import logging
 import sys
 import time
 from typing import Any, Callable, Iterable
@@ -17,8 +16,6 @@ import numpy as np
 from bevhil.sweep.metrics import derive, prepare_batch, run_kernels
 from bevhil.sweep.results import Results
 from bevhil.sweep.spec import Spec
-
-log = logging.getLogger(__name__)
 
 
 def chunks(n: int, size: int) -> list[tuple[int, int]]:
