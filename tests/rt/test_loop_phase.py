@@ -85,4 +85,5 @@ def test_plant_status_fields(make_loop, codec):
     assert loop.result.skipped == 1
     # SimTime = plant time = steps done = executed cycles up to the frame's cycle
     assert frames[0]["SimTime"] == pytest.approx(0.005, abs=1e-9)
-    assert frames[1]["SimTime"] == pytest.approx(0.105 - 0.001 * loop.result.skipped, abs=1e-9)
+    # the skipped deadline's step is made up in the next cycle: plant time keeps to k*period
+    assert frames[1]["SimTime"] == pytest.approx(0.105, abs=1e-9)

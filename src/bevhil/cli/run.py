@@ -36,6 +36,12 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    help="SCHED_FIFO priority 1..99 (0: normal scheduling)")
     p.add_argument("--cpu", type=int, action="append", default=None, metavar="N",
                    help="pin the loop thread to CPU N (repeatable)")
+    p.add_argument("--scenario", default=None, choices=("hard", "gentle", "hill-up",
+                                                          "hill-down"),
+                   help="take the road (terrain table) of this scenario (default: flat); "
+                        "a time-indexed terrain starts when the ECU first engages")
+    p.add_argument("--grade-index", choices=("time", "distance"), default=None,
+                   help="terrain indexed by time or by distance (default: the config's)")
     p.add_argument("--can-log", default=None, help="CAN log file name in the run directory "
                    "(suffix picks the format: .asc .blf .log .csv; default: config)")
     return p
@@ -91,8 +97,15 @@ def run(args) -> int:
         dbc_path = resolve_dbc_path(cfg.bus.dbc, cfg.source)
         codec = Codec(load_and_check(dbc_path)[0])
         rx_ids = (codec.command_frame_id, codec.decoder("PlantControl").frame_id)
+        plant = None
+        if args.scenario:
+            from bevhil.plant.plant import Plant
+            from bevhil.sim.scenarios import get_scenario
+
+            road = get_scenario(args.scenario, args.grade_index or cfg.terrain.grade_index)
+            plant = Plant(cfg, 1.0 / rate, terrain=road)
         bus = open_bus(settings, rx_ids)
-        loop = HilLoop(cfg, bus, codec=codec, recorder=recorder, notifier=notifier,
+        loop = HilLoop(cfg, bus, codec=codec, plant=plant, recorder=recorder, notifier=notifier,
                        realtime=req, rate_hz=rate, duration_s=args.duration,
                        meta={"bus_settings": settings.to_dict(), "dbc": str(dbc_path),
                              "argv": sys.argv})

@@ -77,10 +77,18 @@ class Plant:
         self.x[ix.X_VTL] = 0.0
         self.refresh()
 
+    def start_terrain_clock(self) -> None:
+        """Start a time-indexed terrain now: the table's t = 0 becomes the present plant
+        time (the HIL loop calls this when the ECU first engages, so a drive cycle run by the
+        ECU meets the hill when the offline run does). No effect on distance tables."""
+        if self.p[ix.P_GRADE_BY_DIST] < 0.5:
+            self.gx[:] = self.terrain.grade_x + self.t
+
     def reset(self) -> None:
         """Back to the initial state at t = 0 (config's initial SOC, at rest)."""
         self.x[:] = initial_state(self.cfg)
         self.t = 0.0
+        self.gx[:] = self.terrain.grade_x
         self.refresh()
 
     # ---- stepping ----

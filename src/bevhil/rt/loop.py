@@ -31,11 +31,24 @@ the window and the active CommandTimeout), Overrun latched since the previous Pl
 BatteryLimit if ``plant flags & FLAG_BATTERY_ANY`` in any cycle since the previous
 PlantStatus, LatenessMax = the largest wake lateness over the last ``loop.status_window_s``
 of executed cycles in us (saturating at 65535), SimTime = plant time (s).
+
+Bus faults (the interface goes down, is deleted, or its transmit queue is full) never stop
+the loop. A failed receive, or a send failing with ENETDOWN, ENODEV, ENXIO or EBADF, marks
+the bus **lost**: one error is logged, the cycles go on (the plant keeps integrating; with
+no commands the monitor enters SafeState at the command timeout, so PlantStatus shows
+SafeState and CommandTimeout once frames flow again), and every ``BUS_RETRY_S`` the bus is
+opened again with the same settings and kernel filters (``canio.bus.reopener``; a deleted
+interface unbinds a SocketCAN socket for good). The first frame received or sent
+successfully ends the loss (one warning). Other send errors (ENOBUFS: the queue is full;
+python-can's "Transmit buffer full") are only counted. meta.json ``loop``: ``bus_errors``
+(failed receives by errno name), ``tx_errors`` and ``tx_errors_by_errno``, ``bus_faults``
+(times lost), ``bus_reopens`` / ``bus_reopen_failures``, ``bus_lost_s``.
 """
 
 from __future__ import annotations
 
 import enum
+import errno
 import logging
 import math
 import os
@@ -96,7 +109,29 @@ _CHECKSUM = int(Fault.CHECKSUM_ERROR)
 _COUNTER = int(Fault.COUNTER_ERROR)
 _OOR = int(Fault.OUT_OF_RANGE)
 _RUNNING = int(MonitorState.RUNNING)
+#: Plant steps a cycle may add for deadlines the "skip" policy dropped (0.1 s at 1 kHz);
+#: beyond that the plant's time falls behind the wall clock (``sim_time_lost_s``).
+MAX_CATCHUP_STEPS = 100
 _RAD_S_PER_RPM = 2.0 * math.pi / 60.0
+#: Seconds between attempts to open the bus again while it is lost.
+BUS_RETRY_S = 0.5
+#: errno values of a send that mean the interface is gone (down, deleted, socket closed).
+_LOST_ERRNOS = frozenset((errno.ENETDOWN, errno.ENODEV, errno.ENXIO, errno.EBADF))
+
+
+def _errno_of(exc: BaseException) -> int | None:
+    code = getattr(exc, "error_code", None)
+    if code is None:
+        code = getattr(exc, "errno", None)
+    if code is None and isinstance(exc.__cause__, OSError):
+        code = exc.__cause__.errno
+    return code
+
+
+def _errno_name(code: int | None) -> str:
+    if code is None:
+        return "TX_BUFFER_FULL"  # python-can socketcan: the socket was not writable
+    return errno.errorcode.get(code, f"errno {code}")
 
 
 @dataclass
@@ -112,12 +147,19 @@ class LoopResult:
     rx_limit_hits: int = 0
     tx_frames: int = 0
     tx_errors: int = 0
+    tx_errors_by_errno: dict = field(default_factory=dict)
+    bus_errors: dict = field(default_factory=dict)
+    bus_faults: int = 0
+    bus_reopens: int = 0
+    bus_reopen_failures: int = 0
+    bus_lost_s: float = 0.0
     command_reasons: dict = field(default_factory=dict)
     control_applied: dict = field(default_factory=dict)
     control_rejected: int = 0
     nonfinite_steps: int = 0
     final_state: str = "INIT"
     sim_time_s: float = 0.0
+    sim_time_lost_s: float = 0.0
     stop_reason: str = ""
     realtime: dict = field(default_factory=dict)
 
@@ -159,15 +201,29 @@ class HilLoop:
     ``cfg.loop``), ``rate_hz`` (overrides ``loop.rate_hz``), ``duration_s`` (None: until
     :meth:`request_stop`), ``on_cycle`` (called as ``on_cycle(loop)`` at the end of each
     cycle's work, before its compute time is measured: tests use it to advance a manual
-    clock or to inject frames), ``meta`` (extra entries for meta.json).
+    clock or to inject frames), ``meta`` (extra entries for meta.json), ``reopen`` (a
+    zero-argument callable that opens the bus again after a bus fault; default
+    :func:`bevhil.canio.reopener` of ``bus``, None for a bus ``open_bus`` did not open:
+    then the loop waits for the same bus to work again).
     """
 
     def __init__(self, cfg: Config, bus: can.BusABC, *, clock=None, codec: Codec | None = None,
                  plant: Plant | None = None, recorder=None, notifier: Notifier | None = None,
                  realtime: RealtimeRequest | None = None, rate_hz: float | None = None,
-                 duration_s: float | None = None, on_cycle=None, meta: dict | None = None):
+                 duration_s: float | None = None, on_cycle=None, meta: dict | None = None,
+                 reopen=None):
         self.cfg = cfg
         self.bus = bus
+        self._bus_given = bus
+        if reopen is None:
+            from bevhil.canio.bus import reopener
+            reopen = reopener(bus)
+        self._reopen = reopen
+        self._bus_name = str(getattr(bus, "channel_info", "") or type(bus).__name__)
+        self._bus_lost = False
+        self._bus_lost_at = 0.0
+        self._bus_retry_at = math.inf
+        self._bus_lost_reopens = 0
         self.clock = clock if clock is not None else MonotonicClock()
         lp = cfg.loop
         self.rate_hz = float(rate_hz if rate_hz is not None else lp.rate_hz)
@@ -227,6 +283,7 @@ class HilLoop:
         self._status: LoopStatus | None = None
         self.rt: RealtimeResult | None = None
         self._end_k = math.inf
+        self._engaged = False
 
     # ---- control ----
     def request_stop(self, reason: str = "stop requested") -> None:
@@ -329,7 +386,14 @@ class HilLoop:
         res.nonfinite_steps = self.plant.nonfinite_steps
         res.final_state = self.state.name
         res.sim_time_s = self.plant.t
-        res.tx_frames = sum(self.tx.sent)
+        res.tx_frames = sum(self.tx.sent) - res.tx_errors  # sent = attempts
+        if self._bus_lost:
+            res.bus_lost_s += max(0.0, self.clock.now() - self._bus_lost_at)
+        if self.bus is not self._bus_given:  # opened here after a bus fault: ours to close
+            try:
+                self.bus.shutdown()
+            except Exception as exc:  # pragma: no cover
+                log.warning("bus %s: shutdown failed: %s", self._bus_name, exc)
         if self.recorder is not None:
             self.recorder.stop({"loop": res.to_dict()})
 
@@ -358,7 +422,15 @@ class HilLoop:
         max_rx = self.max_rx
         cmd_id = self.cmd_id
         while nrx < max_rx:
-            msg = recv(0.0)
+            try:
+                msg = recv(0.0)
+            except (can.CanError, OSError) as exc:
+                code = _errno_of(exc)
+                name = _errno_name(code) if code is not None else type(exc).__name__
+                be = res.bus_errors
+                be[name] = be.get(name, 0) + 1
+                self._on_bus_lost("receive", exc, now)
+                break
             if msg is None:
                 break
             nrx += 1
@@ -376,6 +448,8 @@ class HilLoop:
         else:
             res.rx_limit_hits += 1
         res.rx_frames += nrx
+        if self._bus_lost:
+            self._bus_tick(now, nrx)
         # 3. command
         mstate = monitor.update(now)
         plant = self.plant
@@ -386,6 +460,9 @@ class HilLoop:
         else:
             self.state = PlantState(int(mstate))
             if mstate == _RUNNING:
+                if not self._engaged:
+                    self._engaged = True
+                    plant.start_terrain_clock()
                 eff = monitor.effective
                 plant.command(_MODE[eff.mode], eff.torque_nm, eff.speed_rpm * _RAD_S_PER_RPM)
                 self._desired = (eff.speed_rpm * _RAD_S_PER_RPM * self._wheel
@@ -398,12 +475,21 @@ class HilLoop:
         if not self.paused:
             x = plant.x
             pos0 = x[ix.X_POS]
-            if not plant.step():
-                if not self.fault:
-                    log.error("plant step at t = %.6f s was non-finite and rolled back: "
-                              "Fault (zero torque); PlantControl Reset leaves it", plant.t)
-                self.fault = True
-                self.state = PlantState.FAULT
+            # deadlines the "skip" policy dropped still pass in the car: step the plant
+            # once for each (at most MAX_CATCHUP_STEPS) so its time keeps to the wall clock
+            n = sched.skipped_now
+            if n > MAX_CATCHUP_STEPS:
+                res.sim_time_lost_s += (n - MAX_CATCHUP_STEPS) * self.period
+                n = MAX_CATCHUP_STEPS
+            for _ in range(n + 1):
+                if not plant.step():
+                    if not self.fault:
+                        log.error("plant step at t = %.6f s was non-finite and rolled back: "
+                                  "Fault (zero torque); PlantControl Reset leaves it",
+                                  plant.t)
+                    self.fault = True
+                    self.state = PlantState.FAULT
+                    break
             self.tx_status.odometer_m += abs(x[ix.X_POS] - pos0)
             if int(plant.y[ix.Y_FLAGS]) & ix.FLAG_BATTERY_ANY:
                 self._batt_latch = True
@@ -457,15 +543,73 @@ class HilLoop:
                           check=False)
         try:
             self.bus.send(msg, 0.0)
-        except can.CanError as exc:
-            self.result.tx_errors += 1
-            if self.result.tx_errors == 1:
-                log.warning("bus send of %s failed: %s; counting further failures",
-                            enc.name, exc)
+        except (can.CanError, OSError) as exc:
+            res = self.result
+            res.tx_errors += 1
+            code = _errno_of(exc)
+            name = _errno_name(code)
+            by = res.tx_errors_by_errno
+            by[name] = by.get(name, 0) + 1
+            if code in _LOST_ERRNOS:
+                self._on_bus_lost("send", exc, self.sched.wake)
+            elif by[name] == 1:
+                log.warning("bus %s: send of %s failed: %s; counting further %s failures "
+                            "(never fatal)", self._bus_name, enc.name, exc, name)
             return
+        if self._bus_lost:
+            self._bus_back(self.sched.wake)
         self._tx_n += 1
         if self.recorder is not None:
             self.recorder.frame(msg)
+
+    # ---- bus faults ----
+    def _on_bus_lost(self, what: str, exc: BaseException, now: float) -> None:
+        if self._bus_lost:
+            return
+        res = self.result
+        self._bus_lost = True
+        self._bus_lost_at = now
+        self._bus_retry_at = now + BUS_RETRY_S
+        self._bus_lost_reopens = 0
+        res.bus_faults += 1
+        log.error("bus %s: %s failed: %s; bus lost at t = %.3f s: the plant keeps "
+                  "integrating, safe state after the command timeout (%g s); reopening "
+                  "every %g s", self._bus_name, what, exc, self.plant.t,
+                  self.monitor.timeout_s, BUS_RETRY_S)
+
+    def _bus_back(self, now: float) -> None:
+        self._bus_lost = False
+        self._bus_retry_at = math.inf
+        lost = max(0.0, now - self._bus_lost_at)
+        self.result.bus_lost_s += lost
+        log.warning("bus %s: working again after %.3f s (%d reopen(s)); commands are "
+                    "accepted after %d consecutive valid frames", self._bus_name, lost,
+                    self._bus_lost_reopens, self.cfg.loop.recover_count)
+
+    def _bus_tick(self, now: float, nrx: int) -> None:
+        """While the bus is lost: a received frame ends the loss; else reopen when due."""
+        if nrx:
+            self._bus_back(now)
+            return
+        if now < self._bus_retry_at or self._reopen is None:
+            return
+        self._bus_retry_at = now + BUS_RETRY_S
+        res = self.result
+        try:
+            new = self._reopen()
+        except Exception as exc:  # BusError from open_bus: the interface is still missing
+            res.bus_reopen_failures += 1
+            log.debug("bus %s: reopen failed: %s", self._bus_name, exc)
+            return
+        old = self.bus
+        self.bus = new
+        res.bus_reopens += 1
+        self._bus_lost_reopens += 1
+        try:  # also the caller's bus: its later shutdown() is then a no-op
+            old.shutdown()
+        except Exception:  # pragma: no cover - a dead socket may fail to close
+            pass
+        log.debug("bus %s: reopened (attempt %d)", self._bus_name, self._bus_lost_reopens)
 
     def _plant_status_values(self) -> list:
         f = self.monitor.read_faults()
@@ -502,6 +646,7 @@ class HilLoop:
             plant.set_soc(min(max(soc_pct / 100.0, 0.0), 1.0))
         elif c == ControlCommand.RESET:
             plant.reset()
+            self._engaged = False
             self.tx_status.odometer_m = 0.0
             self.fault = False
             self.monitor.reset(now)
