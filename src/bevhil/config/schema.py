@@ -111,6 +111,10 @@ class Loop:
     freeze_gc: bool = boolean(True)
     overrun_policy: str = choice("skip", ("skip", "catch-up"))
     command_timeout_s: float = num(0.1, lo=0.005, hi=10.0)
+    command_torque_limit_nm: float = num(300.0, lo=1.0, hi=3000.0,
+                                         doc="larger |TorqueRequest| is OutOfRange")
+    command_speed_limit_rpm: float = num(12000.0, lo=1.0, hi=20000.0,
+                                         doc="larger |SpeedRequest| is OutOfRange")
     recover_count: int = integer(3, lo=1, hi=100)
     status_window_s: float = num(0.1, lo=0.01, hi=10.0)
     max_rx_per_cycle: int = integer(64, lo=1, hi=10000, doc="frames drained per cycle, at most")

@@ -246,7 +246,9 @@ class HilLoop:
         self.on_cycle = on_cycle
         self.extra_meta = dict(meta or {})
         self.monitor = CommandMonitor(codec, timeout_s=lp.command_timeout_s,
-                                      recover_count=lp.recover_count)
+                                      recover_count=lp.recover_count,
+                                      torque_limit_nm=lp.command_torque_limit_nm,
+                                      speed_limit_rpm=lp.command_speed_limit_rpm)
         self.sched = Scheduler(self.clock, self.period, lp.spin_s, lp.overrun_policy)
         self.max_rx = int(lp.max_rx_per_cycle)
         self.cmd_id = codec.command_frame_id
