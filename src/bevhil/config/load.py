@@ -80,6 +80,12 @@ def validate(cfg: Config) -> None:
             m.rated_voltage_v)
     require(m.peak_current_a >= m.rated_current_a, s, "motor.peak_current_a",
             f"a number >= motor.rated_current_a ({m.rated_current_a})", m.peak_current_a)
+    lp = cfg.loop
+    # the scheduler needs spin_s < period; without this rule check-config accepted e.g.
+    # rate_hz = 5000 with the default spin_s (0.0002 s = the period) and `bevhil run` then
+    # failed at start with a DeadlineError that did not name the file
+    require(lp.spin_s < 1.0 / lp.rate_hz, s, "loop.spin_s",
+            f"a number < the loop period 1 / loop.rate_hz ({1.0 / lp.rate_hz:g} s)", lp.spin_s)
     v = cfg.vehicle
     require(not v.friction_brake or v.max_brake_force_n > 0, s, "vehicle.max_brake_force_n",
             "a number > 0 when vehicle.friction_brake = true", v.max_brake_force_n)
