@@ -151,7 +151,10 @@ SIGNAL_MAP: dict[str, MessageSpec] = {
 
 
 def _one_line(text: str) -> str:
-    return " ".join(str(text).split())
+    """``text`` on one line, control characters escaped: cantools quotes the offending DBC
+    text, and raw bytes such as NUL or ESC from a corrupted file must not reach a terminal."""
+    return "".join(ch if ch.isprintable() else ascii(ch)[1:-1]
+                   for ch in " ".join(str(text).split()))
 
 
 def load_dbc(path: str | os.PathLike[str]) -> cantools.database.can.Database:
