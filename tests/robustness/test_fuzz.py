@@ -99,7 +99,9 @@ class Oracle:
     cycles), written without the plant's code: the expected reason of each MotorCommand,
     and the state and effective command after each cycle."""
 
-    def __init__(self, timeout_cycles: int, recover_count: int, control_enabled: bool):
+    def __init__(self, timeout_cycles: int, recover_count: int, control_enabled: bool,
+                 torque_limit: float = TORQUE_MAX, speed_limit: float = SPEED_MAX):
+        self.torque_limit, self.speed_limit = torque_limit, speed_limit
         self.T = timeout_cycles
         self.R = recover_count
         self.control_enabled = control_enabled
@@ -156,7 +158,8 @@ class Oracle:
             if delta > 1:
                 self.streak = 0
                 return "COUNTER_JUMP"
-        if (abs(v["TorqueRequest"]) > TORQUE_MAX or abs(v["SpeedRequest"]) > SPEED_MAX
+        if (abs(v["TorqueRequest"]) > self.torque_limit
+                or abs(v["SpeedRequest"]) > self.speed_limit
                 or v["ControlMode"] not in MODES):
             self.streak = 0
             return "OUT_OF_RANGE"
@@ -261,8 +264,9 @@ class Generator:
             fid, dlc = CMD_ID, 8
             t, s, m = 0, 0, 1
             which = int(r.integers(0, 4))
-            big_t = int(r.choice([-1, 1])) * int(r.integers(int(TORQUE_MAX * 10) + 1, 32768))
-            big_s = int(r.choice([-1, 1])) * int(r.integers(int(SPEED_MAX) + 1, 32768))
+            o = self.oracle  # just beyond the configured limit .. the raw extreme
+            big_t = int(r.choice([-1, 1])) * int(r.integers(int(o.torque_limit * 10) + 1, 32768))
+            big_s = int(r.choice([-1, 1])) * int(r.integers(int(o.speed_limit) + 1, 32768))
             if which == 0:
                 t = big_t
             elif which == 1:
@@ -403,7 +407,10 @@ def run_fuzz(seed: int, cycles: int, frames_per_cycle: int, control_enabled: boo
     rate = cfg.loop.rate_hz
     T = round(cfg.loop.command_timeout_s * rate)
     assert abs(T - cfg.loop.command_timeout_s * rate) < 1e-9
-    oracle = Oracle(T, cfg.loop.recover_count, control_enabled)
+    # the command limits: [loop] command_*_limit where the config has them, else the DBC's
+    oracle = Oracle(T, cfg.loop.recover_count, control_enabled,
+                    getattr(cfg.loop, "command_torque_limit_nm", TORQUE_MAX),
+                    getattr(cfg.loop, "command_speed_limit_rpm", SPEED_MAX))
     gen = Generator(rng, oracle, frames_per_cycle)
     bus = FuzzBus()
     table: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
