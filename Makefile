@@ -16,8 +16,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/bevhil simulate --config configs/paper-2010.toml --scenario hill-up \
-	    --out runs/demo/trace.csv --plot runs/demo/fig.png
+	$(VENV)/bin/bevhil demo
 
 # System packages the test suite drives for real (installed only where missing; needs root).
 sysdeps:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import signal
 import sys
 
 # Subcommand name -> module under bevhil.cli. Imported only when used.
@@ -24,6 +25,7 @@ SUBCOMMANDS = {
     "check-config": "check_config",
     "ecu": "ecu",
     "report": "report",
+    "demo": "demo",
 }
 
 
@@ -43,6 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     from bevhil.errors import BevhilError
 
+    if argv is None and hasattr(signal, "SIGPIPE"):
+        signal.signal(signal.SIGPIPE, signal.SIG_DFL)  # `bevhil ... | head` ends quietly
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(

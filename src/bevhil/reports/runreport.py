@@ -191,9 +191,15 @@ def build_report(run_dir: str | os.PathLike, dbc_path: str | None = None) -> dic
     """The report of ``run_dir`` as a JSON-ready dict (:data:`REPORT_SCHEMA`)."""
     run_dir = Path(run_dir)
     meta, header, rows, log_path = load_run(run_dir)
-    dbc = dbc_path or meta.get("dbc") or (meta.get("bus") or {}).get("dbc")
-    if dbc and not Path(dbc).exists():
-        dbc = None
+    dbc = dbc_path or meta.get("dbc")
+    if not dbc or not Path(dbc).exists():
+        from bevhil.canio.dbcpath import resolve_dbc_path
+
+        try:  # the run's config names it relative to itself, cwd or the package
+            dbc = str(resolve_dbc_path((meta.get("config") or {}).get("bus", {}).get(
+                "dbc", "dbc/bevhil.dbc"), meta.get("config_source") or "<defaults>"))
+        except Exception:  # a report without message names is still a report
+            dbc = None
     loop = _loop_section(header, rows)
     messages = []
     if log_path is not None:

@@ -82,6 +82,7 @@ class PlantHarness:
         self.scenario = scenario
         self.grade_index = grade_index
         dbc = resolve_dbc_path(self.cfg.bus.dbc, self.cfg.source)
+        self.dbc_path = dbc
         db = load_and_check(dbc)[0]
         self.codec = Codec(db)
         # value tables (PlantState: Init/Ready/Running/SafeState/Fault) decode to names
@@ -125,7 +126,8 @@ class PlantHarness:
             plant = Plant(self.cfg, 1.0 / rate, terrain=road)
         self.loop = HilLoop(self.cfg, self._plant_bus, codec=self.codec, plant=plant,
                             recorder=recorder, rate_hz=rate,
-                            meta={"harness": True, "bus_settings": self.settings.to_dict()})
+                            meta={"harness": True, "bus_settings": self.settings.to_dict(),
+                                  "dbc": str(self.dbc_path)})
 
         def body():
             try:
@@ -168,6 +170,11 @@ class PlantHarness:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+    def open_client_bus(self) -> can.BusABC:
+        """Another bus handle on the plant's channel (for an ECU of your own: each handle
+        receives every frame; the caller shuts it down)."""
+        return open_bus(self.settings, tuple(self._decoders))
 
     # ---- receiving ----
     def _on_frame(self, msg: can.Message) -> None:

@@ -1,0 +1,152 @@
+"""``bevhil demo``: the whole product working, the README's first command.
+
+The plant (the HIL loop) and the reference ECU run in real time on the embedded default
+bus, python-can's ``virtual`` (one process, the ECU on its own thread), or, given a
+SocketCAN channel, as two processes (``bevhil run`` and the ECU here). The ECU drives the
+scenario's cycle over CAN; the run directory ends up with the CAN log, the plant trace,
+the ECU's own view, the paper-style figure (HIL against ``bevhil simulate`` of the same
+scenario) and the timing-jitter report.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bevhil.config import Config, load_config
+from bevhil.sim.scenarios import get_scenario
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass
+class DemoResult:
+    run_dir: Path
+    html: Path
+    figure: Path
+    ecu_summary: object
+    final_soc_hil: float
+    final_soc_offline: float
+    speed_rms_diff_m_s: float
+
+
+class _TraceView:
+    """Adapts a recorded trace (column dict) to what reports.plots expects."""
+
+    def __init__(self, cols: dict, name: str):
+        self._cols = cols
+        self.scenario = type("S", (), {"name": name})()
+
+    def __getitem__(self, name):
+        return self._cols[name]
+
+
+def _read_trace(path: Path) -> dict[str, np.ndarray]:
+    import csv
+
+    with open(path, newline="") as fh:
+        rows = list(csv.reader(fh))
+    head = rows[0]
+    arr = np.array([[float(v) for v in r] for r in rows[1:] if len(r) == len(head)])
+    return {n: arr[:, i] for i, n in enumerate(head)}
+
+
+def run_demo(config: str | None = None, scenario: str = "hill-up", *,
+             out: str | Path | None = None, duration_s: float | None = None,
+             interface: str = "virtual", channel: str | None = None,
+             status: callable = None) -> DemoResult:
+    """Run the demo; ``status(snapshot)`` is called ~5 times a second while it runs."""
+    from bevhil.ecu.node import EcuNode
+    from bevhil.reports.plots import plot_traces
+    from bevhil.reports.runreport import write_report
+    from bevhil.sim.offline import simulate
+    from bevhil.testing.harness import PlantHarness
+
+    cfg = load_config(config) if config else Config()
+    sc = get_scenario(scenario, cfg.terrain.grade_index)
+    if duration_s is not None:
+        sc = dataclasses.replace(sc, duration_s=min(float(duration_s), sc.duration_s))
+    run_dir = Path(out) if out else Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S",
+                                                                  time.gmtime())
+    run_dir.mkdir(parents=True, exist_ok=True)
+    two_process = interface != "virtual"
+    plant_proc = None
+    harness = None
+    if two_process:
+        if not channel:
+            raise ValueError("channel: expected a SocketCAN channel (e.g. vcan0) with "
+                             f"interface {interface}, but got none")
+        cmd = [sys.executable, "-m", "bevhil", "run", "--interface", interface, "--channel",
+               channel, "--scenario", scenario, "--record", str(run_dir),
+               "--duration", f"{sc.duration_s + 15.0:g}"]
+        if config:
+            cmd += ["--config", str(config)]
+        plant_proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL)
+        from bevhil.canio.bus import open_bus, resolve_bus_settings
+        from bevhil.canio.codec import Codec
+
+        settings = resolve_bus_settings({"interface": interface, "channel": channel},
+                                        cfg.bus)
+        from bevhil.canio.dbc import load_and_check
+        from bevhil.canio.dbcpath import resolve_dbc_path
+
+        codec = Codec(load_and_check(resolve_dbc_path(cfg.bus.dbc, cfg.source))[0])
+        ecu_bus = open_bus(settings, EcuNode.status_ids(codec))
+        start_timeout = 120.0  # the plant process compiles or loads its kernels first
+    else:
+        harness = PlantHarness(cfg, interface="virtual", channel=channel or "bevhil-demo",
+                               record_dir=run_dir, scenario=scenario)
+        harness.start()
+        ecu_bus = harness.open_client_bus()
+        start_timeout = 10.0
+    node = EcuNode(cfg, sc, ecu_bus, record_dir=run_dir / "ecu", start_timeout_s=start_timeout)
+    box = {}
+    th = threading.Thread(target=lambda: box.setdefault("summary", node.run()),
+                          name="bevhil-ecu", daemon=True)
+    th.start()
+    try:
+        while th.is_alive():
+            th.join(0.2)
+            if status is not None and harness is not None and harness.loop is not None:
+                status(harness.loop.snapshot())
+    finally:
+        ecu_bus.shutdown()
+        if harness is not None:
+            harness.stop()
+        else:
+            plant_proc.terminate()
+            plant_proc.wait(60)
+    summary = box.get("summary")
+    # the paper-style figure: HIL against the offline run of the same scenario
+    hil = _read_trace(run_dir / "trace.csv")
+    offline = simulate(cfg, scenario, driver_period_s=0.01)
+    t_end = float(hil["t_s"][-1]) if len(hil["t_s"]) else 0.0
+    # scenario time 0 is when the ECU engaged (the first motor current)
+    eng = np.nonzero(hil["motor_current_a"] != 0.0)[0]
+    t0 = float(hil["t_s"][max(eng[0] - 1, 0)]) if eng.size else 0.0
+    fig = run_dir / "fig.png"
+    shifted = dict(hil, t_s=hil["t_s"] - t0)
+    keep = shifted["t_s"] >= 0.0
+    plot_traces([_TraceView({k: v[keep] for k, v in shifted.items()}, f"{scenario} HIL"),
+                 offline], fig)
+    # SOC and speed against the offline run, on the offline time base from engagement
+    soc_hil = float(hil["soc"][-1]) if len(hil["soc"]) else float("nan")
+    tt = offline["t_s"][offline["t_s"] <= min(sc.duration_s, t_end - t0)]
+    v_hil = np.interp(tt + t0, hil["t_s"], hil["vehicle_speed_m_s"])
+    v_off = np.interp(tt, offline["t_s"], offline["vehicle_speed_m_s"])
+    rms = float(np.sqrt(np.mean((v_hil - v_off) ** 2))) if tt.size else float("nan")
+    soc_off = float(np.interp(min(sc.duration_s, t_end - t0), offline["t_s"], offline["soc"]))
+    out_files = write_report(run_dir)
+    (run_dir / "demo.json").write_text(json.dumps({
+        "scenario": scenario, "duration_s": sc.duration_s,
+        "final_soc_hil": soc_hil, "final_soc_offline": soc_off, "speed_rms_diff_m_s": rms,
+        "ecu": summary.to_dict() if summary is not None else None}, indent=2))
+    return DemoResult(run_dir, out_files["html"], fig, summary, soc_hil, soc_off, rms)
