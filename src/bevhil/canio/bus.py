@@ -18,13 +18,20 @@ layer sets it. No interface or channel after all layers is a :class:`BusError`.
 rest; every other interface (``virtual``, ``pcan``, ...) is opened unchanged, without
 filters (the loop counts frames of other ids). Errors are :class:`BusError` naming the
 interface and channel.
+
+:func:`reopener` gives the loop a way to open a bus again with exactly the settings and
+filters :func:`open_bus` used, after the interface went down or was deleted (a SocketCAN
+raw socket is unbound for good when its interface is deleted).
 """
 
 from __future__ import annotations
 
+import functools
 import logging
 import os
-from collections.abc import Iterable, Mapping
+import socket
+import weakref
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 
 import can
@@ -33,10 +40,13 @@ from bevhil.errors import BusError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["BusSettings", "resolve_bus_settings", "bus_kwargs", "open_bus", "ENV_KEYS"]
+__all__ = ["BusSettings", "resolve_bus_settings", "bus_kwargs", "open_bus", "reopener",
+           "ENV_KEYS"]
 
 ENV_KEYS = {"interface": "CAN_INTERFACE", "channel": "CAN_CHANNEL", "bitrate": "CAN_BITRATE"}
 _STD_MASK = 0x7FF
+#: bus -> (settings, rx ids) it was opened with, for :func:`reopener`.
+_OPENED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 @dataclass(frozen=True)
@@ -117,6 +127,7 @@ def bus_kwargs(settings: BusSettings, rx_ids: Iterable[int] = ()) -> dict:
 
 def open_bus(settings: BusSettings, rx_ids: Iterable[int] = ()) -> can.BusABC:
     """Open the bus; :class:`BusError` names interface and channel on failure."""
+    rx_ids = tuple(rx_ids)
     kw = bus_kwargs(settings, rx_ids)
     try:
         bus = can.Bus(**kw)
@@ -126,4 +137,30 @@ def open_bus(settings: BusSettings, rx_ids: Iterable[int] = ()) -> can.BusABC:
                        f"interface, but got {type(exc).__name__}: {detail}") from exc
     log.info("bus %s:%s open (%s)%s", settings.interface, settings.channel,
              bus.channel_info, " with kernel filters" if "can_filters" in kw else "")
+    try:
+        _OPENED[bus] = (settings, rx_ids)
+    except TypeError:  # pragma: no cover - a backend object that takes no weak reference
+        pass
     return bus
+
+
+def reopener(bus: can.BusABC) -> Callable[[], can.BusABC] | None:
+    """A zero-argument callable that opens a new bus with the settings and kernel filters
+    ``bus`` was opened with by :func:`open_bus` (raising :class:`BusError` as it does), or
+    None for a bus :func:`open_bus` did not open (tests' virtual and fake buses)."""
+    recipe = _OPENED.get(bus)
+    if recipe is None:
+        return None
+    return functools.partial(_reopen, *recipe)
+
+
+def _reopen(settings: BusSettings, rx_ids: tuple) -> can.BusABC:
+    if settings.interface == "socketcan":
+        # python-can logs an ERROR of its own for a missing device: ask the kernel first,
+        # so retrying every half second while the interface is gone stays quiet
+        try:
+            socket.if_nametoindex(settings.channel)
+        except OSError as exc:
+            raise BusError(f"bus socketcan:{settings.channel}: expected the interface to "
+                           f"exist, but got {exc.strerror or exc}") from exc
+    return open_bus(settings, rx_ids)

@@ -40,9 +40,11 @@ SafeState and CommandTimeout once frames flow again), and every ``BUS_RETRY_S`` 
 opened again with the same settings and kernel filters (``canio.bus.reopener``; a deleted
 interface unbinds a SocketCAN socket for good). The first frame received or sent
 successfully ends the loss (one warning). Other send errors (ENOBUFS: the queue is full;
-python-can's "Transmit buffer full") are only counted. meta.json ``loop``: ``bus_errors``
-(failed receives by errno name), ``tx_errors`` and ``tx_errors_by_errno``, ``bus_faults``
-(times lost), ``bus_reopens`` / ``bus_reopen_failures``, ``bus_lost_s``.
+python-can's "Transmit buffer full") are only counted. A PlantStatus that could not be sent
+hands its latched flags to the next one, so each event still reaches the bus. meta.json
+``loop``: ``bus_errors`` (failed receives by errno name), ``tx_errors`` and
+``tx_errors_by_errno``, ``bus_faults`` (times lost), ``bus_reopens`` /
+``bus_reopen_failures``, ``bus_lost_s``.
 """
 
 from __future__ import annotations
@@ -73,8 +75,7 @@ from bevhil.rt.realtime import (RealtimeRequest, RealtimeResult, apply_realtime,
                                 set_thread_fifo)
 from bevhil.rt.schedule import Scheduler
 from bevhil.rt.sdnotify import LoopStatus, Notifier, WatchdogPinger
-from bevhil.rt.tracerow import fill_trace_row
-from bevhil.sim.trace import NCOL
+from bevhil.sim.trace import NCOL, fill_trace_row
 
 log = logging.getLogger(__name__)
 
@@ -203,7 +204,7 @@ class HilLoop:
     cycle's work, before its compute time is measured: tests use it to advance a manual
     clock or to inject frames), ``meta`` (extra entries for meta.json), ``reopen`` (a
     zero-argument callable that opens the bus again after a bus fault; default
-    :func:`bevhil.canio.reopener` of ``bus``, None for a bus ``open_bus`` did not open:
+    :func:`bevhil.canio.bus.reopener` of ``bus``, None for a bus ``open_bus`` did not open:
     then the loop waits for the same bus to work again).
     """
 
@@ -268,6 +269,10 @@ class HilLoop:
         self._prepared = False
         self._overrun_latch = False
         self._batt_latch = False
+        # flags of a PlantStatus whose send failed, shown by the next one (a bus fault
+        # must not swallow the events a PlantStatus was carrying)
+        self._ps_sent_flags = (0, False, False)
+        self._ps_carry = (0, False, False)
         w = max(1, int(round(lp.status_window_s * self.rate_hz)))
         self._late_ring = np.zeros(w)
         self._ri = 0
@@ -552,6 +557,8 @@ class HilLoop:
             name = _errno_name(code)
             by = res.tx_errors_by_errno
             by[name] = by.get(name, 0) + 1
+            if enc.name == "PlantStatus":  # its latched flags go out with the next one
+                self._ps_carry = self._ps_sent_flags
             if code in _LOST_ERRNOS:
                 self._on_bus_lost("send", exc, self.sched.wake)
             elif by[name] == 1:
@@ -614,11 +621,14 @@ class HilLoop:
         log.debug("bus %s: reopened (attempt %d)", self._bus_name, self._bus_lost_reopens)
 
     def _plant_status_values(self) -> list:
-        f = self.monitor.read_faults()
-        ov = self._overrun_latch
-        bl = self._batt_latch
+        cf, cov, cbl = self._ps_carry
+        f = int(self.monitor.read_faults()) | cf
+        ov = self._overrun_latch or cov
+        bl = self._batt_latch or cbl
         self._overrun_latch = False
         self._batt_latch = False
+        self._ps_carry = (0, False, False)
+        self._ps_sent_flags = (f, ov, bl)
         late_us = float(self._late_ring.max()) * 1e6
         self.late_window_max = late_us * 1e-6
         return [int(self.state), 1 if f & _TIMEOUT else 0, 1 if f & _CHECKSUM else 0,

@@ -1,0 +1,149 @@
+"""Bus faults (issue 7 section 3) on a vcan interface of their own, ``vcan1``, created
+here so the other tests keep vcan0: while ``bevhil run`` runs, the interface goes down and
+up, is deleted and created again, and its transmit path returns ENOBUFS.
+
+The plant must keep integrating in its safe state, log the fault once per change, show it
+in PlantStatus (SafeState with CommandTimeout: the command stream is lost), open the bus
+again, count send errors by errno without ever stopping, keep its CAN log readable, and
+exit 0 on SIGTERM.
+
+ENOBUFS on vcan: vcan has no transmit queue of its own (``txqueuelen 1`` changes
+nothing, the frame is looped back at once), so a token-bucket qdisc (``tc qdisc ... tbf``,
+8 kbit/s, a 32-byte queue) stands in for a controller's full transmit queue: the kernel
+then drops frames at the qdisc and ``send`` returns ENOBUFS, as on real CAN hardware.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import subprocess
+import time
+
+import can
+import numpy as np
+import pytest
+
+from bevhil.rt.timing import TIMING_COLUMNS, read_timing
+
+pytestmark = pytest.mark.vcan
+
+IFACE = "vcan1"
+TORQUE = 50.0
+
+
+def sh(cmd: str) -> None:
+    r = subprocess.run(cmd, shell=True, capture_output=True, text=True, timeout=30)
+    assert r.returncode == 0, f"{cmd}: {r.stderr.strip()}"
+
+
+@pytest.fixture
+def vcan1():
+    r = subprocess.run(f"ip link add dev {IFACE} type vcan && ip link set {IFACE} up",
+                       shell=True, capture_output=True, text=True)
+    if r.returncode != 0:
+        reason = f"cannot create {IFACE} (needs CAP_NET_ADMIN): {r.stderr.strip()}"
+        if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
+            pytest.fail(reason)
+        pytest.skip(reason)
+    yield IFACE
+    subprocess.run(f"ip link del {IFACE}", shell=True, capture_output=True)
+
+
+def _running_again(obs, since: int, what: str):
+    """After a fault: CommandTimeout shown, then Running with the timeout cleared."""
+    def ok(ps):
+        t = [i for i, f in enumerate(ps) if f["CommandTimeout"] == 1]
+        return bool(t) and any(f["PlantState"] == 2 and f["CommandTimeout"] == 0
+                               for f in ps[t[0]:])
+    return obs.wait_for(f"CommandTimeout then Running again after {what}", ok, 60.0, since)
+
+
+def test_interface_down_deleted_and_enobufs_while_the_plant_runs(
+        vcan1, start_plant, start_ecu, observe):
+    obs = observe(vcan1)
+    plant = start_plant(vcan1)
+    plant.wait_up(obs)
+    ecu = start_ecu(vcan1, TORQUE)
+    obs.wait_running(120.0, since=len(obs.frames), sim_s=0.3)
+
+    # 1. down for 0.6 s, then up: the plant's socket survives, it sends again at once
+    mark = len(obs.frames)
+    sh(f"ip link set {vcan1} down")
+    time.sleep(0.6)
+    sh(f"ip link set {vcan1} up")
+    ps = _running_again(obs, mark, "ip link set down/up")
+    assert ps[0]["PlantState"] in (2, 3)  # the first status after the fault
+    assert plant.alive()
+
+    # 2. deleted for 0.6 s, then created again: the old socket is unbound for good, the
+    # plant has to open the bus again
+    mark = len(obs.frames)
+    sh(f"ip link del {vcan1}")
+    time.sleep(0.6)
+    sh(f"ip link add dev {vcan1} type vcan && ip link set {vcan1} up")
+    _running_again(obs, mark, "ip link del/add")
+    assert plant.alive()
+    t_readded = time.time()
+
+    # 3. a full transmit queue: ENOBUFS for 0.5 s, counted, never fatal
+    tbf = shutil.which("tc") and subprocess.run(
+        f"tc qdisc add dev {vcan1} root tbf rate 8kbit burst 16 limit 32", shell=True,
+        capture_output=True, text=True)
+    if tbf and tbf.returncode == 0:
+        time.sleep(0.5)
+        sh(f"tc qdisc del dev {vcan1} root")
+        mark = len(obs.frames)
+        obs.wait_running(60.0, since=mark, sim_s=0.3)
+    summary = ecu.stop()
+    assert plant.alive()
+    assert plant.stop() == 0, plant.stderr()[-3000:]
+
+    loop = plant.loop()
+    err = plant.stderr()
+    assert "Traceback" not in err, err[-3000:]
+    # counted: (at least) two losses, down and deleted; each loss logged once, and each
+    # end of one (a reopen racing an `up` by a cycle could add a third, logged as well)
+    assert loop["bus_faults"] >= 2, loop
+    assert len(re.findall(r"bus lost at", err)) == loop["bus_faults"], err[-3000:]
+    assert len(re.findall(r"working again after", err)) == loop["bus_faults"], err[-3000:]
+    assert loop["bus_errors"].get("ENETDOWN", 0) >= 1  # the receive after `down`
+    assert loop["bus_errors"].get("ENODEV", 0) >= 1  # the receive after `del`
+    tx = loop["tx_errors_by_errno"]
+    assert tx.get("ENETDOWN", 0) > 0  # sends while down
+    assert tx.get("ENXIO", 0) > 0  # sends on the unbound socket after `del`
+    assert loop["bus_reopens"] >= 1  # the deleted interface needed a new socket
+    assert 1.0 <= loop["bus_lost_s"] <= 10.0
+    assert loop["tx_errors"] == sum(tx.values())
+    if tbf and tbf.returncode == 0:
+        assert tx.get("ENOBUFS", 0) > 0, tx
+        assert len(re.findall(r"ENOBUFS failures", err)) == 1  # logged once
+    assert loop["nonfinite_steps"] == 0
+    assert summary["sent"] > 100
+
+    # kept integrating, in its safe state during the faults: every executed cycle is in
+    # timing.bin, none was lost to the faults, and the Running stretches are separated by
+    # SafeState stretches of at least the outage minus the 0.1 s timeout
+    _, rows = read_timing(plant.run_dir / "timing.bin")
+    col = {n: i for i, n in enumerate(TIMING_COLUMNS)}
+    state = rows[:, col["state"]].astype(int)
+    cycle = rows[:, col["cycle"]].astype(int)
+    skipped = rows[:, col["skipped"]].astype(int)
+    assert np.all(cycle[1:] - cycle[:-1] == 1 + skipped[:-1])  # no row missing
+    first_run = int(np.flatnonzero(state == 2)[0])
+    s, k = state[first_run:], cycle[first_run:]
+    edges = np.flatnonzero(np.diff((s == 3).astype(int)) == 1) + 1  # Running -> SafeState
+    spans = []  # SafeState stretches in deadline periods (UML skips cycles under load)
+    for e in edges:
+        end = e + int(np.argmax(s[e:] != 3)) if np.any(s[e:] != 3) else len(s) - 1
+        spans.append(int(k[end] - k[e]))
+    assert len([n for n in spans if n >= 400]) >= 2, spans  # >= 0.4 s at 1 kHz
+    assert np.all(np.isin(s, (2, 3))), "only Running and SafeState after the start"
+    assert loop["sim_time_s"] > 2.0
+
+    # the CAN log stays readable, to the end, with frames after the interface came back
+    msgs = list(can.LogReader(plant.run_dir / "can.blf"))
+    assert len(msgs) == plant.meta()["recording"]["frames_logged"]
+    assert plant.meta()["recording"]["dropped_frames"] == 0
+    assert any(m.timestamp > t_readded and m.arbitration_id == 0x310 for m in msgs)
