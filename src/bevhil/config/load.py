@@ -13,8 +13,8 @@ from bevhil.config.schema import SECTIONS, Config
 from bevhil.errors import ConfigError
 
 
-def load_config(path: str | os.PathLike) -> Config:
-    """Read and validate ``path``. Raises ConfigError with one line naming file and key."""
+def read_toml(path: str | os.PathLike) -> dict[str, Any]:
+    """Parse a TOML file; ConfigError with one line naming the file on any failure."""
     source = str(path)
     try:
         text = Path(path).read_bytes().decode("utf-8")
@@ -23,10 +23,14 @@ def load_config(path: str | os.PathLike) -> Config:
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{source}: expected a readable UTF-8 TOML file, but got {exc}") from None
     try:
-        data = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{source}: expected valid TOML, but got: {exc}") from None
-    return config_from_dict(data, source)
+
+
+def load_config(path: str | os.PathLike) -> Config:
+    """Read and validate ``path``. Raises ConfigError with one line naming file and key."""
+    return config_from_dict(read_toml(path), str(path))
 
 
 def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> Config:

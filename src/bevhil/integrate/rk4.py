@@ -15,10 +15,10 @@ import math
 import numpy as np
 
 from bevhil._jit import njit
-from bevhil.plant.indices import FLAG_NONFINITE, NX, NY, X_SOC, Y_FLAGS
+from bevhil.plant.indices import FLAG_NONFINITE, NX, NY, X_IM, X_SOC, Y_FLAGS
 from bevhil.plant.indices import NP as NP_
 from bevhil.plant.indices import NU as NU_
-from bevhil.plant.model import NC, dynamics, prepare
+from bevhil.plant.model import C_IREF, NC, dynamics, prepare
 
 STEP_OK = 0
 STEP_NONFINITE = 1  # the step produced a non-finite state; it was rolled back
@@ -30,14 +30,18 @@ def make_buffers() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 @njit(inline="always")
-def rk4_substep(t, h, x, u, p, gx, gy, c, k1, k2, k3, k4, xs, y, write_y):
+def rk4_substep(t, h, x, u, p, gx, gy, c, k1, k2, k3, k4, xs, y, write_y, quasi_static):
     """One RK4 step of size ``h`` (s) from ``t``; ``x`` advanced in place.
 
     ``k1``..``k4``, ``xs`` are scratch vectors (NX). With ``write_y`` the outputs at ``t``
-    (the first stage) are written into ``y``.
+    (the first stage) are written into ``y``. With ``quasi_static`` the current loop is
+    taken as settled (I = I_ref, so I' = 0 over the step): the sweeps' fast option, which
+    needs no substeps for the 1 ms current loop (docs/sweep.md gives its error).
     """
     n = x.shape[0]
     prepare(t, x, u, p, gx, gy, c)
+    if quasi_static:
+        x[X_IM] = c[C_IREF]
     dynamics(t, x, c, p, gx, gy, k1, y, write_y, False)
     for i in range(n):
         xs[i] = x[i] + 0.5 * h * k1[i]
@@ -53,7 +57,8 @@ def rk4_substep(t, h, x, u, p, gx, gy, c, k1, k2, k3, k4, xs, y, write_y):
 
 
 @njit
-def rk4_advance(t, h, nsub, x, u, p, gx, gy, c, k1, k2, k3, k4, xs, x0, y, write_y):
+def rk4_advance(t, h, nsub, x, u, p, gx, gy, c, k1, k2, k3, k4, xs, x0, y, write_y,
+                quasi_static=False):
     """Advance ``x`` by ``h`` seconds in ``nsub`` equal RK4 substeps, in place.
 
     ``k1``..``k4``, ``xs``, ``x0`` are scratch vectors (NX), passed separately so a hot loop
@@ -68,7 +73,7 @@ def rk4_advance(t, h, nsub, x, u, p, gx, gy, c, k1, k2, k3, k4, xs, x0, y, write
     hs = h / nsub
     for j in range(nsub):
         rk4_substep(t + j * hs, hs, x, u, p, gx, gy, c, k1, k2, k3, k4, xs, y,
-                    write_y and j == 0)
+                    write_y and j == 0, quasi_static)
     total = 0.0
     for i in range(n):
         total += x[i]  # NaN or inf anywhere makes the sum non-finite
@@ -84,10 +89,10 @@ def rk4_advance(t, h, nsub, x, u, p, gx, gy, c, k1, k2, k3, k4, xs, x0, y, write
 
 
 @njit
-def rk4_step(t, h, nsub, x, u, p, gx, gy, c, work, y, write_y):
+def rk4_step(t, h, nsub, x, u, p, gx, gy, c, work, y, write_y, quasi_static=False):
     """:func:`rk4_advance` with the scratch vectors as the rows of ``work`` (6, NX)."""
     return rk4_advance(t, h, nsub, x, u, p, gx, gy, c, work[0], work[1], work[2], work[3],
-                       work[4], work[5], y, write_y)
+                       work[4], work[5], y, write_y, quasi_static)
 
 
 @njit

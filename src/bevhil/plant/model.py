@@ -305,7 +305,7 @@ def dynamics(t, x, c, p, gx, gy, dx, y, write_y, exact):
 
     # current loop (motor.current_derivative), motor voltage (eq. 2), converter, pack current
     di = (i_ref - im) * c[C_INV_TAU]
-    vm = ra * im + la * di + k * omega
+    vm = terminal_voltage(im, di, omega, ra, la, k)
     p_conv = converter_loss(im, conv_a, conv_b, conv_c)
     flags = 0
     if c[C_MODE] == MODE_PACK_CURRENT:

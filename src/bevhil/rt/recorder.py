@@ -31,7 +31,6 @@ from collections import deque
 from pathlib import Path
 
 import can
-import numpy as np
 
 from bevhil.rt.timing import TIMING_COLUMNS, RowBuffer, timing_header
 from bevhil.sim.trace import NCOL, TRACE_COLUMNS

@@ -8,47 +8,13 @@ from bevhil._jit import njit
 from bevhil.integrate.rk4 import STEP_OK, rk4_advance
 from bevhil.plant.indices import (
     MODE_PACK_CURRENT, MODE_TORQUE, NU, NX, NY, P_GEAR, P_RADIUS, U_BRAKE_BLEND, U_GRADE,
-    U_MODE, U_PACK_CURRENT, U_TORQUE, X_E_BRAKE, X_E_CONV, X_E_CU, X_E_PACK, X_E_RES, X_ELEV,
-    X_OMEGA, X_POS, X_SOC, X_E_BATT, X_E_CHEM, X_E_CVAR, Y_E_CAP, X_VTL, X_VTS, Y_BRAKE_F, Y_FLAGS, Y_GRADE, Y_MOTOR_I, Y_MOTOR_V,
-    Y_OMEGA, Y_PACK_I, Y_PACK_V, Y_SPEED, Y_TORQUE, Y_VCELL,
+    U_MODE, U_PACK_CURRENT, U_TORQUE, X_OMEGA,
 )
 from bevhil.plant.model import NC, dynamics, prepare
 from bevhil.plant.tables import interp
 from bevhil.sim.driver import driver_update
 from bevhil.sim.scenarios import KIND_PACK_CURRENT
-
-
-@njit
-def _record(out, r, t, x, u, v_des, ybuf):
-    """Trace row ``r`` of ``out`` from the state and the outputs ``ybuf`` at ``t``."""
-    out[r, 0] = t
-    out[r, 1] = x[X_SOC]
-    out[r, 2] = ybuf[Y_PACK_V]
-    out[r, 3] = ybuf[Y_PACK_I]
-    out[r, 4] = ybuf[Y_MOTOR_V]
-    out[r, 5] = ybuf[Y_MOTOR_I]
-    out[r, 6] = ybuf[Y_OMEGA]
-    out[r, 7] = ybuf[Y_TORQUE]
-    out[r, 8] = ybuf[Y_SPEED]
-    out[r, 9] = v_des
-    out[r, 10] = x[X_POS]
-    out[r, 11] = x[X_ELEV]
-    out[r, 12] = ybuf[Y_GRADE]
-    out[r, 13] = u[U_TORQUE]
-    out[r, 14] = ybuf[Y_BRAKE_F]
-    out[r, 15] = ybuf[Y_VCELL]
-    out[r, 16] = x[X_VTS]
-    out[r, 17] = x[X_VTL]
-    out[r, 18] = x[X_E_PACK]
-    out[r, 19] = x[X_E_CU]
-    out[r, 20] = x[X_E_CONV]
-    out[r, 21] = x[X_E_BRAKE]
-    out[r, 22] = x[X_E_RES]
-    out[r, 23] = ybuf[Y_FLAGS]
-    out[r, 24] = x[X_E_BATT]
-    out[r, 25] = x[X_E_CHEM]
-    out[r, 26] = x[X_E_CVAR]
-    out[r, 27] = ybuf[Y_E_CAP]
+from bevhil.sim.trace import fill_trace_row
 
 
 @njit
@@ -101,13 +67,13 @@ def run_offline(x, p, gx, gy, ct, cv, kind, brake_blend, g, ds, h, nsub, nsteps,
         if rec:
             # outputs at t come from the step's first stage; the state row is the pre-step
             # state, kept in x0
-            _record(out, rows, t, x0, u, v_des, ybuf)
+            fill_trace_row(out, rows, t, x0, u, v_des, ybuf)
             rows += 1
     t = nsteps * h
     if rows < out.shape[0]:
         v_des = interp(t, ct, cv) if kind != KIND_PACK_CURRENT else u[U_PACK_CURRENT]
         prepare(t, x, u, p, gx, gy, c)
         dynamics(t, x, c, p, gx, gy, k1, ybuf, True, False)
-        _record(out, rows, t, x, u, v_des, ybuf)
+        fill_trace_row(out, rows, t, x, u, v_des, ybuf)
         rows += 1
     return rows, nsteps

@@ -28,13 +28,12 @@ Units: SI throughout (s, m/s, rad/s, rad, N*m, J).
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 from numba import prange
 
 from bevhil._jit import njit
-from bevhil.integrate.rk4 import STEP_NONFINITE, STEP_OK, rk4_step
+from bevhil.integrate.rk4 import STEP_OK, rk4_step
 from bevhil.plant.indices import (
     MODE_TORQUE, NU, NX, NY, P_GEAR, P_RADIUS, U_BRAKE_BLEND, U_GRADE, U_MODE, U_TORQUE,
     X_E_BRAKE, X_E_CHEM, X_E_CONV, X_E_CU, X_E_PACK, X_E_RES, X_IM, X_OMEGA, X_POS, X_SOC,
@@ -71,51 +70,8 @@ NST = 3
 
 
 @njit
-def _qs_step(t, h, nsub, x, u, p, gx, gy, c, work, y):
-    """Like ``rk4_step`` (same guards), with the current loop quasi-static."""
-    n = x.shape[0]
-    k1 = work[0]
-    k2 = work[1]
-    k3 = work[2]
-    k4 = work[3]
-    xs = work[4]
-    x0 = work[5]
-    for i in range(n):
-        x0[i] = x[i]
-    hs = h / nsub
-    for j in range(nsub):
-        ts = t + j * hs
-        prepare(ts, x, u, p, gx, gy, c)
-        x[X_IM] = c[C_IREF]  # the loop has settled: I = I_ref, I' = 0 over the substep
-        dynamics(ts, x, c, p, gx, gy, k1, y, False, False)
-        for i in range(n):
-            xs[i] = x[i] + 0.5 * hs * k1[i]
-        dynamics(ts + 0.5 * hs, xs, c, p, gx, gy, k2, y, False, False)
-        for i in range(n):
-            xs[i] = x[i] + 0.5 * hs * k2[i]
-        dynamics(ts + 0.5 * hs, xs, c, p, gx, gy, k3, y, False, False)
-        for i in range(n):
-            xs[i] = x[i] + hs * k3[i]
-        dynamics(ts + hs, xs, c, p, gx, gy, k4, y, False, False)
-        for i in range(n):
-            x[i] += hs / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
-    for i in range(n):
-        if not math.isfinite(x[i]):
-            for m in range(n):
-                x[m] = x0[m]
-            return STEP_NONFINITE
-    if x[X_SOC] < 0.0:
-        x[X_SOC] = 0.0
-    elif x[X_SOC] > 1.0:
-        x[X_SOC] = 1.0
-    return STEP_OK
-
-
-@njit
 def _step(t, h, nsub, x, u, p, gx, gy, c, work, y, qs):
-    if qs:
-        return _qs_step(t, h, nsub, x, u, p, gx, gy, c, work, y)
-    return rk4_step(t, h, nsub, x, u, p, gx, gy, c, work, y, False)
+    return rk4_step(t, h, nsub, x, u, p, gx, gy, c, work, y, False, qs)
 
 
 @njit

@@ -17,10 +17,11 @@ import dataclasses
 import itertools
 import math
 import os
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from bevhil.config.load import read_toml
 
 import numpy as np
 
@@ -238,14 +239,5 @@ def spec_from_dict(data: dict[str, Any], source: str = "<dict>",
 def load_spec(path: str | os.PathLike) -> Spec:
     """Read and validate a sweep spec file."""
     source = str(path)
-    try:
-        text = Path(path).read_bytes().decode("utf-8")
-    except FileNotFoundError:
-        raise ConfigError(f"{source}: expected a readable TOML file, but it does not exist") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{source}: expected a readable UTF-8 TOML file, but got {exc}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{source}: expected valid TOML, but got: {exc}") from None
+    data = read_toml(path)
     return spec_from_dict(data, source, root=Path(path).parent)

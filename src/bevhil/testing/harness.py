@@ -13,7 +13,6 @@ from __future__ import annotations
 import csv
 import itertools
 import logging
-import math
 import tempfile
 import threading
 import time
