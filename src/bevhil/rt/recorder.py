@@ -169,7 +169,6 @@ class Recorder:
         q = self._q
         period = min(0.02, self.flush_interval_s / 4)
         last_flush = time.monotonic()
-        logger = self._logger
         log_frame = self._log_frame
         try:
             while True:
