@@ -16,10 +16,11 @@ then drops frames at the qdisc and ``send`` returns ENOBUFS, as on real CAN hard
 from __future__ import annotations
 
 import os
+import platform
 import re
-import shutil
 import subprocess
 import time
+from pathlib import Path
 
 import can
 import numpy as np
@@ -33,9 +34,19 @@ IFACE = "vcan1"
 TORQUE = 50.0
 
 
-def sh(cmd: str) -> None:
+TBF = "tbf rate 8kbit burst 16 limit 32"  # about 60 frames/s, a queue of two frames
+
+
+def sh(cmd: str) -> subprocess.CompletedProcess:
     r = subprocess.run(cmd, shell=True, capture_output=True, text=True, timeout=30)
     assert r.returncode == 0, f"{cmd}: {r.stderr.strip()}"
+    return r
+
+
+def _skip_or_fail(reason: str):
+    if os.environ.get("CI", "").strip().lower() in ("1", "true", "yes"):
+        pytest.fail(f"{reason}; CI=true, so this is a failure, not a skip", pytrace=False)
+    pytest.skip(reason)
 
 
 @pytest.fixture
@@ -43,12 +54,27 @@ def vcan1():
     r = subprocess.run(f"ip link add dev {IFACE} type vcan && ip link set {IFACE} up",
                        shell=True, capture_output=True, text=True)
     if r.returncode != 0:
-        reason = f"cannot create {IFACE} (needs CAP_NET_ADMIN): {r.stderr.strip()}"
-        if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
-            pytest.fail(reason)
-        pytest.skip(reason)
+        _skip_or_fail(f"cannot create {IFACE} (needs CAP_NET_ADMIN): {r.stderr.strip()}")
     yield IFACE
     subprocess.run(f"ip link del {IFACE}", shell=True, capture_output=True)
+
+
+@pytest.fixture
+def tbf_available(vcan1):
+    """The tbf qdisc works on vcan1: modprobe, else insmod from UML's module tree (the
+    harness loads only the CAN modules into its guest)."""
+    if subprocess.run(["modprobe", "-q", "sch_tbf"], capture_output=True).returncode:
+        rel = platform.release()
+        for base in (Path("/usr/lib/uml/modules", rel), Path("/lib/modules", rel)):
+            kos = sorted(base.rglob("sch_tbf.ko*")) if base.is_dir() else []
+            if kos:
+                subprocess.run(["insmod", str(kos[0])], capture_output=True)
+                break
+    r = subprocess.run(f"tc qdisc add dev {vcan1} root {TBF} && tc qdisc del dev {vcan1} "
+                       f"root", shell=True, capture_output=True, text=True)
+    if r.returncode != 0:
+        _skip_or_fail(f"tc qdisc tbf on {vcan1}: {r.stderr.strip() or 'tc missing'}")
+    return vcan1
 
 
 def _running_again(obs, since: int, what: str):
@@ -60,7 +86,7 @@ def _running_again(obs, since: int, what: str):
     return obs.wait_for(f"CommandTimeout then Running again after {what}", ok, 60.0, since)
 
 
-def test_interface_down_deleted_and_enobufs_while_the_plant_runs(
+def test_interface_down_and_deleted_while_the_plant_runs(
         vcan1, start_plant, start_ecu, observe):
     obs = observe(vcan1)
     plant = start_plant(vcan1)
@@ -87,15 +113,6 @@ def test_interface_down_deleted_and_enobufs_while_the_plant_runs(
     assert plant.alive()
     t_readded = time.time()
 
-    # 3. a full transmit queue: ENOBUFS for 0.5 s, counted, never fatal
-    tbf = shutil.which("tc") and subprocess.run(
-        f"tc qdisc add dev {vcan1} root tbf rate 8kbit burst 16 limit 32", shell=True,
-        capture_output=True, text=True)
-    if tbf and tbf.returncode == 0:
-        time.sleep(0.5)
-        sh(f"tc qdisc del dev {vcan1} root")
-        mark = len(obs.frames)
-        obs.wait_running(60.0, since=mark, sim_s=0.3)
     summary = ecu.stop()
     assert plant.alive()
     assert plant.stop() == 0, plant.stderr()[-3000:]
@@ -116,11 +133,8 @@ def test_interface_down_deleted_and_enobufs_while_the_plant_runs(
     assert loop["bus_reopens"] >= 1  # the deleted interface needed a new socket
     assert 1.0 <= loop["bus_lost_s"] <= 10.0
     assert loop["tx_errors"] == sum(tx.values())
-    if tbf and tbf.returncode == 0:
-        assert tx.get("ENOBUFS", 0) > 0, tx
-        assert len(re.findall(r"ENOBUFS failures", err)) == 1  # logged once
     assert loop["nonfinite_steps"] == 0
-    assert summary["sent"] > 100
+    assert summary["sent"] > 50
 
     # kept integrating, in its safe state during the faults: every executed cycle is in
     # timing.bin, none was lost to the faults, and the Running stretches are separated by
@@ -147,3 +161,34 @@ def test_interface_down_deleted_and_enobufs_while_the_plant_runs(
     assert len(msgs) == plant.meta()["recording"]["frames_logged"]
     assert plant.meta()["recording"]["dropped_frames"] == 0
     assert any(m.timestamp > t_readded and m.arbitration_id == 0x310 for m in msgs)
+
+
+def test_enobufs_send_errors_are_counted_never_fatal(tbf_available, start_plant, start_ecu,
+                                                    observe):
+    iface = tbf_available
+    obs = observe(iface)
+    plant = start_plant(iface)
+    plant.wait_up(obs)
+    ecu = start_ecu(iface, TORQUE)
+    obs.wait_running(120.0, since=len(obs.frames), sim_s=0.3)
+    sh(f"tc qdisc add dev {iface} root {TBF}")
+    time.sleep(0.5)
+    stats = sh(f"tc -s qdisc show dev {iface}").stdout
+    sh(f"tc qdisc del dev {iface} root")
+    obs.wait_running(60.0, since=len(obs.frames), sim_s=0.3)
+    summary = ecu.stop()
+    assert plant.alive()
+    assert plant.stop() == 0, plant.stderr()[-3000:]
+
+    loop = plant.loop()
+    err = plant.stderr()
+    tx = loop["tx_errors_by_errno"]
+    assert tx.get("ENOBUFS", 0) > 0, (tx, stats)
+    assert loop["tx_errors"] == sum(tx.values())
+    assert len(re.findall(r"ENOBUFS failures", err)) == 1, err[-3000:]  # logged once
+    assert "Traceback" not in err
+    assert loop["bus_faults"] == 0  # a full queue is not a lost bus
+    assert loop["bus_reopens"] == 0
+    assert summary["errors"].get("ENOBUFS", 0) > 0  # the ECU saw the same queue
+    msgs = list(can.LogReader(plant.run_dir / "can.blf"))
+    assert len(msgs) == plant.meta()["recording"]["frames_logged"]

@@ -38,8 +38,9 @@ the bus **lost**: one error is logged, the cycles go on (the plant keeps integra
 no commands the monitor enters SafeState at the command timeout, so PlantStatus shows
 SafeState and CommandTimeout once frames flow again), and every ``BUS_RETRY_S`` the bus is
 opened again with the same settings and kernel filters (``canio.bus.reopener``; a deleted
-interface unbinds a SocketCAN socket for good). The first frame received or sent
-successfully ends the loss (one warning). Other send errors (ENOBUFS: the queue is full;
+interface unbinds a SocketCAN socket for good). ``BUS_OK_SENDS`` consecutive successful
+sends end the loss (one warning; a lone success while the kernel takes an interface down,
+or a frame left in the receive queue, does not). Other send errors (ENOBUFS: the queue is full;
 python-can's "Transmit buffer full") are only counted. A PlantStatus that could not be sent
 hands its latched flags to the next one, so each event still reaches the bus. meta.json
 ``loop``: ``bus_errors`` (failed receives by errno name), ``tx_errors`` and
@@ -116,6 +117,8 @@ MAX_CATCHUP_STEPS = 100
 _RAD_S_PER_RPM = 2.0 * math.pi / 60.0
 #: Seconds between attempts to open the bus again while it is lost.
 BUS_RETRY_S = 0.5
+#: Consecutive successful sends that end a bus loss (about 25 ms of status traffic).
+BUS_OK_SENDS = 10
 #: errno values of a send that mean the interface is gone (down, deleted, socket closed).
 _LOST_ERRNOS = frozenset((errno.ENETDOWN, errno.ENODEV, errno.ENXIO, errno.EBADF))
 
@@ -225,6 +228,7 @@ class HilLoop:
         self._bus_lost_at = 0.0
         self._bus_retry_at = math.inf
         self._bus_lost_reopens = 0
+        self._bus_ok_sends = 0
         self.clock = clock if clock is not None else MonotonicClock()
         lp = cfg.loop
         self.rate_hz = float(rate_hz if rate_hz is not None else lp.rate_hz)
@@ -456,7 +460,7 @@ class HilLoop:
             res.rx_limit_hits += 1
         res.rx_frames += nrx
         if self._bus_lost:
-            self._bus_tick(now, nrx)
+            self._bus_tick(now)
         # 3. command
         mstate = monitor.update(now)
         plant = self.plant
@@ -559,6 +563,7 @@ class HilLoop:
             by[name] = by.get(name, 0) + 1
             if enc.name == "PlantStatus":  # its latched flags go out with the next one
                 self._ps_carry = self._ps_sent_flags
+            self._bus_ok_sends = 0
             if code in _LOST_ERRNOS:
                 self._on_bus_lost("send", exc, self.sched.wake)
             elif by[name] == 1:
@@ -566,7 +571,9 @@ class HilLoop:
                             "(never fatal)", self._bus_name, enc.name, exc, name)
             return
         if self._bus_lost:
-            self._bus_back(self.sched.wake)
+            self._bus_ok_sends += 1
+            if self._bus_ok_sends >= BUS_OK_SENDS:
+                self._bus_back(self.sched.wake)
         self._tx_n += 1
         if self.recorder is not None:
             self.recorder.frame(msg)
@@ -580,6 +587,7 @@ class HilLoop:
         self._bus_lost_at = now
         self._bus_retry_at = now + BUS_RETRY_S
         self._bus_lost_reopens = 0
+        self._bus_ok_sends = 0
         res.bus_faults += 1
         log.error("bus %s: %s failed: %s; bus lost at t = %.3f s: the plant keeps "
                   "integrating, safe state after the command timeout (%g s); reopening "
@@ -595,12 +603,9 @@ class HilLoop:
                     "accepted after %d consecutive valid frames", self._bus_name, lost,
                     self._bus_lost_reopens, self.cfg.loop.recover_count)
 
-    def _bus_tick(self, now: float, nrx: int) -> None:
-        """While the bus is lost: a received frame ends the loss; else reopen when due."""
-        if nrx:
-            self._bus_back(now)
-            return
-        if now < self._bus_retry_at or self._reopen is None:
+    def _bus_tick(self, now: float) -> None:
+        """While the bus is lost: open it again when due (unless sends work again)."""
+        if self._bus_ok_sends or now < self._bus_retry_at or self._reopen is None:
             return
         self._bus_retry_at = now + BUS_RETRY_S
         res = self.result
