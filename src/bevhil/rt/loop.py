@@ -446,6 +446,9 @@ class HilLoop:
                 break
             nrx += 1
             if rec is not None:
+                # SocketCAN flags frames made on this host as sent (on vcan that is all of
+                # them); what the loop received is received in the CAN log
+                msg.is_rx = True
                 rec.frame(msg)
             fid = msg.arbitration_id
             if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
