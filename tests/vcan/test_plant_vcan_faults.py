@@ -105,13 +105,18 @@ def test_interface_down_and_deleted_while_the_plant_runs(
 
     # 2. deleted for 0.6 s, then created again: the old socket is unbound for good, the
     # plant has to open the bus again
-    mark = len(obs.frames)
     sh(f"ip link del {vcan1}")
     time.sleep(0.6)
     sh(f"ip link add dev {vcan1} type vcan && ip link set {vcan1} up")
-    _running_again(obs, mark, "ip link del/add")
+    # the observer's own socket has to come back too, and frames in flight from before the
+    # deletion can still reach it: wait for the plant's own word that its bus works again
+    # (after a reopen), then long enough for a few PlantStatus frames on the new socket
+    t_end = time.monotonic() + 60.0
+    while plant.stderr().count("working again after") < 2:
+        assert time.monotonic() < t_end, "the plant did not report its bus back within 60 s"
+        time.sleep(0.05)
+    time.sleep(0.5)
     assert plant.alive()
-    t_readded = time.time()
 
     summary = ecu.stop()
     assert plant.alive()
@@ -160,7 +165,21 @@ def test_interface_down_and_deleted_while_the_plant_runs(
     msgs = list(can.LogReader(plant.run_dir / "can.blf"))
     assert len(msgs) == plant.meta()["recording"]["frames_logged"]
     assert plant.meta()["recording"]["dropped_frames"] == 0
-    assert any(m.timestamp > t_readded and m.arbitration_id == 0x310 for m in msgs)
+    # PlantStatus as the plant logged it (in the order sent; wall-clock stamps of a log
+    # are not compared with the test's clock): after the first Running, each outage shows
+    # as a reported CommandTimeout followed by Running again, at least twice
+    seq = [(int(f["PlantState"]), int(f["CommandTimeout"]))
+           for f in (obs.codec.decode(0x310, m.data) for m in msgs if m.arbitration_id == 0x310)]
+    first = seq.index((2, 0))
+    recovered, in_timeout = 0, False
+    for state, timeout in seq[first:]:
+        if timeout:
+            in_timeout = True
+        elif in_timeout and state == 2:
+            recovered += 1
+            in_timeout = False
+    runs = [(k, len(list(g))) for k, g in __import__("itertools").groupby(seq[first:])]
+    assert recovered >= 2, runs
 
 
 def test_enobufs_send_errors_are_counted_never_fatal(tbf_available, start_plant, start_ecu,
