@@ -15,7 +15,7 @@ import math
 import numpy as np
 
 from bevhil._jit import njit
-from bevhil.plant.indices import FLAG_NONFINITE, NX, NY, X_IM, X_SOC, Y_FLAGS
+from bevhil.plant.indices import FLAG_NONFINITE, NX, NX_READ, NY, X_IM, X_SOC, Y_FLAGS
 from bevhil.plant.indices import NP as NP_
 from bevhil.plant.indices import NU as NU_
 from bevhil.plant.model import C_IREF, NC, dynamics, prepare
@@ -31,29 +31,36 @@ def make_buffers() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 @njit(inline="always")
 def rk4_substep(t, h, x, u, p, gx, gy, c, k1, k2, k3, k4, xs, y, write_y, quasi_static):
-    """One RK4 step of size ``h`` (s) from ``t``; ``x`` advanced in place.
+    """One RK4 step of size ``h`` (s) from ``t``; ``x`` advanced in place. Returns False,
+    leaving ``x`` unchanged, if a stage gave a non-finite derivative.
 
-    ``k1``..``k4``, ``xs`` are scratch vectors (NX). With ``write_y`` the outputs at ``t``
+    ``k1``..``k4``, ``xs`` are scratch vectors (NX); stage states are formed for the
+    ``NX_READ`` entries the right-hand side reads. With ``write_y`` the outputs at ``t``
     (the first stage) are written into ``y``. With ``quasi_static`` the current loop is
     taken as settled (I = I_ref, so I' = 0 over the step): the sweeps' fast option, which
     needs no substeps for the 1 ms current loop (docs/sweep.md gives its error).
     """
-    n = x.shape[0]
     prepare(t, x, u, p, gx, gy, c)
     if quasi_static:
         x[X_IM] = c[C_IREF]
     dynamics(t, x, c, p, gx, gy, k1, y, write_y, False)
-    for i in range(n):
+    for i in range(NX_READ):
         xs[i] = x[i] + 0.5 * h * k1[i]
     dynamics(t + 0.5 * h, xs, c, p, gx, gy, k2, y, False, False)
-    for i in range(n):
+    for i in range(NX_READ):
         xs[i] = x[i] + 0.5 * h * k2[i]
     dynamics(t + 0.5 * h, xs, c, p, gx, gy, k3, y, False, False)
-    for i in range(n):
+    for i in range(NX_READ):
         xs[i] = x[i] + h * k3[i]
     dynamics(t + h, xs, c, p, gx, gy, k4, y, False, False)
-    for i in range(n):
+    total = 0.0
+    for i in range(NX):
+        total += k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]
+    if not math.isfinite(total):  # NaN or inf in any stage: leave x as it was
+        return False
+    for i in range(NX):
         x[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+    return True
 
 
 @njit
@@ -62,25 +69,23 @@ def rk4_advance(t, h, nsub, x, u, p, gx, gy, c, k1, k2, k3, k4, xs, x0, y, write
     """Advance ``x`` by ``h`` seconds in ``nsub`` equal RK4 substeps, in place.
 
     ``k1``..``k4``, ``xs``, ``x0`` are scratch vectors (NX), passed separately so a hot loop
-    makes no array views. Guards: SOC is clamped to [0, 1]; if any state becomes non-finite
-    the step is rolled back to its start state (kept in ``x0``) and ``STEP_NONFINITE`` is
-    returned (the caller goes to its safe state); otherwise ``STEP_OK``. With ``write_y``,
+    makes no array views. Guards: SOC is clamped to [0, 1]; if a stage gives a non-finite
+    derivative the step is not taken (with substeps, rolled back to its start, kept in
+    ``x0``) and ``STEP_NONFINITE`` is returned (the caller goes to its safe state);
+    otherwise ``STEP_OK``. With ``write_y``,
     ``y`` holds the outputs at ``t``.
     """
-    n = x.shape[0]
-    for i in range(n):
-        x0[i] = x[i]
+    if nsub > 1:  # a later substep's failure rolls back the earlier ones too
+        for i in range(NX):
+            x0[i] = x[i]
     hs = h / nsub
     for j in range(nsub):
-        rk4_substep(t + j * hs, hs, x, u, p, gx, gy, c, k1, k2, k3, k4, xs, y,
-                    write_y and j == 0, quasi_static)
-    total = 0.0
-    for i in range(n):
-        total += x[i]  # NaN or inf anywhere makes the sum non-finite
-    if not math.isfinite(total):
-        for m in range(n):
-            x[m] = x0[m]
-        return STEP_NONFINITE
+        if not rk4_substep(t + j * hs, hs, x, u, p, gx, gy, c, k1, k2, k3, k4, xs, y,
+                           write_y and j == 0, quasi_static):
+            if j > 0:
+                for m in range(NX):
+                    x[m] = x0[m]
+            return STEP_NONFINITE
     if x[X_SOC] < 0.0:
         x[X_SOC] = 0.0
     elif x[X_SOC] > 1.0:

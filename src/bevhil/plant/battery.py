@@ -85,7 +85,8 @@ def cell_params_taylor(soc, out, o):
     e = math.exp(-13.51 * soc)
     out[o + 6] = -752.9 * e + 703.6
     out[o + 7] = 13.51 * 752.9 * e
-    e = math.exp(-155.2 * soc)
+    # above SOC 0.3 the R_tl exponential is below 1e-20 (under an ulp of 0.04984): skipped
+    e = math.exp(-155.2 * soc) if soc < 0.3 else 0.0
     out[o + 8] = 6.603 * e + 0.04984
     out[o + 9] = -155.2 * 6.603 * e
     e = math.exp(-27.12 * soc)

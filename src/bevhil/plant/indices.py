@@ -23,6 +23,10 @@ X_E_BATT = 13  # pack internal loss: R_s I^2 + V_ts^2/R_ts + V_tl^2/R_tl, J
 X_E_CHEM = 14  # chemical energy out of the capacity circuit, integral of V_oc * I_p, J
 X_E_CVAR = 15  # integral of 1/2 (dC/dt) V^2 over both RC pairs (capacitance follows SOC), J
 NX = 16
+#: The right-hand side reads only x[0:NX_READ] (SOC .. position); the rest (elevation, the
+#: speed-loop integrator and the energy accounts) are integrated but never read back in a
+#: stage, so RK4 forms stage states for these first NX_READ entries only.
+NX_READ = 6
 
 STATE_NAMES = (
     "soc", "v_ts_v", "v_tl_v", "motor_current_a", "motor_speed_rad_s", "position_m",

@@ -69,7 +69,9 @@ C_G_HI = 29
 C_G_A0 = 30  # grade at lo, rad, and slope per s or per m
 C_G_SLOPE = 31
 C_G_SIN = 32  # sin of the grade when the segment is flat
-C_TMP = 33  # 12 slots of scratch for the exact cell functions
+C_CV_TS = 33  # -1/2 (d a_ts/dSOC) / a_ts^2 at the step's start (capacitance-change account)
+C_CV_TL = 34
+C_TMP = 35  # 12 slots of scratch for the exact cell functions
 NC = C_TMP + 12
 
 
@@ -160,6 +162,8 @@ def prepare(t, x, u, p, gx, gy, c):
     rts, rtl = _pack_coeffs(ns, npar, c, C_VOC)
     c[C_GTS] = npar / (ns * rts)
     c[C_GTL] = npar / (ns * rtl)
+    c[C_CV_TS] = -0.5 * c[C_DATS] / (c[C_ATS] * c[C_ATS])
+    c[C_CV_TL] = -0.5 * c[C_DATL] / (c[C_ATL] * c[C_ATL])
     r_s = c[C_RS]
     e_th = c[C_VOC] - x[X_VTS] - x[X_VTL]
 
@@ -287,8 +291,8 @@ def dynamics(t, x, c, p, gx, gy, dx, y, write_y, exact):
         b_tl = 1.0 / (c[o + 8] * c[o + 10])
         g_ts = 1.0 / (sr * c[o + 4])
         g_tl = 1.0 / (sr * c[o + 8])
-        da_ts = -sr * c[o + 7] / (c[o + 6] * c[o + 6])
-        da_tl = -sr * c[o + 11] / (c[o + 10] * c[o + 10])
+        cv_ts = -0.5 * (-sr * c[o + 7] / (c[o + 6] * c[o + 6])) / (a_ts * a_ts)
+        cv_tl = -0.5 * (-sr * c[o + 11] / (c[o + 10] * c[o + 10])) / (a_tl * a_tl)
     else:
         ds = s - c[C_S0]
         voc = c[C_VOC] + c[C_DVOC] * ds
@@ -299,8 +303,8 @@ def dynamics(t, x, c, p, gx, gy, dx, y, write_y, exact):
         b_tl = c[C_BTL] + c[C_DBTL] * ds
         g_ts = c[C_GTS]
         g_tl = c[C_GTL]
-        da_ts = c[C_DATS]
-        da_tl = c[C_DATL]
+        cv_ts = c[C_CV_TS]  # an energy account only: its step-start value is enough
+        cv_tl = c[C_CV_TL]
     e_th = voc - vts - vtl
 
     # current loop (motor.current_derivative), motor voltage (eq. 2), converter, pack current
@@ -360,9 +364,8 @@ def dynamics(t, x, c, p, gx, gy, dx, y, write_y, exact):
     dx[X_E_RES] = f_res * v
     dx[X_E_BATT] = r_s * ip * ip + vts * vts * g_ts + vtl * vtl * g_tl
     dx[X_E_CHEM] = voc * ip
-    # C = 1/a, so dC/dt = -(da/dSOC) dSOC/dt / a^2
-    dx[X_E_CVAR] = -0.5 * dsoc * (da_ts * vts * vts / (a_ts * a_ts)
-                                   + da_tl * vtl * vtl / (a_tl * a_tl))
+    # C = 1/a, so 1/2 (dC/dt) V^2 = -1/2 (da/dSOC) dSOC/dt V^2 / a^2
+    dx[X_E_CVAR] = dsoc * (cv_ts * vts * vts + cv_tl * vtl * vtl)
 
     if write_y:
         y[Y_PACK_V] = v_t

@@ -36,6 +36,7 @@ def run_offline(x, p, gx, gy, ct, cv, kind, brake_blend, g, ds, h, nsub, nsteps,
     k4 = np.zeros(NX)
     xs = np.zeros(NX)
     x0 = np.zeros(NX)
+    xr = np.zeros(NX)
     ybuf = np.zeros(NY)
     c = np.zeros(NC)
     if kind == KIND_PACK_CURRENT:
@@ -61,13 +62,15 @@ def run_offline(x, p, gx, gy, ct, cv, kind, brake_blend, g, ds, h, nsub, nsteps,
         if rec:
             rec_left = rec_every
         rec_left -= 1
+        if rec:
+            for j in range(NX):  # the row's state is the pre-step one
+                xr[j] = x[j]
         if rk4_advance(t, h, nsub, x, u, p, gx, gy, c, k1, k2, k3, k4, xs, x0, ybuf,
                        rec) != STEP_OK:
             return rows, i
         if rec:
-            # outputs at t come from the step's first stage; the state row is the pre-step
-            # state, kept in x0
-            fill_trace_row(out, rows, t, x0, u, v_des, ybuf)
+            # outputs at t come from the step's first stage, the state from before it
+            fill_trace_row(out, rows, t, xr, u, v_des, ybuf)
             rows += 1
     t = nsteps * h
     if rows < out.shape[0]:
