@@ -11,7 +11,7 @@ import math
 import numpy as np
 
 from bevhil.config import Config
-from bevhil.integrate.rk4 import STEP_OK, packed_layout, plant_step_packed
+from bevhil.integrate.rk4 import STEP_OK, packed_layout, plant_step_at
 from bevhil.plant import indices as ix
 from bevhil.plant.params import build_params, initial_state, substeps_for
 from bevhil.sim.scenarios import Scenario, get_scenario
@@ -38,6 +38,10 @@ class Plant:
         self._ngrade = int(len(terrain.grade_x))
         lay = packed_layout(self._ngrade)
         self.buf = np.zeros(lay["total"][0])
+        # the step is called with the buffer's address (no array argument, no allocation);
+        # self.buf keeps the memory alive
+        self._nbuf = int(self.buf.shape[0])
+        self._addr = int(self.buf.ctypes.data)
 
         def view(name):
             off, n = lay[name]
@@ -94,7 +98,8 @@ class Plant:
     # ---- stepping ----
     def step(self) -> bool:
         """Advance one step; returns False if the step was rolled back (non-finite state)."""
-        status = plant_step_packed(self.t, self.step_s, self.substeps, self._ngrade, self.buf)
+        status = plant_step_at(self.t, self.step_s, self.substeps, self._ngrade, self._nbuf,
+                               self._addr)
         self.t += self.step_s
         if status != STEP_OK:
             self.nonfinite_steps += 1
