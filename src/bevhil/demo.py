@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bevhil.config import Config, load_config
+from bevhil.config import as_config
 from bevhil.sim.scenarios import get_scenario
 
 log = logging.getLogger(__name__)
@@ -70,7 +70,7 @@ def run_demo(config: str | None = None, scenario: str = "hill-up", *,
     from bevhil.sim.offline import simulate
     from bevhil.testing.harness import PlantHarness
 
-    cfg = load_config(config) if config else Config()
+    cfg = as_config(config)
     sc = get_scenario(scenario, cfg.terrain.grade_index)
     if duration_s is not None:
         sc = dataclasses.replace(sc, duration_s=min(float(duration_s), sc.duration_s))

@@ -33,6 +33,15 @@ def load_config(path: str | os.PathLike) -> Config:
     return config_from_dict(read_toml(path), str(path))
 
 
+def as_config(config: Config | str | os.PathLike | None) -> Config:
+    """A Config as given, loaded from a path, or the defaults (the paper's car) for None."""
+    if config is None:
+        return Config()
+    if isinstance(config, Config):
+        return config
+    return load_config(config)
+
+
 def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> Config:
     """Validate a parsed TOML document (also used by sweeps and tests)."""
     sections = {}

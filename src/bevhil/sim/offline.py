@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bevhil.config import Config, load_config, with_overrides
+from bevhil.config import Config, as_config, with_overrides
 from bevhil.errors import ScenarioError
 from bevhil.plant import indices as ix
 from bevhil.plant.params import build_params, initial_state, substeps_for
@@ -109,12 +109,7 @@ class Trace:
 def prepare(config: Config | str | os.PathLike | None, scenario: str | Scenario,
             grade_index: str | None = None) -> tuple[Config, Scenario]:
     """Resolve config and scenario; apply the scenario's config needs (single cell, limits)."""
-    if config is None:
-        cfg = Config()
-    elif isinstance(config, Config):
-        cfg = config
-    else:
-        cfg = load_config(config)
+    cfg = as_config(config)
     gi = grade_index or cfg.terrain.grade_index
     sc = get_scenario(scenario, gi) if isinstance(scenario, str) else scenario
     over = {}

@@ -26,7 +26,7 @@ from bevhil.canio.bus import BusSettings, open_bus, resolve_bus_settings
 from bevhil.canio.codec import Codec
 from bevhil.canio.dbc import load_and_check
 from bevhil.canio.dbcpath import resolve_dbc_path
-from bevhil.config import Config, load_config, with_overrides
+from bevhil.config import Config, as_config, with_overrides
 from bevhil.errors import BevhilError
 
 log = logging.getLogger(__name__)
@@ -58,12 +58,7 @@ class PlantHarness:
                  channel: str | None = None, record_dir: str | Path | None = None,
                  can_log: str = "can.blf", rate_hz: float | None = None,
                  scenario: str | None = None, grade_index: str | None = None):
-        if config is None:
-            cfg = Config()
-        elif isinstance(config, Config):
-            cfg = config
-        else:
-            cfg = load_config(config)
+        cfg = as_config(config)
         self.cfg = with_overrides(cfg, control={"plant_control_enabled": True})
         if channel is None:
             channel = f"bevhil-test-{_channel_ids.__next__()}" if interface == "virtual" \
