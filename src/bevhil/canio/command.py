@@ -281,8 +281,11 @@ class CommandMonitor:
         self._streak = 0
         self.validator.resync()
         self._set_effective()
-        log.warning("MotorCommand timeout: no valid frame for %.3f s (last at %.6f s, now "
-                    "%.6f s): SafeState", self.timeout_s, self.last_valid_time, now)
+        # before the first command ever, the safe state is the plant's idle state: not a
+        # warning (a silent ECU after commands were flowing is)
+        level = logging.WARNING if self.command is not None else logging.INFO
+        log.log(level, "MotorCommand timeout: no valid frame for %.3f s (last at %.6f s, "
+                "now %.6f s): SafeState", self.timeout_s, self.last_valid_time, now)
 
     # -- frames --------------------------------------------------------------------------
     def on_frame(self, data: bytes | bytearray, dlc: int, now: float) -> Reason:
