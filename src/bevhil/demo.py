@@ -107,7 +107,10 @@ def run_demo(config: str | None = None, scenario: str = "hill-up", *,
         harness.start()
         ecu_bus = harness.open_client_bus()
         start_timeout = 10.0
-    node = EcuNode(cfg, sc, ecu_bus, record_dir=run_dir / "ecu", start_timeout_s=start_timeout)
+    # a plant in another process may be descheduled for a while (a loaded machine, a UML
+    # guest): give it 5 s of silence before the ECU calls it lost, 1 s in one process
+    node = EcuNode(cfg, sc, ecu_bus, record_dir=run_dir / "ecu", start_timeout_s=start_timeout,
+                   lost_timeout_s=5.0 if two_process else 1.0)
     box = {}
     th = threading.Thread(target=lambda: box.setdefault("summary", node.run()),
                           name="bevhil-ecu", daemon=True)
