@@ -32,7 +32,7 @@ from bevhil.plant.battery import cell_params_taylor, pack_current_for_power
 from bevhil.plant.converter import converter_loss, motor_current_window
 from bevhil.plant.indices import *  # noqa: F401,F403  (named indices are the API here)
 from bevhil.plant.motor import terminal_voltage
-from bevhil.plant.tables import interp
+from bevhil.plant.tables import interp, segment
 from bevhil.plant.vehicle import equivalent_inertia, road_forces
 
 # ---- the per-step control sample c ----
@@ -90,14 +90,7 @@ def _grade_segment(q, gx, gy, c):
         c[C_G_A0] = gy[n - 1]
         c[C_G_SLOPE] = 0.0
     else:
-        lo = 0
-        hi = n - 1
-        while hi - lo > 1:
-            mid = (lo + hi) >> 1
-            if gx[mid] <= q:
-                lo = mid
-            else:
-                hi = mid
+        lo = segment(q, gx)
         c[C_G_LO] = gx[lo]
         c[C_G_HI] = gx[lo + 1]
         c[C_G_A0] = gy[lo]

@@ -11,6 +11,20 @@ from bevhil._jit import njit
 
 
 @njit
+def segment(xq, xs):
+    """Largest i with xs[i] <= xq, for xs[0] <= xq < xs[-1] (binary search)."""
+    lo = 0
+    hi = xs.shape[0] - 1
+    while hi - lo > 1:
+        mid = (lo + hi) >> 1
+        if xs[mid] <= xq:
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
+@njit
 def interp(xq, xs, ys):
     """Value of the table (xs, ys) at xq; xs non-decreasing, len >= 1."""
     n = xs.shape[0]
@@ -24,15 +38,7 @@ def interp(xq, xs, ys):
         return ys[0]
     if xq >= xs[n - 1]:
         return ys[n - 1]
-    # largest i with xs[i] <= xq (binary search)
-    lo = 0
-    hi = n - 1
-    while hi - lo > 1:
-        mid = (lo + hi) >> 1
-        if xs[mid] <= xq:
-            lo = mid
-        else:
-            hi = mid
+    lo = segment(xq, xs)
     x0 = xs[lo]
     x1 = xs[lo + 1]
     return ys[lo] + (ys[lo + 1] - ys[lo]) * (xq - x0) / (x1 - x0)

@@ -243,26 +243,30 @@ def cycle_serial(X0, P, G, BLEND, NSUB, gx, gy, ct, cv, h, nsteps, drv_every, qs
                   CY[i])
 
 
+@njit
+def _metrics_row(i, X0, P, G, BLEND, NSUB, TORQUE, gx, gy, ct, cv, h, nsteps, drv_every, qs,
+                 targets, accel_steps, v_grade, v_cap, alpha_max, CY, TA, AC, ST):
+    """Every experiment for row ``i``: drive cycle, acceleration run, steady state."""
+    x = X0[i].copy()
+    cycle_one(x, P[i], G[i], BLEND[i], gx, gy, ct, cv, h, NSUB[i], nsteps, drv_every, qs,
+              CY[i])
+    x = X0[i].copy()
+    accel_one(x, P[i], TORQUE[i], h, NSUB[i], accel_steps, qs, targets, TA[i], AC[i])
+    steady_one(X0[i], P[i], TORQUE[i], v_grade, v_cap, alpha_max, ST[i])
+
+
 @njit(parallel=True)
 def metrics_parallel(X0, P, G, BLEND, NSUB, TORQUE, gx, gy, ct, cv, h, nsteps, drv_every, qs,
                      targets, accel_steps, v_grade, v_cap, alpha_max, CY, TA, AC, ST):
     """All experiments for every row: drive cycle, acceleration run, steady state."""
     for i in prange(P.shape[0]):
-        x = X0[i].copy()
-        cycle_one(x, P[i], G[i], BLEND[i], gx, gy, ct, cv, h, NSUB[i], nsteps, drv_every, qs,
-                  CY[i])
-        x = X0[i].copy()
-        accel_one(x, P[i], TORQUE[i], h, NSUB[i], accel_steps, qs, targets, TA[i], AC[i])
-        steady_one(X0[i], P[i], TORQUE[i], v_grade, v_cap, alpha_max, ST[i])
+        _metrics_row(i, X0, P, G, BLEND, NSUB, TORQUE, gx, gy, ct, cv, h, nsteps, drv_every,
+                     qs, targets, accel_steps, v_grade, v_cap, alpha_max, CY, TA, AC, ST)
 
 
 @njit
 def metrics_serial(X0, P, G, BLEND, NSUB, TORQUE, gx, gy, ct, cv, h, nsteps, drv_every, qs,
                    targets, accel_steps, v_grade, v_cap, alpha_max, CY, TA, AC, ST):
     for i in range(P.shape[0]):
-        x = X0[i].copy()
-        cycle_one(x, P[i], G[i], BLEND[i], gx, gy, ct, cv, h, NSUB[i], nsteps, drv_every, qs,
-                  CY[i])
-        x = X0[i].copy()
-        accel_one(x, P[i], TORQUE[i], h, NSUB[i], accel_steps, qs, targets, TA[i], AC[i])
-        steady_one(X0[i], P[i], TORQUE[i], v_grade, v_cap, alpha_max, ST[i])
+        _metrics_row(i, X0, P, G, BLEND, NSUB, TORQUE, gx, gy, ct, cv, h, nsteps, drv_every,
+                     qs, targets, accel_steps, v_grade, v_cap, alpha_max, CY, TA, AC, ST)
