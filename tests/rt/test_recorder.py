@@ -99,3 +99,84 @@ def test_frame_queue_bounded(tmp_path):
     for _ in range(5):
         rec.frame(can.Message(arbitration_id=1))
     assert rec.dropped_frames == 2
+
+
+# ---- the writer process ----
+_KILL_SELF = r"""
+import os, signal, sys, time
+import can
+from bevhil.rt.recorder import Recorder
+rec = Recorder(sys.argv[1], can_log="can.blf", period_s=1e-3)
+rec.start({})
+t0 = 1.7e9
+for i in range(500):
+    rec.frame(can.Message(timestamp=t0 + i * 1e-3, arbitration_id=0x200 + i % 3,
+                          data=bytes([i % 256] * 8), is_rx=False, channel="vcan0"))
+    rec.trace.cur[rec.trace.n, :] = i
+    rec.trace.commit()
+rec.trace.hand_over()
+rec._push(blocking=True)  # everything is in the pipe: then die without stop()
+print(rec.native_id, flush=True)
+os.kill(os.getpid(), signal.SIGKILL)
+"""
+
+
+def test_a_killed_loop_process_still_gets_complete_files(tmp_path):
+    """SIGKILL of the loop's process: the writer sees its pipe close, writes all it got and
+    closes the files properly (the BLF gets its final header: absolute timestamps)."""
+    import os
+    import subprocess
+    import sys
+    import time
+
+    run = tmp_path / "k"
+    proc = subprocess.run([sys.executable, "-c", _KILL_SELF, str(run)], capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == -9, proc.stderr
+    writer = int(proc.stdout.split()[0])
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        try:
+            os.kill(writer, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.05)
+    else:
+        pytest.fail("the writer process did not finish after its loop process died")
+    msgs = list(can.LogReader(str(run / "can.blf")))
+    assert len(msgs) == 500
+    assert msgs[0].timestamp == pytest.approx(1.7e9, abs=1e-3)
+    assert [m.data[0] for m in msgs] == [i % 256 for i in range(500)]
+    rows = list(csv.reader(open(run / "trace.csv")))
+    assert rows[0] == list(TRACE_COLUMNS) and len(rows) == 501 and rows[-1][0] == "499"
+
+
+def test_a_killed_writer_stops_recording_and_is_reported(tmp_path):
+    """The writer dies mid-run: frame() keeps returning at once, the frames are counted as
+    dropped, stop() names the problem in meta.json, and nothing raises into the loop."""
+    import os
+    import signal
+    import time
+
+    rec = Recorder(tmp_path / "w", can_log="can.log", period_s=1e-3, push_interval_s=0.0)
+    rec.start({})
+    rec.frame(can.Message(arbitration_id=1, timestamp=1.0))
+    rec.tick(0.0)
+    os.kill(rec.native_id, signal.SIGKILL)
+    rec._proc.wait(10)
+    for i in range(50):
+        rec.frame(can.Message(arbitration_id=2, timestamp=2.0 + i))
+        rec.tick(0.001 * (i + 1))
+        time.sleep(0.001)
+    rec.stop()
+    meta = json.loads((tmp_path / "w" / "meta.json").read_text())["recording"]
+    assert meta["writer_error"]
+    # the first frame after the kill went into the buffer and was lost with the pipe; the
+    # other 49 were refused at once
+    assert rec.frames_queued == 2 and meta["dropped_frames"] == 50
+
+
+def test_writer_start_failure_is_raised_with_its_reason(tmp_path):
+    rec = Recorder(tmp_path / "s", can_log="can.nosuchformat")
+    with pytest.raises(OSError, match="writer process could not open .*nosuchformat"):
+        rec.start({})

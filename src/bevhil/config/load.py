@@ -28,9 +28,32 @@ def read_toml(path: str | os.PathLike) -> dict[str, Any]:
         raise ConfigError(f"{source}: expected valid TOML, but got: {exc}") from None
 
 
+_LOADED: dict[tuple[str, str], tuple[tuple[int, int, int], Config]] = {}
+
+
 def load_config(path: str | os.PathLike) -> Config:
-    """Read and validate ``path``. Raises ConfigError with one line naming file and key."""
-    return config_from_dict(read_toml(path), str(path))
+    """Read and validate ``path``. Raises ConfigError with one line naming file and key.
+
+    A file already loaded and unchanged since (same inode, size and mtime) is not parsed
+    again: Configs are frozen, so the same object is returned (repeated ``simulate`` calls
+    and sweeps stop paying for the TOML parser)."""
+    source = str(path)
+    try:
+        st = os.stat(path)
+        stamp = (st.st_ino, st.st_size, st.st_mtime_ns)
+        key = (source, os.path.realpath(path))
+    except OSError:
+        stamp = key = None  # read_toml names the problem
+    if key is not None:
+        hit = _LOADED.get(key)
+        if hit is not None and hit[0] == stamp:
+            return hit[1]
+    cfg = config_from_dict(read_toml(path), source)
+    if key is not None:
+        if len(_LOADED) > 64:
+            _LOADED.clear()
+        _LOADED[key] = (stamp, cfg)
+    return cfg
 
 
 def as_config(config: Config | str | os.PathLike | None) -> Config:

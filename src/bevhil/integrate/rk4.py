@@ -2,10 +2,11 @@
 
 Each (sub)step takes the control sample (:func:`~bevhil.plant.model.prepare`) at its start
 and holds it over its four stages. ``work`` is a preallocated ``(6, NX)`` float64 array:
-rows 0-3 hold k1..k4, row 4 the stage state, row 5 the state at the start of the step (for
-the roll-back guard). ``c`` is the control-sample buffer (NC), ``y`` the outputs (NY).
-Hot loops pass the rows as separate vectors (:func:`rk4_advance`) so they create no array
-views (each view costs reference-count traffic).
+rows 0-3 hold k1..k4 (k1 ends as the step's weighted increment), row 4 is spare (stage
+states live in registers), row 5 the state at the start of the step (for the roll-back
+guard). ``c`` is the control-sample buffer (NC), ``y`` the outputs (NY). Hot loops pass the
+rows as separate vectors (:func:`rk4_advance`), or raw pointers (bevhil._raw), so they make
+no array views and no reference-count traffic.
 """
 
 from __future__ import annotations
@@ -15,10 +16,12 @@ import math
 import numpy as np
 
 from bevhil._jit import njit
-from bevhil.plant.indices import FLAG_NONFINITE, NX, NX_READ, NY, X_IM, X_SOC, Y_FLAGS
+from bevhil.plant.indices import (
+    FLAG_NONFINITE, NX, NY, X_IM, X_OMEGA, X_POS, X_SOC, X_VTL, X_VTS, Y_FLAGS,
+)
 from bevhil.plant.indices import NP as NP_
 from bevhil.plant.indices import NU as NU_
-from bevhil.plant.model import C_IREF, NC, dynamics, prepare
+from bevhil.plant.model import C_IREF, NC, dynamics, dynamics_at, prepare
 
 STEP_OK = 0
 STEP_NONFINITE = 1  # the step produced a non-finite state; it was rolled back
@@ -30,46 +33,50 @@ def make_buffers() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 @njit(inline="always")
-def rk4_substep(t, h, x, u, p, gx, gy, c, k1, k2, k3, k4, xs, y, write_y, quasi_static):
+def rk4_substep(t, h, x, u, p, gx, gy, c, k1, k2, k3, k4, y, write_y, quasi_static):
     """One RK4 step of size ``h`` (s) from ``t``; ``x`` advanced in place. Returns False,
     leaving ``x`` unchanged, if a stage gave a non-finite derivative.
 
-    ``k1``..``k4``, ``xs`` are scratch vectors (NX); stage states are formed for the
-    ``NX_READ`` entries the right-hand side reads. With ``write_y`` the outputs at ``t``
-    (the first stage) are written into ``y``. With ``quasi_static`` the current loop is
-    taken as settled (I = I_ref, so I' = 0 over the step): the sweeps' fast option, which
-    needs no substeps for the 1 ms current loop (docs/sweep.md gives its error).
+    ``k1``..``k4`` are scratch vectors (NX). The stage states of the ``NX_READ`` entries the
+    right-hand side reads are formed in registers (``dynamics_at``). With ``write_y`` the
+    outputs at ``t`` (the first stage) are written into ``y``. With ``quasi_static`` the
+    current loop is taken as settled (I = I_ref, so I' = 0 over the step): the sweeps' fast
+    option, which needs no substeps for the 1 ms current loop (docs/sweep.md gives its error).
     """
     prepare(t, x, u, p, gx, gy, c)
     if quasi_static:
         x[X_IM] = c[C_IREF]
-    dynamics(t, x, c, p, gx, gy, k1, y, write_y, False)
-    for i in range(NX_READ):
-        xs[i] = x[i] + 0.5 * h * k1[i]
-    dynamics(t + 0.5 * h, xs, c, p, gx, gy, k2, y, False, False)
-    for i in range(NX_READ):
-        xs[i] = x[i] + 0.5 * h * k2[i]
-    dynamics(t + 0.5 * h, xs, c, p, gx, gy, k3, y, False, False)
-    for i in range(NX_READ):
-        xs[i] = x[i] + h * k3[i]
-    dynamics(t + h, xs, c, p, gx, gy, k4, y, False, False)
-    total = 0.0
-    for i in range(NX):
-        total += k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]
-    if not math.isfinite(total):  # NaN or inf in any stage: leave x as it was
+    s0, v0, l0, i0, w0, q0 = x[X_SOC], x[X_VTS], x[X_VTL], x[X_IM], x[X_OMEGA], x[X_POS]
+    hh = 0.5 * h
+    ds, dv, dl, di, dw, dq = dynamics_at(t, s0, v0, l0, i0, w0, q0, c, p, gx, gy, k1, y,
+                                         write_y, False)
+    ds, dv, dl, di, dw, dq = dynamics_at(
+        t + hh, s0 + hh * ds, v0 + hh * dv, l0 + hh * dl, i0 + hh * di, w0 + hh * dw,
+        q0 + hh * dq, c, p, gx, gy, k2, y, False, False)
+    ds, dv, dl, di, dw, dq = dynamics_at(
+        t + hh, s0 + hh * ds, v0 + hh * dv, l0 + hh * dl, i0 + hh * di, w0 + hh * dw,
+        q0 + hh * dq, c, p, gx, gy, k3, y, False, False)
+    dynamics_at(t + h, s0 + h * ds, v0 + h * dv, l0 + h * dl, i0 + h * di, w0 + h * dw,
+                q0 + h * dq, c, p, gx, gy, k4, y, False, False)
+    finite = True
+    for i in range(NX):  # the increment into k1; an OR-reduction, no serial sum
+        d = k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]
+        k1[i] = d
+        finite &= math.isfinite(d)
+    if not finite:  # NaN or inf in any stage: leave x as it was
         return False
     for i in range(NX):
-        x[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+        x[i] += h / 6.0 * k1[i]
     return True
 
 
-@njit
-def rk4_advance(t, h, nsub, x, u, p, gx, gy, c, k1, k2, k3, k4, xs, x0, y, write_y,
+@njit(inline="always")
+def rk4_advance(t, h, nsub, x, u, p, gx, gy, c, k1, k2, k3, k4, x0, y, write_y,
                 quasi_static=False):
     """Advance ``x`` by ``h`` seconds in ``nsub`` equal RK4 substeps, in place.
 
-    ``k1``..``k4``, ``xs``, ``x0`` are scratch vectors (NX), passed separately so a hot loop
-    makes no array views. Guards: SOC is clamped to [0, 1]; if a stage gives a non-finite
+    ``k1``..``k4``, ``x0`` are scratch vectors (NX), passed separately so a hot loop makes
+    no array views. Guards: SOC is clamped to [0, 1]; if a stage gives a non-finite
     derivative the step is not taken (with substeps, rolled back to its start, kept in
     ``x0``) and ``STEP_NONFINITE`` is returned (the caller goes to its safe state);
     otherwise ``STEP_OK``. With ``write_y``,
@@ -80,7 +87,7 @@ def rk4_advance(t, h, nsub, x, u, p, gx, gy, c, k1, k2, k3, k4, xs, x0, y, write
             x0[i] = x[i]
     hs = h / nsub
     for j in range(nsub):
-        if not rk4_substep(t + j * hs, hs, x, u, p, gx, gy, c, k1, k2, k3, k4, xs, y,
+        if not rk4_substep(t + j * hs, hs, x, u, p, gx, gy, c, k1, k2, k3, k4, y,
                            write_y and j == 0, quasi_static):
             if j > 0:
                 for m in range(NX):
@@ -97,7 +104,7 @@ def rk4_advance(t, h, nsub, x, u, p, gx, gy, c, k1, k2, k3, k4, xs, x0, y, write
 def rk4_step(t, h, nsub, x, u, p, gx, gy, c, work, y, write_y, quasi_static=False):
     """:func:`rk4_advance` with the scratch vectors as the rows of ``work`` (6, NX)."""
     return rk4_advance(t, h, nsub, x, u, p, gx, gy, c, work[0], work[1], work[2], work[3],
-                       work[4], work[5], y, write_y, quasi_static)
+                       work[5], y, write_y, quasi_static)
 
 
 @njit

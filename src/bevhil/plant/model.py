@@ -27,12 +27,17 @@ from __future__ import annotations
 
 import math
 
-from bevhil._jit import njit
-from bevhil.plant.battery import cell_params_taylor, pack_current_for_power
+from numba import types
+from numba.extending import overload
+
+from bevhil._jit import JIT_OPTIONS, njit
+from bevhil.plant.battery import (
+    EXP_CACHE_N, cell_params_cached, cell_params_taylor, pack_current_for_power,
+)
 from bevhil.plant.converter import converter_loss, motor_current_window
 from bevhil.plant.indices import *  # noqa: F401,F403  (named indices are the API here)
 from bevhil.plant.motor import terminal_voltage
-from bevhil.plant.tables import interp, segment
+from bevhil.plant.tables import interp_n, segment_n
 from bevhil.plant.vehicle import equivalent_inertia, road_forces
 
 # ---- the per-step control sample c ----
@@ -71,14 +76,41 @@ C_G_SLOPE = 31
 C_G_SIN = 32  # sin of the grade when the segment is flat
 C_CV_TS = 33  # -1/2 (d a_ts/dSOC) / a_ts^2 at the step's start (capacitance-change account)
 C_CV_TL = 34
-C_TMP = 35  # 12 slots of scratch for the exact cell functions
+C_G_N = 35  # terrain-table length, set by kernels that pass the table as pointers
+C_EXP = 36  # the cell exponentials carried between steps (battery.cell_params_cached)
+C_TMP = C_EXP + EXP_CACHE_N  # 12 slots of scratch for the exact cell functions
 NC = C_TMP + 12
+
+
+def grade_len(gx, c):  # pragma: no cover - replaced by the overload in compiled code
+    """Number of terrain-table points: ``len(gx)`` for an array, ``c[C_G_N]`` for a pointer."""
+    return len(gx)
+
+
+@overload(grade_len, jit_options=JIT_OPTIONS)
+def _grade_len(gx, c):
+    if isinstance(gx, types.Array):
+        return lambda gx, c: gx.shape[0]
+    return lambda gx, c: int(c[C_G_N])
+
+
+def forget_terrain(c) -> None:
+    """Drop the terrain segment cached in ``c``: call after changing a table in place."""
+    c[C_G_LO] = 0.0
+    c[C_G_HI] = 0.0
 
 
 @njit
 def _grade_segment(q, gx, gy, c):
-    """Cache the table segment holding ``q`` so stages inside it skip the lookup."""
-    n = gx.shape[0]
+    """Cache the table segment holding ``q`` in ``c`` so stages inside it skip the lookup.
+
+    The cache is kept across steps: a step that starts in the segment already cached
+    (``lo <= q < hi``; a zeroed ``c`` caches nothing) looks nothing up. Whoever changes the
+    table in place calls :func:`forget_terrain`.
+    """
+    if c[C_G_LO] <= q < c[C_G_HI]:
+        return
+    n = grade_len(gx, c)
     if n == 1 or q < gx[0]:
         c[C_G_LO] = -math.inf
         c[C_G_HI] = gx[0] if n > 1 else math.inf
@@ -90,7 +122,7 @@ def _grade_segment(q, gx, gy, c):
         c[C_G_A0] = gy[n - 1]
         c[C_G_SLOPE] = 0.0
     else:
-        lo = segment(q, gx)
+        lo = segment_n(q, gx, n)
         c[C_G_LO] = gx[lo]
         c[C_G_HI] = gx[lo + 1]
         c[C_G_A0] = gy[lo]
@@ -112,36 +144,42 @@ def grade_at(q, gx, gy, c):
             return c[C_G_A0], c[C_G_SIN]
         a = c[C_G_A0] + c[C_G_SLOPE] * (q - c[C_G_LO])
         return a, math.sin(a)
-    a = interp(q, gx, gy)
+    a = interp_n(q, gx, gy, grade_len(gx, c))
     return a, math.sin(a)
 
 
 @njit
 def _pack_coeffs(ns, npar, c, base):
-    """Pack-scaled coefficients (value, d/dSOC) from the cell functions in ``c[C_TMP:]``."""
+    """Pack-scaled coefficients (value, d/dSOC) from the cell functions in ``c[C_TMP:]``.
+
+    Returns ``(1/R_ts, 1/R_tl)`` of the cell. Four reciprocals serve all twelve values."""
     o = C_TMP
     voc, dvoc, rs, drs, rts, drts, cts, dcts, rtl, drtl, ctl, dctl = (
         c[o], c[o + 1], c[o + 2], c[o + 3], c[o + 4], c[o + 5], c[o + 6], c[o + 7], c[o + 8],
         c[o + 9], c[o + 10], c[o + 11])
     sr = ns / npar
+    g_ts = 1.0 / rts
+    g_tl = 1.0 / rtl
+    e_ts = 1.0 / cts
+    e_tl = 1.0 / ctl
     c[base + 0] = ns * voc
     c[base + 1] = ns * dvoc
     c[base + 2] = sr * rs
     c[base + 3] = sr * drs
-    c[base + 4] = sr / cts
-    c[base + 5] = -sr * dcts / (cts * cts)
-    tau = rts * cts
-    c[base + 6] = 1.0 / tau
-    c[base + 7] = -(drts * cts + rts * dcts) / (tau * tau)
-    c[base + 8] = sr / ctl
-    c[base + 9] = -sr * dctl / (ctl * ctl)
-    tau = rtl * ctl
-    c[base + 10] = 1.0 / tau
-    c[base + 11] = -(drtl * ctl + rtl * dctl) / (tau * tau)
-    return rts, rtl
+    c[base + 4] = sr * e_ts
+    c[base + 5] = -sr * dcts * (e_ts * e_ts)
+    b = g_ts * e_ts  # 1 / (R_ts C_ts)
+    c[base + 6] = b
+    c[base + 7] = -(drts * cts + rts * dcts) * (b * b)
+    c[base + 8] = sr * e_tl
+    c[base + 9] = -sr * dctl * (e_tl * e_tl)
+    b = g_tl * e_tl
+    c[base + 10] = b
+    c[base + 11] = -(drtl * ctl + rtl * dctl) * (b * b)
+    return g_ts, g_tl, dcts, dctl
 
 
-@njit
+@njit(inline="always")
 def prepare(t, x, u, p, gx, gy, c):
     """The per-step control sample (limits, current reference, cell coefficients) into ``c``."""
     flags = 0
@@ -151,17 +189,20 @@ def prepare(t, x, u, p, gx, gy, c):
     soc = x[X_SOC]
     s = min(max(soc, 0.0), 1.0)
     c[C_S0] = s
-    cell_params_taylor(s, c, C_TMP)
-    rts, rtl = _pack_coeffs(ns, npar, c, C_VOC)
-    c[C_GTS] = npar / (ns * rts)
-    c[C_GTL] = npar / (ns * rtl)
-    c[C_CV_TS] = -0.5 * c[C_DATS] / (c[C_ATS] * c[C_ATS])
-    c[C_CV_TL] = -0.5 * c[C_DATL] / (c[C_ATL] * c[C_ATL])
+    cell_params_cached(s, c, C_TMP, c, C_EXP)
+    g_ts, g_tl, dcts, dctl = _pack_coeffs(ns, npar, c, C_VOC)
+    inv_sr = npar / ns
+    c[C_GTS] = inv_sr * g_ts
+    c[C_GTL] = inv_sr * g_tl
+    # -1/2 (da/dSOC) / a^2 with a = sr / C: = 1/2 (dC/dSOC) / sr
+    c[C_CV_TS] = 0.5 * dcts * inv_sr
+    c[C_CV_TL] = 0.5 * dctl * inv_sr
     r_s = c[C_RS]
+    inv_rs = 1.0 / r_s
     e_th = c[C_VOC] - x[X_VTS] - x[X_VTL]
 
     # 1. pack current window
-    i_hi = e_th / (2.0 * r_s)
+    i_hi = 0.5 * e_th * inv_rs
     i_lo = -math.inf
     if soc <= p[P_SOC_MIN]:
         i_hi = 0.0
@@ -170,8 +211,8 @@ def prepare(t, x, u, p, gx, gy, c):
         i_lo = 0.0
         flags |= FLAG_SOC_HIGH
     if limits:
-        v_i_hi = (e_th - ns * p[P_VCELL_MIN]) / r_s
-        v_i_lo = (e_th - ns * p[P_VCELL_MAX]) / r_s
+        v_i_hi = (e_th - ns * p[P_VCELL_MIN]) * inv_rs
+        v_i_lo = (e_th - ns * p[P_VCELL_MAX]) * inv_rs
         rate_hi = min(p[P_IDIS_MAX], p[P_CONV_IMAX])
         rate_lo = -min(p[P_ICHG_MAX], p[P_CONV_IMAX])
         if v_i_hi < min(i_hi, rate_hi):
@@ -249,16 +290,19 @@ def prepare(t, x, u, p, gx, gy, c):
 def dynamics(t, x, c, p, gx, gy, dx, y, write_y, exact):
     """Derivatives of ``x`` into ``dx`` at time ``t`` (s) for the held sample ``c``.
 
-    With ``write_y`` also the outputs into ``y``. No allocation. Every input is read into a
-    local before the first store, so the compiler keeps them in registers.
+    With ``write_y`` also the outputs into ``y``. No allocation. Returns the derivatives of
+    the ``NX_READ`` states the right-hand side reads (what :func:`dynamics_at` returns).
     """
+    return dynamics_at(t, x[X_SOC], x[X_VTS], x[X_VTL], x[X_IM], x[X_OMEGA], x[X_POS], c, p,
+                       gx, gy, dx, y, write_y, exact)
+
+
+@njit(inline="always")
+def dynamics_at(t, soc, vts, vtl, im, omega, pos, c, p, gx, gy, dx, y, write_y, exact):
+    """:func:`dynamics` at the read states given as scalars (SOC, V_ts, V_tl, I, omega,
+    position): RK4 forms its stage states in registers instead of memory. Returns
+    ``(dSOC, dV_ts, dV_tl, dI, domega, v)``, also written into ``dx`` with the rest."""
     ns = p[P_NS]
-    soc = x[X_SOC]
-    vts = x[X_VTS]
-    vtl = x[X_VTL]
-    im = x[X_IM]
-    omega = x[X_OMEGA]
-    pos = x[X_POS]
     k = p[P_K]
     ra = p[P_RA]
     la = p[P_LA]
@@ -342,11 +386,14 @@ def dynamics(t, x, c, p, gx, gy, dx, y, write_y, exact):
     inv_jeq = c[C_INV_JEQ]
     dz = c[C_DZ]
 
+    dvts = a_ts * ip - b_ts * vts
+    dvtl = a_tl * ip - b_tl * vtl
+    domega = (k * im - tau_load) * inv_jeq
     dx[X_SOC] = dsoc
-    dx[X_VTS] = a_ts * ip - b_ts * vts
-    dx[X_VTL] = a_tl * ip - b_tl * vtl
+    dx[X_VTS] = dvts
+    dx[X_VTL] = dvtl
     dx[X_IM] = di
-    dx[X_OMEGA] = (k * im - tau_load) * inv_jeq
+    dx[X_OMEGA] = domega
     dx[X_POS] = v
     dx[X_ELEV] = v * sin_a
     dx[X_ZSPD] = dz
@@ -379,6 +426,7 @@ def dynamics(t, x, c, p, gx, gy, dx, y, write_y, exact):
         y[Y_VCELL] = v_t / ns
         y[Y_P_CONV] = p_conv
         y[Y_E_CAP] = 0.5 * (vts * vts / a_ts + vtl * vtl / a_tl)
+    return dsoc, dvts, dvtl, di, domega, v
 
 
 @njit

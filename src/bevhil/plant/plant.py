@@ -13,6 +13,7 @@ import numpy as np
 from bevhil.config import Config
 from bevhil.integrate.rk4 import STEP_OK, packed_layout, plant_step_at
 from bevhil.plant import indices as ix
+from bevhil.plant.model import forget_terrain
 from bevhil.plant.params import build_params, initial_state, substeps_for
 from bevhil.sim.scenarios import Scenario, get_scenario
 
@@ -87,12 +88,14 @@ class Plant:
         ECU meets the hill when the offline run does). No effect on distance tables."""
         if self.p[ix.P_GRADE_BY_DIST] < 0.5:
             self.gx[:] = self.terrain.grade_x + self.t
+            forget_terrain(self.c)
 
     def reset(self) -> None:
         """Back to the initial state at t = 0 (config's initial SOC, at rest)."""
         self.x[:] = initial_state(self.cfg)
         self.t = 0.0
         self.gx[:] = self.terrain.grade_x
+        forget_terrain(self.c)
         self.refresh()
 
     # ---- stepping ----

@@ -13,8 +13,14 @@ from bevhil._jit import njit
 @njit
 def segment(xq, xs):
     """Largest i with xs[i] <= xq, for xs[0] <= xq < xs[-1] (binary search)."""
+    return segment_n(xq, xs, xs.shape[0])
+
+
+@njit
+def segment_n(xq, xs, n):
+    """:func:`segment` on the first ``n`` entries of ``xs`` (an array or a pointer)."""
     lo = 0
-    hi = xs.shape[0] - 1
+    hi = n - 1
     while hi - lo > 1:
         mid = (lo + hi) >> 1
         if xs[mid] <= xq:
@@ -27,7 +33,12 @@ def segment(xq, xs):
 @njit
 def interp(xq, xs, ys):
     """Value of the table (xs, ys) at xq; xs non-decreasing, len >= 1."""
-    n = xs.shape[0]
+    return interp_n(xq, xs, ys, xs.shape[0])
+
+
+@njit
+def interp_n(xq, xs, ys, n):
+    """:func:`interp` on the first ``n`` entries of ``xs``, ``ys`` (arrays or pointers)."""
     if n == 1 or xq <= xs[0]:
         if n > 1 and xq == xs[0]:
             # right-continuous at a leading step
@@ -38,7 +49,7 @@ def interp(xq, xs, ys):
         return ys[0]
     if xq >= xs[n - 1]:
         return ys[n - 1]
-    lo = segment(xq, xs)
+    lo = segment_n(xq, xs, n)
     x0 = xs[lo]
     x1 = xs[lo + 1]
     return ys[lo] + (ys[lo + 1] - ys[lo]) * (xq - x0) / (x1 - x0)

@@ -72,8 +72,7 @@ from bevhil.config import Config
 from bevhil.plant import indices as ix
 from bevhil.plant.plant import Plant
 from bevhil.rt.clock import MonotonicClock
-from bevhil.rt.realtime import (RealtimeRequest, RealtimeResult, apply_realtime, restore,
-                                set_thread_fifo)
+from bevhil.rt.realtime import RealtimeRequest, RealtimeResult, apply_realtime, restore
 from bevhil.rt.schedule import Scheduler
 from bevhil.rt.sdnotify import LoopStatus, Notifier, WatchdogPinger
 from bevhil.sim.trace import NCOL, fill_trace_row
@@ -350,10 +349,17 @@ class HilLoop:
         self.rt = apply_realtime(self.realtime_request)
         res.realtime = self.rt.to_dict()
         rec = self.recorder
-        if self.rt.scheduler == "SCHED_FIFO" and rec is not None and rec.native_id:
-            wp = max(1, self.rt.fifo_priority - 10)
-            if set_thread_fifo(rec.native_id, wp, "recorder writer thread"):
-                res.realtime["writer_fifo_priority"] = wp
+        if rec is not None and rec.native_id and self.realtime_request.cpus:
+            # the writer process keeps normal scheduling (a 1 MiB pipe buffers seconds of
+            # frames) and stays off the loop's CPUs when there are others
+            others = set(os.sched_getaffinity(rec.native_id)) - set(self.rt.cpus)
+            if others:
+                try:
+                    os.sched_setaffinity(rec.native_id, others)
+                    res.realtime["writer_cpus"] = sorted(others)
+                except OSError as exc:
+                    log.warning("recorder writer process: CPU affinity %s: %s",
+                                sorted(others), exc)
         if self.recorder is not None:
             self.recorder.write_meta({"realtime": res.realtime})
         self._pinger = WatchdogPinger(self.notifier)

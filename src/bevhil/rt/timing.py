@@ -3,9 +3,9 @@
 The loop writes one row per executed cycle into the current chunk of a :class:`RowBuffer`
 (a ``(rows, ncols)`` float64 array taken from a pool allocated at start-up): element
 stores only, no list growth, no array allocation in the hot path. A full chunk (or a
-partial one at each flush interval) is handed to the recorder's writer thread, which
-writes it and gives the array back to the pool. If the pool is empty (the writer fell
-behind) the rows are dropped and counted in :attr:`RowBuffer.dropped_rows`; the loop never
+partial one at each flush interval) is handed to the recorder, which copies it for its
+writer process and gives the array back to the pool. If the pool is empty (a consumer
+fell behind) the rows are dropped and counted in :attr:`RowBuffer.dropped_rows`; the loop never
 waits for the disk.
 
 ``timing.bin`` (little-endian):

@@ -5,12 +5,13 @@ from __future__ import annotations
 import numpy as np
 
 from bevhil._jit import njit
+from bevhil._raw import f64_ptr_at
 from bevhil.integrate.rk4 import STEP_OK, rk4_advance
 from bevhil.plant.indices import (
     MODE_PACK_CURRENT, MODE_TORQUE, NU, NX, NY, P_GEAR, P_RADIUS, U_BRAKE_BLEND, U_GRADE,
     U_MODE, U_PACK_CURRENT, U_TORQUE, X_OMEGA,
 )
-from bevhil.plant.model import NC, dynamics, prepare
+from bevhil.plant.model import C_G_N, NC, dynamics, prepare
 from bevhil.plant.tables import interp
 from bevhil.sim.driver import driver_update
 from bevhil.sim.scenarios import KIND_PACK_CURRENT
@@ -22,23 +23,51 @@ def run_offline(x, p, gx, gy, ct, cv, kind, brake_blend, g, ds, h, nsub, nsteps,
                 drv_every, rec_every, out):
     """Run ``nsteps`` RK4 steps of ``h`` s from t = 0, in place on ``x``.
 
-    The driver (speed cycle, ``kind`` 0) or the current demand (``kind`` 1) is sampled every
+    Every array is C-contiguous float64 (``simulate`` makes sure). The driver (speed cycle, ``kind`` 0) or the current demand (``kind`` 1) is sampled every
     ``drv_every`` steps and held; a trace row is written every ``rec_every`` steps and at the
     end into ``out`` (rows x NCOL). Returns ``(rows written, steps done)``; fewer steps than
     asked means a non-finite state stopped the run (rolled back to the last good state).
+
+    The loop runs on raw pointers (bevhil._raw: no reference counting per step) into one
+    block this function owns; ``x`` and the driver state ``ds`` are copied back at the end.
     """
-    u = np.zeros(NU)
+    # one block for every vector the loop touches: fixed, short distances between them (no
+    # 4 KiB aliasing between separately allocated arrays), copied in and out around the loop
+    ng = gx.shape[0]
+    o_c = NU + 6 * NX + NY  # u, k1..k4, x0, xr, y, c, then copies of x, p, g, ds, gx, gy
+    o_x = o_c + NC
+    o_p = o_x + NX
+    o_g = o_p + p.shape[0]
+    o_ds = o_g + g.shape[0]
+    o_gx = o_ds + ds.shape[0]
+    o_gy = o_gx + ng
+    block = np.zeros(o_gy + ng)
+    block[o_x:o_x + NX] = x
+    block[o_p:o_g] = p
+    block[o_g:o_ds] = g
+    block[o_ds:o_gx] = ds
+    block[o_gx:o_gy] = gx
+    block[o_gy:] = gy
+    c = f64_ptr_at(block, o_c)
+    c[C_G_N] = ng
+    res = _run(f64_ptr_at(block, o_x), f64_ptr_at(block, o_p), f64_ptr_at(block, o_gx),
+               f64_ptr_at(block, o_gy), ct, cv, kind, brake_blend, f64_ptr_at(block, o_g),
+               f64_ptr_at(block, o_ds), h, nsub, nsteps, drv_every, rec_every, out,
+               f64_ptr_at(block, 0), f64_ptr_at(block, NU), f64_ptr_at(block, NU + NX),
+               f64_ptr_at(block, NU + 2 * NX), f64_ptr_at(block, NU + 3 * NX),
+               f64_ptr_at(block, NU + 4 * NX), f64_ptr_at(block, NU + 5 * NX),
+               f64_ptr_at(block, NU + 6 * NX), c)
+    x[:] = block[o_x:o_x + NX]  # the block is alive (used) until here
+    ds[:] = block[o_ds:o_gx]
+    return res
+
+
+@njit
+def _run(x, p, gx, gy, ct, cv, kind, brake_blend, g, ds, h, nsub, nsteps, drv_every,
+         rec_every, out, u, k1, k2, k3, k4, x0, xr, ybuf, c):
+    """:func:`run_offline`'s loop; every vector is a float64 pointer (``u`` to ``c`` zeroed)."""
     u[U_GRADE] = np.nan
     u[U_BRAKE_BLEND] = brake_blend
-    k1 = np.zeros(NX)
-    k2 = np.zeros(NX)
-    k3 = np.zeros(NX)
-    k4 = np.zeros(NX)
-    xs = np.zeros(NX)
-    x0 = np.zeros(NX)
-    xr = np.zeros(NX)
-    ybuf = np.zeros(NY)
-    c = np.zeros(NC)
     if kind == KIND_PACK_CURRENT:
         u[U_MODE] = MODE_PACK_CURRENT
     else:
@@ -65,7 +94,7 @@ def run_offline(x, p, gx, gy, ct, cv, kind, brake_blend, g, ds, h, nsub, nsteps,
         if rec:
             for j in range(NX):  # the row's state is the pre-step one
                 xr[j] = x[j]
-        if rk4_advance(t, h, nsub, x, u, p, gx, gy, c, k1, k2, k3, k4, xs, x0, ybuf,
+        if rk4_advance(t, h, nsub, x, u, p, gx, gy, c, k1, k2, k3, k4, x0, ybuf,
                        rec) != STEP_OK:
             return rows, i
         if rec:

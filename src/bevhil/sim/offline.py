@@ -150,10 +150,13 @@ def simulate(config: Config | str | os.PathLike | None = None, scenario: str | S
     x = initial_state(cfg, initial_soc)
     ds = np.zeros(NS)
     nrows = (nsteps + rec_every - 1) // rec_every + 1
-    out = np.zeros((nrows, NCOL))
+    out = np.empty((nrows, NCOL))  # every row handed back is written
     blend = 1.0 if cfg.vehicle.friction_brake else 0.0
     t0 = time.perf_counter()
-    rows, done = run_offline(x, p, sc.grade_x, sc.grade_rad, sc.cycle_t, sc.cycle_v, sc.kind,
-                             blend, g, ds, h, nsub, nsteps, drv_every, rec_every, out)
+    f64 = np.ascontiguousarray  # the kernel runs on raw pointers: C-contiguous float64 only
+    gx, gy = f64(sc.grade_x, dtype=np.float64), f64(sc.grade_rad, dtype=np.float64)
+    ct, cv = f64(sc.cycle_t, dtype=np.float64), f64(sc.cycle_v, dtype=np.float64)
+    rows, done = run_offline(x, p, gx, gy, ct, cv, sc.kind, blend, g, ds, h, nsub, nsteps,
+                             drv_every, rec_every, out)
     wall = time.perf_counter() - t0
     return Trace(out[:rows], cfg, sc, h, nsub, wall, p, completed=(done == nsteps))
