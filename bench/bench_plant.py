@@ -7,7 +7,9 @@
     compiled right-hand side (``model.prepare`` once per 10 ms driver period, then
     ``model.dynamics(exact=True)`` in a small njit wrapper) and with the pure-Python reference
     of tests/sim/test_reference_solve_ivp.py. Both integrate segment by segment over each
-    driver period with the torque request (and the grade) held, the PID in between.
+    driver period with the torque request (and the grade) held, the PID in between. bevhil
+    is timed as the best of at least 7 calls and 4 s of calls (the median is printed too):
+    on this shared VM a core's speed changes for seconds at a time.
 (b) one plant step called from Python as the real-time loop does (``Plant(cfg, 1e-3).step()``):
     median / p99 over 100k individually timed calls, and allocation per step (tracemalloc
     snapshot diff and numba's NRT allocation counters over 10k steps).
@@ -131,13 +133,25 @@ def bench_offline(quick: bool) -> dict:
     kernel = []
     total = []
     tr = None
-    for _ in range(n_bev):
+    # best of at least n_bev runs and at least `window` seconds: on this shared VM the
+    # speed of a core changes for seconds at a time (neighbours), and 7 runs take 50 ms
+    window = 1.0 if quick else 4.0
+    t_start = time.perf_counter()
+    while len(total) < n_bev or time.perf_counter() - t_start < window:
         t0 = time.perf_counter()
         tr = bevhil.simulate(PAPER, "hill-up", step_s=1e-3)
         total.append(time.perf_counter() - t0)
         kernel.append(tr.wall_s)
+    n_bev = len(total)
     bev_kernel = min(kernel)
     bev_total = min(total)
+    bev_total_median = float(np.median(total))
+    # the same with the Config object (no file at all) for comparison
+    t_cfg = []
+    for _ in range(n_bev // 4 + 1):
+        t0 = time.perf_counter()
+        bevhil.simulate(cfg, "hill-up", step_s=1e-3)
+        t_cfg.append(time.perf_counter() - t0)
 
     solve_ivp_bevhil_rhs(cfg, sc, rtol=1e-3, atol=1e-3)  # compile the njit wrapper
     ivp_jit, (x_end, nfev_jit) = best_of(lambda: solve_ivp_bevhil_rhs(cfg, sc), n_ivp)
@@ -146,6 +160,7 @@ def bench_offline(quick: bool) -> dict:
 
     r = {
         "bev_kernel": bev_kernel, "bev_total": bev_total, "n_bev": n_bev, "n_ivp": n_ivp,
+        "bev_total_median": bev_total_median, "bev_cfg": min(t_cfg),
         "ivp_jit": ivp_jit, "nfev_jit": nfev_jit, "ivp_py": ivp_py, "nfev_py": ref["nfev"],
         "duration": tr.duration_s,
         "soc_bev": float(tr["soc"][-1]), "soc_ivp_jit": float(x_end[ix.X_SOC]),
@@ -156,8 +171,9 @@ def bench_offline(quick: bool) -> dict:
     r["x_jit"] = ivp_jit / bev_total
     r["x_py"] = ivp_py / bev_total
     print("(a) 30 s hill-up cycle, 1 ms steps (30 000 RK4 steps, driver every 10 ms)")
-    print(f"    bevhil.simulate        best of {n_bev}: {bev_total * 1e3:8.1f} ms total call, "
-          f"{bev_kernel * 1e3:.1f} ms in the kernel")
+    print(f"    bevhil.simulate        best of {n_bev}: {bev_total * 1e3:8.1f} ms total call "
+          f"(median {bev_total_median * 1e3:.1f} ms; from a Config object "
+          f"{r['bev_cfg'] * 1e3:.1f} ms), {bev_kernel * 1e3:.1f} ms in the kernel")
     print(f"    real-time factor        {r['rtf']:,.0f}x (kernel only {r['rtf_kernel']:,.0f}x)"
           f"  target >= 5,000x: {verdict(r['rtf'] >= 5000)}")
     print(f"    solve_ivp RK45 1e-7, bevhil njit RHS, best of {n_ivp}: {ivp_jit:7.2f} s "

@@ -70,8 +70,7 @@ def rk4_substep(t, h, x, u, p, gx, gy, c, k1, k2, k3, k4, y, write_y, quasi_stat
     return True
 
 
-@njit(inline="always")
-def rk4_advance(t, h, nsub, x, u, p, gx, gy, c, k1, k2, k3, k4, x0, y, write_y,
+def _rk4_advance(t, h, nsub, x, u, p, gx, gy, c, k1, k2, k3, k4, x0, y, write_y,
                 quasi_static=False):
     """Advance ``x`` by ``h`` seconds in ``nsub`` equal RK4 substeps, in place.
 
@@ -98,6 +97,12 @@ def rk4_advance(t, h, nsub, x, u, p, gx, gy, c, k1, k2, k3, k4, x0, y, write_y,
     elif x[X_SOC] > 1.0:
         x[X_SOC] = 1.0
     return STEP_OK
+
+
+rk4_advance = njit(_rk4_advance)
+#: the same, inlined into the caller by numba: the offline many-steps loop uses it (about
+#: 20 ns a step less than a call); everyone else calls the one compiled copy above
+rk4_advance_inline = njit(inline="always")(_rk4_advance)
 
 
 @njit

@@ -179,7 +179,7 @@ def _pack_coeffs(ns, npar, c, base):
     return g_ts, g_tl, dcts, dctl
 
 
-@njit(inline="always")
+@njit
 def prepare(t, x, u, p, gx, gy, c):
     """The per-step control sample (limits, current reference, cell coefficients) into ``c``."""
     flags = 0

@@ -6,7 +6,7 @@ import numpy as np
 
 from bevhil._jit import njit
 from bevhil._raw import f64_ptr_at
-from bevhil.integrate.rk4 import STEP_OK, rk4_advance
+from bevhil.integrate.rk4 import STEP_OK, rk4_advance_inline
 from bevhil.plant.indices import (
     MODE_PACK_CURRENT, MODE_TORQUE, NU, NX, NY, P_GEAR, P_RADIUS, U_BRAKE_BLEND, U_GRADE,
     U_MODE, U_PACK_CURRENT, U_TORQUE, X_OMEGA,
@@ -94,8 +94,8 @@ def _run(x, p, gx, gy, ct, cv, kind, brake_blend, g, ds, h, nsub, nsteps, drv_ev
         if rec:
             for j in range(NX):  # the row's state is the pre-step one
                 xr[j] = x[j]
-        if rk4_advance(t, h, nsub, x, u, p, gx, gy, c, k1, k2, k3, k4, x0, ybuf,
-                       rec) != STEP_OK:
+        if rk4_advance_inline(t, h, nsub, x, u, p, gx, gy, c, k1, k2, k3, k4, x0, ybuf,
+                              rec) != STEP_OK:
             return rows, i
         if rec:
             # outputs at t come from the step's first stage, the state from before it
