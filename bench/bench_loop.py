@@ -224,6 +224,13 @@ def run_peer(role, seconds, prio, flood_rate, out) -> None:
     Path(out).write_text(json.dumps(res))
 
 
+def steal_s() -> float:
+    """CPU time the hypervisor took from this VM so far (all CPUs, /proc/stat), s."""
+    with open("/proc/stat") as fh:
+        f = fh.readline().split()
+    return int(f[8]) / os.sysconf("SC_CLK_TCK") if len(f) > 8 else math.nan
+
+
 def run_loop(seconds, rate, prio, cpu, flood_rate, workdir, codec, kind="virtual"):
     channel = f"bench-{uuid.uuid4().hex}"
     cfg = with_overrides(Config(), loop={"rate_hz": rate, "command_timeout_s": 1.0})
@@ -247,6 +254,7 @@ def run_loop(seconds, rate, prio, cpu, flood_rate, workdir, codec, kind="virtual
         ecu.start()
         if flood:
             flood.start()
+    steal0 = steal_s()
     try:
         res = loop.run()
     finally:
@@ -271,7 +279,7 @@ def run_loop(seconds, rate, prio, cpu, flood_rate, workdir, codec, kind="virtual
     return {"res": res, "late": late, "comp": comp, "deadlines": deadlines,
             "miss_pct": 100.0 * res.overruns / max(1, deadlines),
             "lat_cmd": np.array(lat) * 1e3, "rx": res.rx_frames,
-            "flood_sent": sent, "rt": res.realtime}
+            "flood_sent": sent, "rt": res.realtime, "steal_s": steal_s() - steal0}
 
 
 def in_private_netns(argv: list[str]) -> int:
@@ -321,7 +329,9 @@ def main() -> None:
           f"{os.getloadavg()[0]:.2f}; {args.seconds:g} s per run at {args.rate:g} Hz, "
           f"SCHED_FIFO {args.fifo or 'off'}, CPU {args.cpu if args.cpu is not None else 'any'}"
           f"; bus {kind} ({'ECU and flood in their own processes, private netns' if kind == 'udp' else 'ECU and flood threads in the plant process'})")
+    st0 = steal_s()
     ct = cyclictest(args.seconds, period_us, args.fifo, args.cpu)
+    ct["steal_s"] = steal_s() - st0
     with tempfile.TemporaryDirectory(prefix="bench-loop-") as tmp:
         quiet = run_loop(args.seconds, args.rate, args.fifo, args.cpu, 0, tmp, codec, kind)
         flood = run_loop(args.seconds, args.rate, args.fifo, args.cpu, args.flood, tmp, codec,
@@ -349,12 +359,14 @@ def main() -> None:
         print(f"{name}: compute p50 {c50:.1f} us, p99 {c99:.1f} us, p99.9 {c999:.1f} us, "
               f"max {r['comp'].max():.1f} us (goal p99 <= 150); deadline misses "
               f"{res.overruns} of {r['deadlines']} = {r['miss_pct']:.4f} % (goal <= 0.01 %), "
-              f"skipped {res.skipped}; rx {r['rx']}"
+              f"skipped {res.skipped}; rx {r['rx']}; the host stole {r['steal_s']:.2f} s "
+              f"of CPU meanwhile"
               + (f" (flood sent {r['flood_sent']})" if r["flood_sent"] else ""))
     if "error" not in ct:
         print(f"the machine's own floor: cyclictest woke >= {ct['late_us']} us late "
               f"{ct['n_late']} times in {ct['n']} = {100.0 * ct['n_late'] / ct['n']:.4f} % "
-              f"(a cycle that wakes that late misses its deadline whatever it does)")
+              f"(a cycle that wakes that late misses its deadline whatever it does); "
+              f"the host stole {ct['steal_s']:.2f} s of CPU during cyclictest")
     print(f"extra deadline misses under the flood: "
           f"{flood['res'].overruns - quiet['res'].overruns:+d} "
           f"({flood['miss_pct']:.4f} % vs {quiet['miss_pct']:.4f} %)")
