@@ -17,6 +17,11 @@ A plant step has two parts, as in the real converter, whose controller is digita
     one 1 ms step SOC moves < 1e-5, so the neglected term 1/2 f'' dSOC^2 is below 1e-12
     relative (docs/model.md), far under RK4's own error.
 
+    ``c`` also carries two things from one step to the next: the cell exponentials
+    (battery.cell_params_cached) and the terrain segment the last step started in. Start
+    from a zeroed ``c``; after changing a terrain table in place call
+    :func:`forget_terrain`.
+
 ``dynamics`` (each RK4 stage) evaluates the continuous equations: the pack current for the
 motor-side power in closed form, the two RC circuits and SOC, the current loop, eq. 1-3 for
 the shaft and the vehicle, and the energy accounts. With ``exact`` it evaluates the cell
