@@ -170,26 +170,14 @@ def plant_step_packed(t, h, nsub, ngrade, buf):
 # Python. The real-time loop passes the packed buffer's address instead; the Plant owns the
 # buffer and keeps it alive for as long as the address is used.
 from numba import carray as _carray  # noqa: E402
-from numba import types as _nbtypes  # noqa: E402
-from numba.extending import intrinsic as _intrinsic  # noqa: E402
 
-
-@_intrinsic
-def _address_as_f64_pointer(typingctx, addr):
-    """int64 address -> float64* (for numba.carray)."""
-    sig = _nbtypes.CPointer(_nbtypes.float64)(_nbtypes.int64)
-
-    def codegen(context, builder, signature, args):
-        ptr_t = context.get_value_type(_nbtypes.CPointer(_nbtypes.float64))
-        return builder.inttoptr(args[0], ptr_t)
-
-    return sig, codegen
+from bevhil._raw import address_as_f64_ptr  # noqa: E402
 
 
 @njit
 def plant_step_at(t, h, nsub, ngrade, nbuf, addr):
     """:func:`plant_step_packed` on the float64 buffer of ``nbuf`` values at address
     ``addr`` (``buf.ctypes.data``): a call from Python with no array argument."""
-    buf = _carray(_address_as_f64_pointer(addr), (nbuf,))
+    buf = _carray(address_as_f64_ptr(addr), (nbuf,))
     return plant_step_packed(t, h, nsub, ngrade, buf)
 
