@@ -5,7 +5,7 @@ argument it emits an ``NRT_incref``/``NRT_decref`` pair, a call that spills ever
 register and, for an array that owns memory, an atomic add. In the offline loop that was
 about a third of a step. A ``float64*`` is a plain value, indexed like a 1-D array
 (``ptr[i]``), so kernels written with nothing but indexing run on either; the hot loops
-convert their arrays once at entry (:func:`f64_ptr`) and keep the arrays alive themselves.
+convert their arrays once at entry (:func:`f64_ptr_at`) and keep the arrays alive themselves.
 Pointers carry no length and no bounds: only kernels that index with the named constants
 (or a length passed alongside) take them.
 """
@@ -31,12 +31,7 @@ def address_as_f64_ptr(typingctx, addr):
 
 
 @njit(inline="always")
-def f64_ptr(a):
-    """The data pointer of a C-contiguous float64 array. The caller keeps ``a`` alive."""
-    return address_as_f64_ptr(a.ctypes.data)
-
-
-@njit(inline="always")
 def f64_ptr_at(a, offset):
-    """Pointer to ``a[offset]`` of a C-contiguous float64 array (``offset`` in elements)."""
+    """Pointer to ``a[offset]`` of a C-contiguous float64 array (``offset`` in elements).
+    The caller keeps ``a`` alive."""
     return address_as_f64_ptr(a.ctypes.data + 8 * offset)

@@ -84,9 +84,12 @@ def _cell_from_exps(soc, e_voc, e_rs, e_rts, e_cts, e_rtl, e_ctl, out, o):
 
 
 @njit(inline="always")
-def _exp_rtl(soc):
+def _cell_exps(soc):
+    """The six exponential terms of the cell functions at ``soc``, in layout order."""
     # above SOC 0.3 the R_tl exponential is below 1e-20 (under an ulp of 0.04984): skipped
-    return math.exp(-155.2 * soc) if soc < 0.3 else 0.0
+    e_rtl = math.exp(-155.2 * soc) if soc < 0.3 else 0.0
+    return (math.exp(-35.0 * soc), math.exp(-24.37 * soc), math.exp(-29.14 * soc),
+            math.exp(-13.51 * soc), e_rtl, math.exp(-27.12 * soc))
 
 
 @njit
@@ -96,9 +99,8 @@ def cell_params_taylor(soc, out, o):
     Layout: (V_oc, dV_oc), (R_s, dR_s), (R_ts, dR_ts), (C_ts, dC_ts), (R_tl, dR_tl),
     (C_tl, dC_tl); units V, ohm, F and per unit SOC.
     """
-    _cell_from_exps(soc, math.exp(-35.0 * soc), math.exp(-24.37 * soc),
-                    math.exp(-29.14 * soc), math.exp(-13.51 * soc), _exp_rtl(soc),
-                    math.exp(-27.12 * soc), out, o)
+    e_voc, e_rs, e_rts, e_cts, e_rtl, e_ctl = _cell_exps(soc)
+    _cell_from_exps(soc, e_voc, e_rs, e_rts, e_cts, e_rtl, e_ctl, out, o)
 
 
 # ---- the same from exponentials carried between calls ----
@@ -133,12 +135,7 @@ def cell_params_cached(soc, out, o, cache, k):
                         cache[k + 6] * _exp_small(-155.2 * d),
                         cache[k + 7] * _exp_small(-27.12 * d), out, o)
         return
-    e_voc = math.exp(-35.0 * soc)
-    e_rs = math.exp(-24.37 * soc)
-    e_rts = math.exp(-29.14 * soc)
-    e_cts = math.exp(-13.51 * soc)
-    e_rtl = _exp_rtl(soc)
-    e_ctl = math.exp(-27.12 * soc)
+    e_voc, e_rs, e_rts, e_cts, e_rtl, e_ctl = _cell_exps(soc)
     cache[k] = 1.0 if soc == soc else 0.0  # NaN: nothing cached
     cache[k + 1] = soc
     cache[k + 2] = e_voc

@@ -157,7 +157,8 @@ def grade_at(q, gx, gy, c):
 def _pack_coeffs(ns, npar, c, base):
     """Pack-scaled coefficients (value, d/dSOC) from the cell functions in ``c[C_TMP:]``.
 
-    Returns ``(1/R_ts, 1/R_tl)`` of the cell. Four reciprocals serve all twelve values."""
+    Returns the cell's ``(1/R_ts, 1/R_tl, dC_ts/dSOC, dC_tl/dSOC)`` for the loss and
+    capacitance-change accounts. Four reciprocals serve all twelve values."""
     o = C_TMP
     voc, dvoc, rs, drs, rts, drts, cts, dcts, rtl, drtl, ctl, dctl = (
         c[o], c[o + 1], c[o + 2], c[o + 3], c[o + 4], c[o + 5], c[o + 6], c[o + 7], c[o + 8],

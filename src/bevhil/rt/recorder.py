@@ -29,6 +29,7 @@ from __future__ import annotations
 import fcntl
 import json
 import logging
+import math
 import os
 import subprocess
 import sys
@@ -81,7 +82,7 @@ class Recorder:
         self.trace = RowBuffer(NCOL, trace_chunk, n_chunks, self._submit)
         self.timing = RowBuffer(len(TIMING_COLUMNS), timing_chunk, n_chunks, self._submit)
         self._next_push = 0.0
-        self._next_flush = float('inf')
+        self._next_flush = math.inf
         self._proc: subprocess.Popen | None = None
         self._wfd = -1
         self.error: str | None = None
@@ -186,7 +187,7 @@ class Recorder:
     # ---- hot path (loop thread) ----
     def frame(self, msg: can.Message) -> None:
         """Queue one frame for the CAN log (never blocks; counted if dropped)."""
-        if self._pending_frames >= self.queue_size or self._wfd < 0 and self._started:
+        if self._pending_frames >= self.queue_size or (self._started and self._wfd < 0):
             self.dropped_frames += 1
             return
         ch = msg.channel

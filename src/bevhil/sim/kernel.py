@@ -23,10 +23,11 @@ def run_offline(x, p, gx, gy, ct, cv, kind, brake_blend, g, ds, h, nsub, nsteps,
                 drv_every, rec_every, out):
     """Run ``nsteps`` RK4 steps of ``h`` s from t = 0, in place on ``x``.
 
-    Every array is C-contiguous float64 (``simulate`` makes sure). The driver (speed cycle, ``kind`` 0) or the current demand (``kind`` 1) is sampled every
-    ``drv_every`` steps and held; a trace row is written every ``rec_every`` steps and at the
-    end into ``out`` (rows x NCOL). Returns ``(rows written, steps done)``; fewer steps than
-    asked means a non-finite state stopped the run (rolled back to the last good state).
+    Every array is C-contiguous float64 (``simulate`` makes sure). The driver (speed cycle,
+    ``kind`` 0) or the current demand (``kind`` 1) is sampled every ``drv_every`` steps and
+    held; a trace row is written every ``rec_every`` steps and at the end into ``out``
+    (rows x NCOL). Returns ``(rows written, steps done)``; fewer steps than asked means a
+    non-finite state stopped the run (rolled back to the last good state).
 
     The loop runs on raw pointers (bevhil._raw: no reference counting per step) into one
     block this function owns; ``x`` and the driver state ``ds`` are copied back at the end.
