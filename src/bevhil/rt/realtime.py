@@ -155,8 +155,9 @@ def restore(res: RealtimeResult) -> None:
 
 def set_thread_fifo(tid: int, priority: int, what: str) -> bool:
     """Put another thread (kernel id ``tid``) under SCHED_FIFO ``priority``; logs a warning
-    naming ``what`` on failure. Used for the recorder's writer: below the loop, but above
-    normal tasks, so it is never preempted by them while it holds the GIL the loop needs."""
+    naming ``what`` on failure. For a thread that shares the loop's GIL (bench/bench_loop.py's
+    in-process ECU): below the loop, but above normal tasks, so it is never preempted by
+    them while it holds the GIL the loop needs."""
     try:
         os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
         return True
