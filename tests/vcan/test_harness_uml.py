@@ -3,13 +3,18 @@
 ``--mode uml`` forces the guest even where the host kernel has vcan: these tests
 are about the guest's life cycle. Native mode is tested inside the guest, by the
 vcan-marked tests in test_harness_can.py.
+
+The kernel is the one the harness picks (``$BEVHIL_LINUX_UML``, a provisioned one,
+``linux.uml`` on PATH). It is probed once with a short boot: where it cannot boot,
+every test here ends at once with the probe's one-line reason (a failure under
+CI=true, else a skip) instead of each booting a guest that dies.
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -18,18 +23,34 @@ from pathlib import Path
 
 import pytest
 
+from bevhil.vcan import harness, provision
+
 ROOT = Path(__file__).resolve().parents[2]
 VCAN_RUN = [str(ROOT / "scripts" / "vcan-run"), "--mode", "uml"]
 
 
-@pytest.fixture(autouse=True)
-def _needs_linux_uml():
-    if shutil.which("linux.uml"):
-        return
-    reason = "linux.uml not installed (Debian: apt-get install user-mode-linux kmod)"
+def _skip_or_fail(reason: str) -> None:
     if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
         pytest.fail(f"{reason}; CI=true, so this is a failure, not a skip", pytrace=False)
     pytest.skip(reason)
+
+
+@functools.cache
+def _kernel_probe() -> tuple[str | None, str]:
+    """(kernel, "") when the harness's kernel boots here, else (kernel or None, why not)."""
+    try:
+        kernel = harness.find_linux_uml()
+    except harness.VcanHarnessError as exc:
+        return None, str(exc)
+    result = provision.probe(kernel, timeout=60)
+    return kernel, result.reason
+
+
+@pytest.fixture(autouse=True)
+def _needs_a_booting_linux_uml():
+    kernel, reason = _kernel_probe()
+    if reason:
+        _skip_or_fail(f"no user-mode Linux that boots here ({kernel or 'none'}): {reason}")
 
 
 def processes_mentioning(text: str) -> list[str]:

@@ -171,22 +171,53 @@ def test_find_linux_uml_messages(tmp_path):
         "linux.uml (--linux-uml): expected an executable file, but '/nonexistent/linux.uml' is not one"
     )
     with pytest.raises(VcanHarnessError) as info:
-        harness.find_linux_uml(env={"PATH": str(tmp_path)})
+        harness.find_linux_uml(env={"PATH": str(tmp_path), "BEVHIL_UML_PREFIX": str(tmp_path / "none")})
     assert str(info.value) == (
         "linux.uml: expected the user-mode Linux kernel on PATH, but it is not installed "
-        "(Debian: apt-get install user-mode-linux kmod)"
+        "(Debian: apt-get install user-mode-linux kmod; or scripts/provision-uml)"
+    )
+
+
+def _fake_kernel(path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("#!/bin/sh\nexit 0\n")
+    path.chmod(0o755)
+    return path
+
+
+def test_find_linux_uml_prefers_env_then_provisioned_then_path(tmp_path):
+    on_path = _fake_kernel(tmp_path / "bin" / "linux.uml")
+    prefix = tmp_path / "prefix"
+    env = {"PATH": str(on_path.parent), "BEVHIL_UML_PREFIX": str(prefix)}
+    assert harness.find_linux_uml(env=env) == str(on_path)
+    provisioned = _fake_kernel(prefix / "7.2um1-x" / "usr" / "bin" / "linux.uml")
+    (prefix / "current").symlink_to("7.2um1-x")
+    assert harness.find_linux_uml(env=env) == str(prefix / "current" / "usr" / "bin" / "linux.uml")
+    mine = _fake_kernel(tmp_path / "mine" / "linux.uml")
+    assert harness.find_linux_uml(env=dict(env, BEVHIL_LINUX_UML=str(mine))) == str(mine)
+    # Modules next to the kernel (symlinks resolved), or $BEVHIL_UML_MODULES.
+    assert harness.find_modules(str(prefix / "current" / "usr" / "bin" / "linux.uml"), env) == (
+        provisioned.parent.parent / "lib" / "uml" / "modules"
+    )
+    assert harness.find_modules("/usr/bin/linux.uml", env) == Path("/usr/lib/uml/modules")
+    assert harness.find_modules("/x", dict(env, BEVHIL_UML_MODULES=str(tmp_path))) == tmp_path
+    with pytest.raises(VcanHarnessError) as info:
+        harness.find_modules("/x", dict(env, BEVHIL_UML_MODULES="/nonexistent"))
+    assert str(info.value) == (
+        "$BEVHIL_UML_MODULES: expected a directory of kernel modules, but '/nonexistent' is not one"
     )
 
 
 def test_neither_native_nor_uml_says_why(monkeypatch, tmp_path):
     monkeypatch.setattr(harness, "setup_native", lambda names: "/sys/class/net/vcan0 does not exist")
-    opts = HarnessOptions(command=("true",), env={"PATH": str(tmp_path)})
+    opts = HarnessOptions(command=("true",), env={"PATH": str(tmp_path), "BEVHIL_UML_PREFIX": str(tmp_path)})
     with pytest.raises(VcanHarnessError) as info:
         harness.run(opts)
     assert str(info.value) == (
         "vcan: expected either vcan in this kernel or user-mode Linux, but got neither: "
         "native: /sys/class/net/vcan0 does not exist; linux.uml: expected the user-mode Linux "
-        "kernel on PATH, but it is not installed (Debian: apt-get install user-mode-linux kmod)"
+        "kernel on PATH, but it is not installed (Debian: apt-get install user-mode-linux kmod; "
+        "or scripts/provision-uml)"
     )
 
 
@@ -223,21 +254,75 @@ def test_cli_run_exits_125_with_the_reason(capsys):
     )
 
 
-def test_guest_that_stops_without_status_says_so(tmp_path):
-    # A stand-in for linux.uml that "boots" (prints to its console) and dies: the
-    # harness must report the missing status with the console's last lines.
+def test_guest_that_dies_before_the_command_says_so_in_one_line(tmp_path):
+    # A stand-in for linux.uml that "boots" (prints to its console) and dies before
+    # the guest init started the command.
     fake = tmp_path / "linux.uml"
-    fake.write_text("#!/bin/sh\necho 'Kernel panic - not syncing: test'\nexit 134\n")
+    fake.write_text("#!/bin/sh\necho 'booting'\necho 'Kernel panic - not syncing: test'\necho ' [<6002d0ed>] x'\nexit 134\n")
     fake.chmod(0o755)
     opts = HarnessOptions(command=("true",), mode="uml", linux_uml=str(fake))
     with pytest.raises(VcanHarnessError) as info:
         harness.run(opts)
-    message = str(info.value)
-    assert message.startswith("guest: expected the command's exit status in ")
-    assert message.endswith(
-        "/status, but the guest stopped without one (linux.uml exit status 134); "
-        "console log tail:\nKernel panic - not syncing: test"
+    assert str(info.value) == (
+        f"guest: expected {fake} to boot and start the command, but it died first (exit "
+        "status 134): Kernel panic - not syncing: test; the guest's console log says no "
+        "more (--keep-job-dir keeps the whole console log)"
     )
+
+
+# What Debian 12's and 13's UML print on a host CPU with AMX (docs/vcan.md).
+AMX_CONSOLE = """\
+Checking host MADV_REMOVE support...OK
+Linux version 6.1.0 ...
+userspace - ptrace set fp regs failed, errno = 14
+Kernel panic - not syncing: Attempted to kill init! exitcode=0x0000000b
+CPU: 0 PID: 1 Comm: init.sh Not tainted 6.1.176 #1
+Stack:
+ [<6002d0ed>] do_signal+0x24/0x12d
+"""
+
+
+def test_the_amx_crash_is_recognised_with_what_to_do(tmp_path):
+    fake = tmp_path / "linux.uml"
+    fake.write_text(f"#!/bin/sh\ncat <<'EOF'\n{AMX_CONSOLE}EOF\nexit 134\n")
+    fake.chmod(0o755)
+    with pytest.raises(VcanHarnessError) as info:
+        harness.run(HarnessOptions(command=("true",), mode="uml", linux_uml=str(fake)))
+    message = str(info.value)
+    assert "\n" not in message
+    assert message.startswith(
+        f"guest: expected {fake} to boot and start the command, but it died first (exit status "
+        "134): userspace - ptrace set fp regs failed, errno = 14 / Kernel panic - not syncing: "
+        "Attempted to kill init! exitcode=0x0000000b; this kernel cannot run on this host's CPU"
+    )
+    assert "scripts/provision-uml" in message and "$BEVHIL_LINUX_UML" in message
+
+
+def test_a_guest_that_never_boots_costs_the_boot_timeout_not_the_timeout(tmp_path):
+    # A stand-in that hangs at "boot": without --boot-timeout it would hold the
+    # harness for the whole --timeout (a test group's length).
+    fake = tmp_path / "linux.uml"
+    fake.write_text("#!/bin/sh\necho 'Calibrating delay loop...'\nexec sleep 300\n")
+    fake.chmod(0o755)
+    opts = HarnessOptions(command=("true",), mode="uml", linux_uml=str(fake), timeout=600, boot_timeout=1.0)
+    with pytest.raises(VcanHarnessError) as info:
+        harness.run(opts)
+    assert str(info.value) == (
+        f"guest: expected {fake} to start the command within 1 s (--boot-timeout), but it "
+        "had not; killed it. Console: Calibrating delay loop... (--keep-job-dir keeps the "
+        "whole console log)"
+    )
+    out = subprocess.run(["pgrep", "-f", f"{fake}"], capture_output=True, text=True)
+    assert out.stdout == "", "the hung stand-in was not killed"
+
+
+def test_the_guest_gets_the_kernel_module_tree(tmp_path):
+    # The job directory names the module tree the guest init loads vcan from.
+    modules = tmp_path / "mods"
+    job = tmp_path / "job"
+    job.mkdir()
+    harness.write_job(job, HarnessOptions(command=("true",)), 1, 2, modules)
+    assert (job / "modules").read_bytes() == os.fsencode(str(modules))
 
 
 def test_guest_init_error_is_reported(tmp_path):

@@ -65,7 +65,8 @@ def tbf_available(vcan1):
     harness loads only the CAN modules into its guest)."""
     if subprocess.run(["modprobe", "-q", "sch_tbf"], capture_output=True).returncode:
         rel = platform.release()
-        for base in (Path("/usr/lib/uml/modules", rel), Path("/lib/modules", rel)):
+        uml_modules = os.environ.get("BEVHIL_UML_MODULES", "/usr/lib/uml/modules")
+        for base in (Path(uml_modules, rel), Path("/lib/modules", rel)):
             kos = sorted(base.rglob("sch_tbf.ko*")) if base.is_dir() else []
             if kos:
                 subprocess.run(["insmod", str(kos[0])], capture_output=True)

@@ -49,14 +49,20 @@ from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 
 from bevhil.errors import BevhilError
+from bevhil.vcan import provision
 
 log = logging.getLogger(__name__)
 
 EXIT_TIMEOUT = 124
 EXIT_HARNESS = 125
 
-#: Environment variable naming the linux.uml binary (else ``linux.uml`` on PATH).
+#: Environment variable naming the linux.uml binary (else a provisioned one, else PATH).
 LINUX_UML_ENV = "BEVHIL_LINUX_UML"
+#: Environment variable naming the kernel's module tree (``<dir>/<release>/kernel/...``);
+#: default: :func:`bevhil.vcan.provision.modules_dir_for` the kernel.
+UML_MODULES_ENV = "BEVHIL_UML_MODULES"
+#: Seconds from launch until the guest must have started the command (``--boot-timeout``).
+BOOT_TIMEOUT_S = 60.0
 #: The guest init script, found next to this module (works from a source checkout).
 GUEST_INIT = Path(__file__).resolve().with_name("uml_init.sh")
 
@@ -110,7 +116,8 @@ class HarnessOptions:
     timeout: float | None = None  # seconds; None: no limit
     mem: str = "2G"  # guest memory, linux.uml mem= syntax
     mode: str = "auto"  # "auto": native where possible, else UML
-    linux_uml: str | None = None  # None: $BEVHIL_LINUX_UML, else linux.uml on PATH
+    linux_uml: str | None = None  # None: $BEVHIL_LINUX_UML, else provisioned, else PATH
+    boot_timeout: float = BOOT_TIMEOUT_S  # seconds until the guest must start the command
     cwd: str | None = None  # None: the current directory
     env: Mapping[str, str] | None = None  # None: os.environ
     keep_job_dir: bool = False
@@ -133,6 +140,10 @@ class HarnessOptions:
         if self.timeout is not None and not self.timeout > 0:
             raise VcanHarnessError(
                 f"--timeout: expected a number of seconds > 0, but got {self.timeout}"
+            )
+        if not self.boot_timeout > 0:
+            raise VcanHarnessError(
+                f"--boot-timeout: expected a number of seconds > 0, but got {self.boot_timeout}"
             )
         if not _MEM.match(self.mem):
             raise VcanHarnessError(
@@ -160,6 +171,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         metavar="SECONDS",
         help=f"kill the command (and guest) after this long; exit status {EXIT_TIMEOUT}",
     )
+    parser.add_argument(
+        "--boot-timeout",
+        type=float,
+        default=BOOT_TIMEOUT_S,
+        metavar="SECONDS",
+        help=f"give up on a guest that has not started CMD after this long (default: {BOOT_TIMEOUT_S:g})",
+    )
     parser.add_argument("--mem", default="2G", help="guest memory under UML (default: 2G)")
     parser.add_argument(
         "--mode",
@@ -172,7 +190,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         "--linux-uml",
         default=None,
         metavar="PATH",
-        help=f"the UML kernel binary (default: ${LINUX_UML_ENV}, else linux.uml on PATH)",
+        help=f"the UML kernel binary (default: ${LINUX_UML_ENV}, else the one "
+        "scripts/provision-uml provisioned, else linux.uml on PATH)",
     )
     parser.add_argument(
         "--keep-job-dir",
@@ -196,6 +215,7 @@ def options_from_args(args: argparse.Namespace) -> HarnessOptions:
         command=tuple(command),
         interfaces=tuple(n.strip() for n in args.interfaces.split(",") if n.strip()),
         timeout=args.timeout,
+        boot_timeout=args.boot_timeout,
         mem=args.mem,
         mode=args.mode,
         linux_uml=args.linux_uml,
@@ -291,7 +311,9 @@ def setup_native(interfaces: Sequence[str]) -> str | None:
 
 
 def find_linux_uml(explicit: str | None = None, env: Mapping[str, str] | None = None) -> str:
-    """The UML kernel binary: *explicit*, else ``$BEVHIL_LINUX_UML``, else on PATH."""
+    """The UML kernel binary: *explicit*, else ``$BEVHIL_LINUX_UML``, else the kernel
+    ``scripts/provision-uml`` provisioned (:func:`bevhil.vcan.provision.provisioned_kernel`),
+    else ``linux.uml`` on PATH."""
     env = os.environ if env is None else env
     wanted = explicit or env.get(LINUX_UML_ENV)
     if wanted:
@@ -302,13 +324,29 @@ def find_linux_uml(explicit: str | None = None, env: Mapping[str, str] | None = 
         raise VcanHarnessError(
             f"linux.uml ({source}): expected an executable file, but {wanted!r} is not one"
         )
+    provisioned = provision.provisioned_kernel(provision.default_prefix(env))
+    if provisioned:
+        return str(provisioned)
     path = shutil.which("linux.uml", path=env.get("PATH"))
     if path:
         return path
     raise VcanHarnessError(
         "linux.uml: expected the user-mode Linux kernel on PATH, but it is not installed "
-        "(Debian: apt-get install user-mode-linux kmod)"
+        "(Debian: apt-get install user-mode-linux kmod; or scripts/provision-uml)"
     )
+
+
+def find_modules(linux_uml: str, env: Mapping[str, str] | None = None) -> Path:
+    """The module tree of *linux_uml*: ``$BEVHIL_UML_MODULES``, else next to the kernel."""
+    env = os.environ if env is None else env
+    if env.get(UML_MODULES_ENV):
+        path = Path(env[UML_MODULES_ENV])
+        if not path.is_dir():
+            raise VcanHarnessError(
+                f"${UML_MODULES_ENV}: expected a directory of kernel modules, but {str(path)!r} is not one"
+            )
+        return path
+    return provision.modules_dir_for(linux_uml)
 
 
 def guest_env(env: Mapping[str, str]) -> dict[str, str]:
@@ -352,9 +390,13 @@ def _job_base() -> str:
     return base
 
 
-def write_job(job_dir: Path, options: HarnessOptions, stdout_fd: int, stderr_fd: int) -> Path:
+def write_job(
+    job_dir: Path, options: HarnessOptions, stdout_fd: int, stderr_fd: int, modules: Path | None = None
+) -> Path:
     """Fill *job_dir* for the guest init; return the path of its init script."""
     env = os.environ if options.env is None else options.env
+    if modules is not None:
+        (job_dir / "modules").write_bytes(os.fsencode(str(modules)))
     cwd = os.path.abspath(options.cwd or os.getcwd())
     (job_dir / "argv").write_bytes(b"".join(os.fsencode(a) + b"\0" for a in options.command))
     (job_dir / "cwd").write_bytes(os.fsencode(cwd))
@@ -484,6 +526,27 @@ def _wait_exit(pid: int, timeout: float | None) -> bool:
             os.close(pidfd)
 
 
+def _wait_guest(pid: int, started_file: Path, timeout: float | None, boot_timeout: float) -> str:
+    """Wait for the guest: ``"exited"``, ``"timeout"`` or ``"boot-timeout"``.
+
+    Until *started_file* appears (the guest init started the command) the wait is cut
+    at *boot_timeout*: a guest that cannot boot costs seconds, not the whole timeout.
+    """
+    launched = time.monotonic()
+    deadline = None if timeout is None else launched + timeout
+    boot_deadline = launched + boot_timeout
+    while not started_file.exists():
+        if _wait_exit(pid, 0.05):
+            return "exited"
+        now = time.monotonic()
+        if deadline is not None and now >= deadline:
+            return "timeout"
+        if now >= boot_deadline and not started_file.exists():
+            return "boot-timeout"
+    left = None if deadline is None else max(0.0, deadline - time.monotonic())
+    return "exited" if _wait_exit(pid, left) else "timeout"
+
+
 def _kill_group(proc: subprocess.Popen, first: int = signal.SIGTERM) -> None:
     """Signal *proc*'s process group (its own: start_new_session), then SIGKILL what is left.
 
@@ -556,10 +619,12 @@ def _tail(path: Path, lines: int = 15) -> str:
 def run_uml(options: HarnessOptions, stdout_fd: int = 1, stderr_fd: int = 2) -> int:
     """Run the command inside a UML guest; return its exit status (see module doc)."""
     linux_uml = find_linux_uml(options.linux_uml, options.env)
+    modules = find_modules(linux_uml, options.env)
     job_dir = Path(tempfile.mkdtemp(prefix="bevhil-vcan-", dir=_job_base()))
     launched = time.time()  # the guest's wall clock equals the host's
+    log.info("guest kernel %s, modules %s", linux_uml, modules)
     try:
-        init = write_job(job_dir, options, stdout_fd, stderr_fd)
+        init = write_job(job_dir, options, stdout_fd, stderr_fd, modules)
         console = job_dir / "console.log"
         with contextlib.ExitStack() as stack:
             con_fd = os.open(console, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
@@ -597,11 +662,14 @@ def run_uml(options: HarnessOptions, stdout_fd: int = 1, stderr_fd: int = 2) -> 
             for t in relays:
                 t.start()
             outcome: int | None = None
+            boot_failed = False
             with _SignalGuard() as guard:
                 try:
-                    if not _wait_exit(proc.pid, options.timeout):
+                    waited = _wait_guest(proc.pid, job_dir / "started", options.timeout, options.boot_timeout)
+                    if waited == "timeout":
                         outcome = EXIT_TIMEOUT
                         log.error("timed out after %g s: killing the guest (pid %d)", options.timeout, proc.pid)
+                    boot_failed = waited == "boot-timeout"
                 except _Stopped as stop:
                     outcome = 128 + stop.signum
                     name = signal.Signals(stop.signum).name
@@ -614,7 +682,13 @@ def run_uml(options: HarnessOptions, stdout_fd: int = 1, stderr_fd: int = 2) -> 
                         t.join(timeout=5.0)
         if outcome is not None:
             return outcome
-        return _guest_status(job_dir, proc.returncode, console, launched)
+        if boot_failed:
+            raise VcanHarnessError(
+                f"guest: expected {linux_uml} to start the command within "
+                f"{options.boot_timeout:g} s (--boot-timeout), but it had not; killed it. "
+                f"Console: {_console_summary(console)}{_keep_hint(options)}"
+            )
+        return _guest_status(job_dir, proc.returncode, console, launched, linux_uml, options)
     finally:
         if options.keep_job_dir:
             log.warning("job directory kept: %s", job_dir)
@@ -622,9 +696,61 @@ def run_uml(options: HarnessOptions, stdout_fd: int = 1, stderr_fd: int = 2) -> 
             shutil.rmtree(job_dir, ignore_errors=True)
 
 
-def _guest_status(job_dir: Path, uml_rc: int, console: Path, launched: float) -> int:
+#: Console lines of guests that die at boot, and what to do about each.
+KNOWN_CRASHES = (
+    (
+        "ptrace set fp regs failed",
+        "this kernel cannot run on this host's CPU (its ptrace writes of the FPU state are "
+        "smaller than the CPU's, which AMX enlarges): run scripts/provision-uml (make "
+        "sysdeps does) for one that boots here, or set $BEVHIL_LINUX_UML (docs/vcan.md)",
+    ),
+)
+_CONSOLE_MARKERS = ("Kernel panic", "ptrace", "BUG:", "Oops", "not syncing", "error", "failed")
+
+
+def _console_summary(console: Path) -> str:
+    """The most telling line of a guest's console log (first marker line, else the last)."""
+    try:
+        lines = [ln.strip() for ln in console.read_text(errors="replace").splitlines() if ln.strip()]
+    except OSError:
+        return "(no console log)"
+    if not lines:
+        return "(console log empty)"
+    for marker in _CONSOLE_MARKERS:
+        for line in lines:
+            if marker in line:
+                return line
+    return lines[-1]
+
+
+def diagnose_console(console: Path) -> tuple[str, str | None]:
+    """(the telling console line, advice for a known crash or None)."""
+    summary = _console_summary(console)
+    with contextlib.suppress(OSError):
+        text = console.read_text(errors="replace")
+        for needle, advice in KNOWN_CRASHES:
+            if needle in text:
+                line = next(ln.strip() for ln in text.splitlines() if needle in ln)
+                panic = next((ln.strip() for ln in text.splitlines() if "Kernel panic" in ln), None)
+                return (f"{line} / {panic}" if panic else line), advice
+    return summary, None
+
+
+def _keep_hint(options: HarnessOptions) -> str:
+    return "" if options.keep_job_dir else " (--keep-job-dir keeps the whole console log)"
+
+
+def _guest_status(
+    job_dir: Path,
+    uml_rc: int,
+    console: Path,
+    launched: float,
+    linux_uml: str = "linux.uml",
+    options: HarnessOptions | None = None,
+) -> int:
+    started_file = job_dir / "started"
     with contextlib.suppress(OSError, ValueError):
-        started = float((job_dir / "started").read_text())
+        started = float(started_file.read_text())
         log.info("guest started the command %.2f s after launch", started - launched)
     try:
         return int((job_dir / "status").read_text().strip())
@@ -636,9 +762,18 @@ def _guest_status(job_dir: Path, uml_rc: int, console: Path, launched: float) ->
             f"guest init: expected vcan up and the command started, but got: "
             f"{error_file.read_text(errors='replace').strip()}"
         )
+    log.debug("guest console log tail:\n%s", _tail(console))
+    line, advice = diagnose_console(console)
+    hint = _keep_hint(options) if options is not None else ""
+    if not started_file.exists():
+        raise VcanHarnessError(
+            f"guest: expected {linux_uml} to boot and start the command, but it died first "
+            f"(exit status {uml_rc}): {line}; "
+            + (advice or f"the guest's console log says no more{hint}")
+        )
     raise VcanHarnessError(
         f"guest: expected the command's exit status in {job_dir}/status, but the guest "
-        f"stopped without one (linux.uml exit status {uml_rc}); console log tail:\n{_tail(console)}"
+        f"stopped without one (linux.uml exit status {uml_rc}): {line}{hint}"
     )
 
 

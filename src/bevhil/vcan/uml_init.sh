@@ -11,8 +11,11 @@
 #   argv           the command, NUL-separated words
 #   cwd            the working directory (no trailing newline)
 #   env.sh         `export KEY='value'` lines: the whole environment of the command
+#                  (plus BEVHIL_UML_MODULES, set here to the guest kernel's module tree)
 #   interfaces     one vcan interface name a line
 #   ids            "UID GID GROUPS..." of the caller; the command runs as UID
+#   modules        the kernel's module tree (<dir>/<release>/kernel/...; no newline);
+#                  absent: /usr/lib/uml/modules (Debian's user-mode-linux)
 #   stdout.tty     present when the caller's stdout is a terminal: "ROWS COLS"
 #   stderr.tty     the same for stderr
 # Written here, read by the harness after power-off:
@@ -63,7 +66,11 @@ done
 ip link set lo up || fail "cannot bring lo up"
 
 # CAN core, raw and broadcast-manager sockets, the CAN device layer, then vcan.
-moddir=/usr/lib/uml/modules/$(uname -r)/kernel
+modroot=/usr/lib/uml/modules
+[ -f "$JOB/modules" ] && modroot=$(< "$JOB/modules")
+release=$(uname -r)
+moddir=$modroot/$release/kernel
+[ -d "$moddir" ] || fail "kernel modules of the guest kernel $release: expected $moddir, but it is not a directory (set BEVHIL_UML_MODULES to the kernel's module tree)"
 for mod in net/can/can.ko net/can/can-raw.ko net/can/can-bcm.ko \
            drivers/net/can/dev/can-dev.ko drivers/net/can/vcan.ko; do
     name=${mod##*/}; name=${name%.ko}; name=${name//-/_}
@@ -113,6 +120,8 @@ printf '%s\n' "$EPOCHREALTIME" > "$JOB/started"
     # The command gets exactly the caller's environment, not the kernel's.
     for var in $(compgen -e); do unset "$var"; done
     . "$JOB/env.sh"
+    # The one variable added: where the running kernel's modules are (a tc qdisc, say).
+    export BEVHIL_UML_MODULES="$modroot"
     if ! command -v -- "${argv[0]}" > /dev/null; then
         printf 'vcan-run: %s: command not found in the guest (PATH=%s)\n' "${argv[0]}" "$PATH" >&4
         exit 127
