@@ -151,31 +151,32 @@ def test_nonfinite_step_gives_fault_and_reset_leaves_it(make_loop, codec, ecu):
     enc = codec.encoder("PlantControl", ("Command", "GradeValue", "SOCValue"))
     states = {}
 
+    mass = {}
+
     def hook(loop):
         k = loop.sched.k
         states[k] = loop.state
         if k % 10 == 0:
             bus.inject(ecu.frame_id, ecu.command(torque=30.0))
+        if k == 48:  # a real numerical blow-up in the step of cycle 49: a NaN mass
+            mass["kg"] = loop.plant.p[ix.P_MASS]
+            loop.plant.p[ix.P_MASS] = math.nan
+        if k == 49:
+            loop.plant.p[ix.P_MASS] = mass["kg"]
         if k == 150:
             bus.inject(enc.frame_id, enc.encode([4, 0, 0]))  # Reset
 
     loop, bus, clock = make_loop({"control": {"plant_control_enabled": True}},
                                  duration_s=0.2, on_cycle=hook)
-    loop.prepare()  # warm-up steps the plant once: before counting
-    real_step = loop.plant.step
-    calls = {"n": 0}
-
-    def step():
-        calls["n"] += 1
-        ok = real_step()
-        return ok and calls["n"] != 50
-
-    loop.plant.step = step
     loop.run()
     assert states[48] == PlantState.RUNNING
     assert states[49] == PlantState.FAULT  # 50th step (cycle 49) rolled back
     assert all(states[k] == PlantState.FAULT for k in range(49, 151))
-    assert loop.plant.u[ix.U_TORQUE] == 30.0  # after Reset and new valid commands: Running
+    # after Reset (read in cycle 151), recover_count (3) valid commands again before
+    # Running: those injected at 160, 170, 180 are read one cycle later
+    assert all(states[k] == PlantState.READY for k in range(151, 181))
+    assert states[181] == PlantState.RUNNING
+    assert loop.plant.u[ix.U_TORQUE] == 30.0
     assert states[199] == PlantState.RUNNING
     ps = [codec.decode(0x310, m.data)["PlantState"] for m in bus.frames(0x310)]
     assert ps == [2, 4]  # statuses kept being sent in Fault

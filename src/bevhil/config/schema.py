@@ -99,6 +99,8 @@ class Bus:
     channel: str | None = string(None, doc="python-can channel (can0, vcan0, ...)")
     bitrate: int = integer(500000, lo=10000, hi=1000000)
     dbc: str = string("dbc/bevhil.dbc", doc="DBC file, relative to the config's folder or cwd")
+    mapping: str | None = string(None, doc="mapping TOML (docs/mapping.md); default: bevhil's "
+                                 "own for bus.dbc. Its dbc key then names the DBC")
 
 
 @dataclass(frozen=True)

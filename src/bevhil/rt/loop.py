@@ -64,17 +64,18 @@ import can
 import numpy as np
 
 from bevhil.canio.codec import Codec
-from bevhil.canio.command import CommandMonitor, Fault, MonitorState
-from bevhil.canio.dbc import load_and_check
-from bevhil.canio.dbcpath import resolve_dbc_path
-from bevhil.canio.tx import TxScheduler, TxStatus, plant_providers
 from bevhil.config import Config
+from bevhil.node import kernel as kn
+from bevhil.node.mapping import Mapping, mapping_for
+from bevhil.node.node import PlantNode
+from bevhil.node.tables import FL_BRS, FL_ERR, FL_EXT, FL_FD, FL_RTR, build_tables
 from bevhil.plant import indices as ix
 from bevhil.plant.plant import Plant
 from bevhil.rt.clock import MonotonicClock
 from bevhil.rt.realtime import RealtimeRequest, RealtimeResult, apply_realtime, restore
 from bevhil.rt.schedule import Scheduler
 from bevhil.rt.sdnotify import LoopStatus, Notifier, WatchdogPinger
+from bevhil.rt.timing import TC
 from bevhil.sim.trace import NCOL, fill_trace_row
 
 log = logging.getLogger(__name__)
@@ -92,6 +93,9 @@ class PlantState(enum.IntEnum):
     FAULT = 4
 
 
+_STATES = tuple(PlantState)
+
+
 class ControlCommand(enum.IntEnum):
     """Command of PlantControl (DBC value table)."""
 
@@ -104,22 +108,18 @@ class ControlCommand(enum.IntEnum):
     RESUME = 6
 
 
-_MODE = {0: ix.MODE_OFF, 1: ix.MODE_TORQUE, 2: ix.MODE_SPEED}
-_TIMEOUT = int(Fault.COMMAND_TIMEOUT)
-_CHECKSUM = int(Fault.CHECKSUM_ERROR)
-_COUNTER = int(Fault.COUNTER_ERROR)
-_OOR = int(Fault.OUT_OF_RANGE)
-_RUNNING = int(MonitorState.RUNNING)
 #: Plant steps a cycle may add for deadlines the "skip" policy dropped (0.1 s at 1 kHz);
 #: beyond that the plant's time falls behind the wall clock (``sim_time_lost_s``).
 MAX_CATCHUP_STEPS = 100
-_RAD_S_PER_RPM = 2.0 * math.pi / 60.0
 #: Seconds between attempts to open the bus again while it is lost.
 BUS_RETRY_S = 0.5
 #: Consecutive successful sends that end a bus loss (about 25 ms of status traffic).
 BUS_OK_SENDS = 10
 #: errno values of a send that mean the interface is gone (down, deleted, socket closed).
 _LOST_ERRNOS = frozenset((errno.ENETDOWN, errno.ENODEV, errno.ENXIO, errno.EBADF))
+_T_CYCLE, _T_DUE, _T_LATE, _T_COMPUTE, _T_RX, _T_TX, _T_OVERRUN, _T_SKIPPED, _T_STATE = (
+    TC[c] for c in ("cycle", "due_s", "late_s", "compute_s", "rx", "tx", "overrun", "skipped",
+                    "state"))
 
 
 def _errno_of(exc: BaseException) -> int | None:
@@ -147,6 +147,7 @@ class LoopResult:
     skipped: int = 0
     rx_frames: int = 0
     rx_other: int = 0
+    rx_error_frames: int = 0
     rx_limit_hits: int = 0
     tx_frames: int = 0
     tx_errors: int = 0
@@ -159,6 +160,8 @@ class LoopResult:
     command_reasons: dict = field(default_factory=dict)
     control_applied: dict = field(default_factory=dict)
     control_rejected: int = 0
+    control_reasons: dict = field(default_factory=dict)
+    tx_clamped: int = 0
     nonfinite_steps: int = 0
     final_state: str = "INIT"
     sim_time_s: float = 0.0
@@ -193,12 +196,36 @@ def machine_facts() -> dict:
     return facts
 
 
+class _MonitorView:
+    """The command monitor's figures, read from the node's state (the monitor itself is
+    compiled: :mod:`bevhil.node.kernel`)."""
+
+    def __init__(self, node: PlantNode, timeout_s: float):
+        self._node = node
+        self.timeout_s = timeout_s
+
+    @property
+    def counts(self) -> dict[str, int]:
+        return self._node.counts
+
+    @property
+    def faults(self) -> int:
+        return self._node.faults
+
+    @property
+    def last_counter(self) -> int:
+        return self._node.last_counter
+
+
 class HilLoop:
-    """The real-time HIL loop.
+    """The real-time HIL loop: a Python shell around the compiled plant node.
 
     Parameters: ``cfg`` (validated :class:`Config`); ``bus`` (an open python-can bus; not
-    closed here); keyword-only: ``clock`` (default :class:`MonotonicClock`), ``codec``
-    (default: built from ``cfg.bus.dbc``), ``plant`` (default ``Plant(cfg, 1/rate_hz)``),
+    closed here); keyword-only: ``clock`` (default :class:`MonotonicClock`), ``mapping``
+    (default :func:`bevhil.node.mapping.mapping_for` ``cfg``: ``bus.mapping``, else bevhil's
+    own mapping of ``bus.dbc``), ``codec`` (accepted for callers that still build one; the
+    node encodes through the mapping's tables), ``plant`` (default
+    ``Plant(cfg, 1/rate_hz)``), ``buses`` (``{name: bus}`` for the mapping's other buses),
     ``recorder`` (a :class:`bevhil.rt.recorder.Recorder`, or None for no recording),
     ``notifier`` (default disabled), ``realtime`` (:class:`RealtimeRequest`; default from
     ``cfg.loop``), ``rate_hz`` (overrides ``loop.rate_hz``), ``duration_s`` (None: until
@@ -211,7 +238,8 @@ class HilLoop:
     """
 
     def __init__(self, cfg: Config, bus: can.BusABC, *, clock=None, codec: Codec | None = None,
-                 plant: Plant | None = None, recorder=None, notifier: Notifier | None = None,
+                 mapping: Mapping | None = None, plant: Plant | None = None, buses=None,
+                 recorder=None, notifier: Notifier | None = None,
                  realtime: RealtimeRequest | None = None, rate_hz: float | None = None,
                  duration_s: float | None = None, on_cycle=None, meta: dict | None = None,
                  reopen=None):
@@ -231,15 +259,22 @@ class HilLoop:
         self.clock = clock if clock is not None else MonotonicClock()
         lp = cfg.loop
         self.rate_hz = float(rate_hz if rate_hz is not None else lp.rate_hz)
-        if not 100.0 <= self.rate_hz <= 5000.0:
+        if not (math.isfinite(self.rate_hz) and 100.0 <= self.rate_hz <= 10000.0):
             from bevhil.errors import ConfigError
-            raise ConfigError(f"loop rate: expected 100..5000 Hz, but got {self.rate_hz:g}")
+            raise ConfigError(f"loop rate: expected 100..10000 Hz, but got {self.rate_hz:g}")
         self.period = 1.0 / self.rate_hz
-        if codec is None:
-            path = resolve_dbc_path(cfg.bus.dbc, cfg.source)
-            db, _ = load_and_check(path)
-            codec = Codec(db)
         self.codec = codec
+        self.mapping = mapping if mapping is not None else mapping_for(cfg)
+        self.tables = build_tables(self.mapping, self.period)
+        names = self.tables.bus_names
+        extra = dict(buses or {})
+        missing = [n for n in names[1:] if n not in extra]
+        if missing:
+            from bevhil.errors import ConfigError
+            raise ConfigError(f"{self.mapping.source}: buses: expected an open bus for "
+                              f"{', '.join(missing)}, but none was given")
+        #: the buses in the mapping's order (index = the frame records' bus column)
+        self.bus_list = [bus] + [extra[n] for n in names[1:]]
         self.plant = plant if plant is not None else Plant(cfg, self.period)
         self.recorder = recorder
         self.notifier = notifier if notifier is not None else Notifier.disabled()
@@ -249,51 +284,46 @@ class HilLoop:
         self.duration_s = duration_s
         self.on_cycle = on_cycle
         self.extra_meta = dict(meta or {})
-        self.monitor = CommandMonitor(codec, timeout_s=lp.command_timeout_s,
-                                      recover_count=lp.recover_count,
-                                      torque_limit_nm=lp.command_torque_limit_nm,
-                                      speed_limit_rpm=lp.command_speed_limit_rpm)
+        w = max(1, int(round(lp.status_window_s * self.rate_hz)))
+        self.node = PlantNode(self.tables, self.plant, cfg, max_rx=lp.max_rx_per_cycle,
+                              max_catchup_steps=MAX_CATCHUP_STEPS, status_window_cycles=w)
+        self.monitor = _MonitorView(self.node, float(self.node.par[kn.P_TIMEOUT]))
         self.sched = Scheduler(self.clock, self.period, lp.spin_s, lp.overrun_policy)
-        self.max_rx = int(lp.max_rx_per_cycle)
-        self.cmd_id = codec.command_frame_id
-        ctrl = codec.decoder("PlantControl", ("Command", "GradeValue", "SOCValue"))
-        self._ctrl = ctrl
-        self.ctrl_id = ctrl.frame_id
-        self.rx_ids = (self.cmd_id, self.ctrl_id)
-        self.tx_status = TxStatus()
-        providers = plant_providers(self.plant.y, self.plant.x, self.tx_status)
-        providers["PlantStatus"] = self._plant_status_values
-        self.tx = TxScheduler(codec, self.period, providers, self._send)
+        self.max_rx = self.node.max_rx
+        cmd = self.mapping.command
+        self.cmd_id = cmd.frame_id
+        self.ctrl_id = self.mapping.control.frame_id if self.mapping.control else None
+        self.rx_ids = tuple(i for i in (self.cmd_id, self.ctrl_id) if i is not None)
         self.state = PlantState.INIT
-        self.fault = False
-        self.paused = False
         self.result = LoopResult()
         self._stop = False
         self._prepared = False
-        self._overrun_latch = False
-        self._batt_latch = False
-        # flags of a PlantStatus whose send failed, shown by the next one (a bus fault
-        # must not swallow the events a PlantStatus was carrying)
-        self._ps_sent_flags = (0, False, False)
-        self._ps_carry = (0, False, False)
-        w = max(1, int(round(lp.status_window_s * self.rate_hz)))
-        self._late_ring = np.zeros(w)
-        self._ri = 0
-        self.late_window_max = 0.0
         rec_rate = cfg.recording.trace_rate_hz
         self.trace_every = max(1, int(round(self.rate_hz / rec_rate)))
         self._trace_k = 0
-        self._desired = math.nan
-        self._control_counts = {c.name: 0 for c in ControlCommand}
-        self._control_counts["UNKNOWN"] = 0
         self._row_open = False
-        self._tx_n = 0
         self._time = time.time
         self._pinger: WatchdogPinger | None = None
         self._status: LoopStatus | None = None
         self.rt: RealtimeResult | None = None
         self._end_k = math.inf
-        self._engaged = False
+        self._rx_view = memoryview(self.node.rx_data.reshape(-1))
+        self._tx_sent = 0
+        #: frames the last cycle took in (their records: node.rx_meta[:last_nrx], with the
+        #: message index and the reason each got, bevhil.node.kernel.R_MSG / R_REASON)
+        self.last_nrx = 0
+
+    @property
+    def fault(self) -> bool:
+        return self.node.fault
+
+    @property
+    def paused(self) -> bool:
+        return self.node.paused
+
+    @property
+    def late_window_max(self) -> float:
+        return self.node.late_window_max
 
     # ---- control ----
     def request_stop(self, reason: str = "stop requested") -> None:
@@ -314,11 +344,9 @@ class HilLoop:
             return
         self.notifier.extend_timeout(300.0)
         self.plant.warm_up()
+        self.node.warm_up()
         fill_trace_row(np.zeros((1, NCOL)), 0, self.plant.t, self.plant.x, self.plant.u,
                        math.nan, self.plant.y)
-        for enc, provide in self.tx.entries:
-            if provide is not self._plant_status_values:
-                enc.encode(provide())
         if self.recorder is not None:
             self.recorder.start(self._meta_start())
         self._prepared = True
@@ -336,7 +364,9 @@ class HilLoop:
                                   "duration_s": self.duration_s,
                                   "tx_schedule": [
                                       {"message": n, "frame_id": f, "every_cycles": e,
-                                       "phase": p} for n, f, e, p in self.tx.schedule]},
+                                       "phase": p} for n, f, e, p in self.tables.schedule()]},
+                "mapping": {"source": self.mapping.source, "dbc": self.mapping.dbc_path,
+                            "buses": list(self.tables.bus_names)},
                 "bus": {"channel_info": str(getattr(self.bus, "channel_info", "")),
                         "class": type(self.bus).__name__},
                 "machine": machine_facts(), **self.extra_meta}
@@ -370,14 +400,14 @@ class HilLoop:
         sched = self.sched
         try:
             sched.start()
-            self.monitor.reset(sched.t0)
+            self.node.reset_monitor(sched.t0)
             if self.recorder is not None:
                 self.recorder.arm_flush(sched.t0)
             self.state = PlantState.READY
             cycle = self._cycle
             while not self._stop:
                 cycle()
-                if sched._next >= self._end_k:
+                if sched.next_index >= self._end_k:
                     if not res.stop_reason:
                         res.stop_reason = "duration"
                     break
@@ -398,12 +428,21 @@ class HilLoop:
         res.last_cycle = sched.k
         res.overruns = sched.overruns
         res.skipped = sched.skipped
-        res.command_reasons = self.monitor.counts
-        res.control_applied = dict(self._control_counts)
-        res.nonfinite_steps = self.plant.nonfinite_steps
+        node = self.node
+        nc = node.n
+        res.command_reasons = node.counts
+        res.control_applied = node.control_counts
+        res.control_reasons = node.control_reasons
+        res.control_rejected = int(nc[kn.N_CTRL_REJECTED])
+        res.rx_other = int(nc[kn.N_OTHER])
+        res.rx_error_frames = int(nc[kn.N_ERRFRAMES])
+        res.tx_clamped = int(nc[kn.N_TX_CLAMPED])
+        res.nonfinite_steps = int(nc[kn.N_NONFINITE_STEPS])
+        self.plant.nonfinite_steps = res.nonfinite_steps
+        res.sim_time_lost_s = float(node.s[kn.S_LOST_T])
         res.final_state = self.state.name
         res.sim_time_s = self.plant.t
-        res.tx_frames = sum(self.tx.sent) - res.tx_errors  # sent = attempts
+        res.tx_frames = self._tx_sent
         if self._bus_lost:
             res.bus_lost_s += max(0.0, self.clock.now() - self._bus_lost_at)
         if self.bus is not self._bus_given:  # opened here after a bus fault: ours to close
@@ -422,170 +461,175 @@ class HilLoop:
         k = sched.k
         res = self.result
         rec = self.recorder
-        if sched.overran:
-            self._overrun_latch = True
         if self._row_open:
             tb = rec.timing
             row = tb.cur
             n = tb.n
-            row[n, 6] = 1.0 if sched.overran else 0.0
-            row[n, 7] = sched.skipped_now
+            row[n, _T_OVERRUN] = 1.0 if sched.overran else 0.0
+            row[n, _T_SKIPPED] = sched.skipped_now
             tb.commit()
             self._row_open = False
-        # 2. receive
-        recv = self.bus.recv
-        monitor = self.monitor
+        # 1. receive: frames into the node's records (python-can path)
+        node = self.node
+        meta = node.rx_meta
+        view = self._rx_view
         nrx = 0
         max_rx = self.max_rx
-        cmd_id = self.cmd_id
-        while nrx < max_rx:
-            try:
-                msg = recv(0.0)
-            except (can.CanError, OSError) as exc:
-                code = _errno_of(exc)
-                name = _errno_name(code) if code is not None else type(exc).__name__
-                be = res.bus_errors
-                be[name] = be.get(name, 0) + 1
-                self._on_bus_lost("receive", exc, now)
-                break
-            if msg is None:
-                break
-            nrx += 1
-            if rec is not None:
-                # SocketCAN flags frames made on this host as sent (on vcan that is all of
-                # them); what the loop received is received in the CAN log
-                msg.is_rx = True
-                rec.frame(msg)
-            fid = msg.arbitration_id
-            if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
-                res.rx_other += 1
-            elif fid == cmd_id:
-                monitor.on_frame(msg.data, msg.dlc, now)
-            elif fid == self.ctrl_id:
-                self._on_control(msg, now)
+        for bi, bus in enumerate(self.bus_list):
+            recv = bus.recv
+            while nrx < max_rx:
+                try:
+                    msg = recv(0.0)
+                except (can.CanError, OSError) as exc:
+                    code = _errno_of(exc)
+                    name = _errno_name(code) if code is not None else type(exc).__name__
+                    be = res.bus_errors
+                    be[name] = be.get(name, 0) + 1
+                    if bi == 0:
+                        self._on_bus_lost("receive", exc, now)
+                    break
+                if msg is None:
+                    break
+                if rec is not None:
+                    # SocketCAN flags frames made on this host as sent (on vcan that is all
+                    # of them); what the loop received is received in the CAN log
+                    msg.is_rx = True
+                    rec.frame(msg)
+                data = msg.data
+                nd = len(data)
+                if nd > 64:
+                    nd = 64
+                meta[nrx, 0] = bi
+                meta[nrx, 1] = msg.arbitration_id
+                meta[nrx, 2] = ((FL_EXT if msg.is_extended_id else 0) | (FL_FD if msg.is_fd else 0)
+                                | (FL_BRS if msg.bitrate_switch else 0)
+                                | (FL_RTR if msg.is_remote_frame else 0)
+                                | (FL_ERR if msg.is_error_frame else 0))
+                meta[nrx, 3] = msg.dlc if not msg.is_fd else nd
+                if nd:
+                    off = nrx * 64
+                    view[off:off + nd] = data[:nd]
+                nrx += 1
             else:
-                res.rx_other += 1
-        else:
-            res.rx_limit_hits += 1
+                res.rx_limit_hits += 1
         res.rx_frames += nrx
+        self.last_nrx = nrx
         if self._bus_lost:
             self._bus_tick(now)
-        # 3. command
-        mstate = monitor.update(now)
+        # 2. the compiled cycle: checks, monitor, PlantControl, plant, tx encoding
+        ntx = node.cycle(nrx, now, k, sched.skipped_now, late, sched.overran)
+        self.state = _STATES[node.state]
+        if node.s[kn.S_EVENTS] != 0.0:
+            self._log_events(now)
+        # 3. send
+        if ntx:
+            self._send_all(ntx)
+        # 4. record, notify
         plant = self.plant
-        if self.fault:
-            self.state = PlantState.FAULT
-            plant.command(ix.MODE_OFF, 0.0, 0.0)
-            self._desired = math.nan
-        else:
-            self.state = PlantState(int(mstate))
-            if mstate == _RUNNING:
-                if not self._engaged:
-                    self._engaged = True
-                    plant.start_terrain_clock()
-                eff = monitor.effective
-                plant.command(_MODE[eff.mode], eff.torque_nm, eff.speed_rpm * _RAD_S_PER_RPM)
-                self._desired = (eff.speed_rpm * _RAD_S_PER_RPM * self._wheel
-                                 if eff.mode == 2 else math.nan)
-            else:
-                plant.command(ix.MODE_OFF, 0.0, 0.0)
-                self._desired = math.nan
-        self.tx_status.echo = monitor.last_counter
-        # 4. plant
-        if not self.paused:
-            x = plant.x
-            pos0 = x[ix.X_POS]
-            # deadlines the "skip" policy dropped still pass in the car: step the plant
-            # once for each (at most MAX_CATCHUP_STEPS) so its time keeps to the wall clock
-            n = sched.skipped_now
-            if n > MAX_CATCHUP_STEPS:
-                res.sim_time_lost_s += (n - MAX_CATCHUP_STEPS) * self.period
-                n = MAX_CATCHUP_STEPS
-            for _ in range(n + 1):
-                if not plant.step():
-                    if not self.fault:
-                        log.error("plant step at t = %.6f s was non-finite and rolled back: "
-                                  "Fault (zero torque); PlantControl Reset leaves it",
-                                  plant.t)
-                    self.fault = True
-                    self.state = PlantState.FAULT
-                    break
-            self.tx_status.odometer_m += abs(x[ix.X_POS] - pos0)
-            if int(plant.y[ix.Y_FLAGS]) & ix.FLAG_BATTERY_ANY:
-                self._batt_latch = True
-        ring = self._late_ring
-        ring[self._ri] = late
-        self._ri = (self._ri + 1) % ring.shape[0]
-        # 5. transmit, record, notify
-        self._tx_n = 0
-        self.tx.run(k)
-        ntx = self._tx_n
         if rec is not None:
             if k >= self._trace_k:
                 tr = rec.trace
-                fill_trace_row(tr.cur, tr.n, plant.t, plant.x, plant.u, self._desired, plant.y)
+                fill_trace_row(tr.cur, tr.n, plant.t, plant.x, plant.u, node.desired_speed, plant.y)
                 tr.commit()
                 every = self.trace_every
                 self._trace_k = (k // every + 1) * every
             rec.tick(now)
         self._pinger.tick(now)
         st = self._status
-        if now >= st._due:
-            st.tick(now, self.state.name.lower(), plant.soc, float(ring.max()),
+        if st.due(now):
+            st.tick(now, self.state.name.lower(), plant.soc, node.late_window_max,
                     sched.overruns)
         if self.on_cycle is not None:
             self.on_cycle(self)
-        # 6. timing row (committed at the next wait, which knows about an overrun)
+        # 5. timing row (committed at the next wait, which knows about an overrun)
         if rec is not None:
             end = self.clock.now()
             tb = rec.timing
             row = tb.cur
             n = tb.n
-            row[n, 0] = k
-            row[n, 1] = sched.due - sched.t0
-            row[n, 2] = late
-            row[n, 3] = end - now
-            row[n, 4] = nrx
-            row[n, 5] = ntx
-            row[n, 6] = 0.0
-            row[n, 7] = 0.0
-            row[n, 8] = self.state
+            row[n, _T_CYCLE] = k
+            row[n, _T_DUE] = sched.due - sched.t0
+            row[n, _T_LATE] = late
+            row[n, _T_COMPUTE] = end - now
+            row[n, _T_RX] = nrx
+            row[n, _T_TX] = ntx
+            row[n, _T_OVERRUN] = 0.0
+            row[n, _T_SKIPPED] = 0.0
+            row[n, _T_STATE] = node.state
             self._row_open = True
+
+    def _log_events(self, now: float) -> None:
+        node = self.node
+        ev = node.take_events()
+        if ev & (kn.EV_TIMEOUT | kn.EV_TIMEOUT_IDLE):
+            # before the first command ever, the safe state is the plant's idle state: not a
+            # warning (a silent ECU after commands were flowing is)
+            level = logging.WARNING if ev & kn.EV_TIMEOUT else logging.INFO
+            log.log(level, "%s timeout: no valid frame for %.3f s (now %.6f s): SafeState",
+                    self.mapping.command.name, self.monitor.timeout_s, now)
+        if ev & kn.EV_RECOVERED:
+            log.info("%s recovered after %d valid frames", self.mapping.command.name,
+                     self.cfg.loop.recover_count)
+        if ev & kn.EV_NONFINITE:
+            log.error("plant step at t = %.6f s was non-finite and rolled back: Fault (zero "
+                      "torque); PlantControl Reset leaves it", self.plant.t)
+        if ev & kn.EV_CONTROL:
+            action = int(node.s[kn.S_LAST_ACTION])
+            log.info("PlantControl %s applied at t = %.3f s", ControlCommand(action).name, self.plant.t)
 
     @property
     def _wheel(self) -> float:
         p = self.plant.p
         return p[ix.P_RADIUS] / p[ix.P_GEAR]
 
-    def _send(self, enc, data: bytes) -> None:
-        msg = can.Message(timestamp=self._time(), arbitration_id=enc.frame_id,
-                          is_extended_id=False, is_rx=False, dlc=enc.dlc, data=data,
-                          check=False)
-        try:
-            self.bus.send(msg, 0.0)
-        except (can.CanError, OSError) as exc:
-            res = self.result
-            res.tx_errors += 1
-            code = _errno_of(exc)
-            name = _errno_name(code)
-            by = res.tx_errors_by_errno
-            by[name] = by.get(name, 0) + 1
-            if enc.name == "PlantStatus":  # its latched flags go out with the next one
-                self._ps_carry = self._ps_sent_flags
-            self._bus_ok_sends = 0
-            if code in _LOST_ERRNOS:
-                self._on_bus_lost("send", exc, self.sched.wake)
-            elif by[name] == 1:
-                log.warning("bus %s: send of %s failed: %s; counting further %s failures "
-                            "(never fatal)", self._bus_name, enc.name, exc, name)
+    def _send_all(self, ntx: int) -> None:
+        node = self.node
+        meta = node.tx_meta
+        data = node.tx_data
+        stamp = self._time()
+        rec = self.recorder
+        buses = self.bus_list
+        for j in range(ntx):
+            flags = int(meta[j, 2])
+            nd = int(meta[j, 3])
+            fd = bool(flags & FL_FD)
+            msg = can.Message(timestamp=stamp, arbitration_id=int(meta[j, 1]),
+                              is_extended_id=bool(flags & FL_EXT), is_fd=fd,
+                              bitrate_switch=bool(flags & FL_BRS), is_rx=False, dlc=nd,
+                              data=data[j, :nd].tobytes(), check=False)
+            bi = int(meta[j, 0])
+            try:
+                buses[bi].send(msg, 0.0)
+            except (can.CanError, OSError) as exc:
+                self._send_failed(int(meta[j, 4]), exc, bi)
+                continue
+            if self._bus_lost and bi == 0:
+                self._bus_ok_sends += 1
+                if self._bus_ok_sends >= BUS_OK_SENDS:
+                    self._bus_back(self.sched.wake)
+            self._tx_sent += 1
+            if rec is not None:
+                rec.frame(msg)
+
+    def _send_failed(self, m: int, exc: BaseException, bi: int) -> None:
+        res = self.result
+        res.tx_errors += 1
+        code = _errno_of(exc)
+        name = _errno_name(code)
+        by = res.tx_errors_by_errno
+        by[name] = by.get(name, 0) + 1
+        self.node.tx_failed(m)  # latched flags go out with the message's next frame
+        if bi != 0:
+            if by[name] == 1:
+                log.warning("bus %s: send of %s failed: %s; counting further failures",
+                            self.tables.bus_names[bi], self.tables.names[m], exc)
             return
-        if self._bus_lost:
-            self._bus_ok_sends += 1
-            if self._bus_ok_sends >= BUS_OK_SENDS:
-                self._bus_back(self.sched.wake)
-        self._tx_n += 1
-        if self.recorder is not None:
-            self.recorder.frame(msg)
+        self._bus_ok_sends = 0
+        if code in _LOST_ERRNOS:
+            self._on_bus_lost("send", exc, self.sched.wake)
+        elif by[name] == 1:
+            log.warning("bus %s: send of %s failed: %s; counting further %s failures "
+                        "(never fatal)", self._bus_name, self.tables.names[m], exc, name)
 
     # ---- bus faults ----
     def _on_bus_lost(self, what: str, exc: BaseException, now: float) -> None:
@@ -634,62 +678,13 @@ class HilLoop:
             pass
         log.debug("bus %s: reopened (attempt %d)", self._bus_name, self._bus_lost_reopens)
 
-    def _plant_status_values(self) -> list:
-        cf, cov, cbl = self._ps_carry
-        f = int(self.monitor.read_faults()) | cf
-        ov = self._overrun_latch or cov
-        bl = self._batt_latch or cbl
-        self._overrun_latch = False
-        self._batt_latch = False
-        self._ps_carry = (0, False, False)
-        self._ps_sent_flags = (f, ov, bl)
-        late_us = float(self._late_ring.max()) * 1e6
-        self.late_window_max = late_us * 1e-6
-        return [int(self.state), 1 if f & _TIMEOUT else 0, 1 if f & _CHECKSUM else 0,
-                1 if f & _COUNTER else 0, 1 if f & _OOR else 0, 1 if ov else 0,
-                1 if bl else 0, late_us, self.plant.t]
-
-    def _on_control(self, msg, now: float) -> None:
-        if not self.cfg.control.plant_control_enabled:
-            self.result.control_rejected += 1
-            return
-        if msg.dlc != self._ctrl.dlc:
-            self.result.control_rejected += 1
-            return
-        cmd, grade_pct, soc_pct = self._ctrl.decode(msg.data)
-        plant = self.plant
-        try:
-            c = ControlCommand(int(cmd))
-        except ValueError:
-            self._control_counts["UNKNOWN"] += 1
-            self.result.control_rejected += 1
-            return
-        if c == ControlCommand.SET_GRADE:
-            plant.set_grade_override(math.atan(grade_pct / 100.0))
-        elif c == ControlCommand.RELEASE_GRADE:
-            plant.set_grade_override(None)
-        elif c == ControlCommand.SET_SOC:
-            plant.set_soc(min(max(soc_pct / 100.0, 0.0), 1.0))
-        elif c == ControlCommand.RESET:
-            plant.reset()
-            self._engaged = False
-            self.tx_status.odometer_m = 0.0
-            self.fault = False
-            self.monitor.reset(now)
-        elif c == ControlCommand.PAUSE:
-            self.paused = True
-        elif c == ControlCommand.RESUME:
-            self.paused = False
-        self._control_counts[c.name] += 1
-        log.info("PlantControl %s applied at t = %.3f s", c.name, plant.t)
-
     # ---- live view (other threads may read it) ----
     def snapshot(self) -> dict:
         y = self.plant.y
         return {"state": self.state.name, "soc": self.plant.soc,
                 "pack_v": float(y[ix.Y_PACK_V]), "pack_i": float(y[ix.Y_PACK_I]),
                 "speed_kmh": float(y[ix.Y_SPEED]) * 3.6,
-                "late_max_s": float(self._late_ring.max()),
+                "late_max_s": self.node.late_window_max,
                 "overruns": self.sched.overruns, "k": self.sched.k}
 
 

@@ -44,6 +44,11 @@ class Scheduler:
     __slots__ = ("clock", "period", "spin_s", "policy", "t0", "k", "due", "wake", "cycles",
                  "overruns", "skipped", "overran", "skipped_now", "_next", "_skip")
 
+    @property
+    def next_index(self) -> int:
+        """The deadline index the next :meth:`wait` starts from."""
+        return self._next
+
     def __init__(self, clock, period_s: float, spin_s: float = 0.0, policy: str = "skip"):
         if not (period_s > 0 and math.isfinite(period_s)):
             raise DeadlineError(f"loop period: expected a positive number of seconds, "
