@@ -113,22 +113,34 @@ def resolve_bus_settings(cli: Mapping[str, object] | None = None, cfg_bus=None,
                        _bitrate(out["bitrate"], where), tuple(sorted(src.items())))
 
 
-def bus_kwargs(settings: BusSettings, rx_ids: Iterable[int] = ()) -> dict:
-    """Keyword arguments for ``can.Bus`` (kernel filters on socketcan only)."""
+def bus_kwargs(settings: BusSettings, rx_ids: Iterable[int] = (), filters=None,
+               fd: bool = False) -> dict:
+    """Keyword arguments for ``can.Bus`` (kernel filters on socketcan only).
+
+    *rx_ids* are standard ids; *filters* (python-can ``can_filters`` dicts, e.g.
+    :meth:`bevhil.node.tables.NodeTables.rx_filters`) take their place when given. *fd*
+    opens the bus for CAN FD frames."""
     kw = {"interface": settings.interface, "channel": settings.channel,
           "bitrate": settings.bitrate}
+    if fd:
+        kw["fd"] = True
     if settings.interface == "socketcan":
-        kw["can_filters"] = [{"can_id": int(i), "can_mask": _STD_MASK, "extended": False}
-                             for i in sorted(set(rx_ids))]
+        if filters is not None:
+            kw["can_filters"] = [dict(f) for f in filters]
+        else:
+            kw["can_filters"] = [{"can_id": int(i), "can_mask": _STD_MASK, "extended": False}
+                                 for i in sorted(set(rx_ids))]
     elif settings.interface == "virtual":
         kw.pop("bitrate")  # virtual has no bitrate; keep its kwargs clean
     return kw
 
 
-def open_bus(settings: BusSettings, rx_ids: Iterable[int] = ()) -> can.BusABC:
+def open_bus(settings: BusSettings, rx_ids: Iterable[int] = (), *, filters=None,
+             fd: bool = False) -> can.BusABC:
     """Open the bus; :class:`BusError` names interface and channel on failure."""
     rx_ids = tuple(rx_ids)
-    kw = bus_kwargs(settings, rx_ids)
+    filters = None if filters is None else tuple(dict(f) for f in filters)
+    kw = bus_kwargs(settings, rx_ids, filters, fd)
     try:
         bus = can.Bus(**kw)
     except Exception as exc:  # CanError, OSError, ImportError, ValueError by backend
@@ -138,7 +150,7 @@ def open_bus(settings: BusSettings, rx_ids: Iterable[int] = ()) -> can.BusABC:
     log.info("bus %s:%s open (%s)%s", settings.interface, settings.channel,
              bus.channel_info, " with kernel filters" if "can_filters" in kw else "")
     try:
-        _OPENED[bus] = (settings, rx_ids)
+        _OPENED[bus] = (settings, rx_ids, filters, fd)
     except TypeError:  # pragma: no cover - a backend object that takes no weak reference
         pass
     return bus
@@ -154,7 +166,7 @@ def reopener(bus: can.BusABC) -> Callable[[], can.BusABC] | None:
     return functools.partial(_reopen, *recipe)
 
 
-def _reopen(settings: BusSettings, rx_ids: tuple) -> can.BusABC:
+def _reopen(settings: BusSettings, rx_ids: tuple, filters=None, fd: bool = False) -> can.BusABC:
     if settings.interface == "socketcan":
         # python-can logs an ERROR of its own for a missing device: ask the kernel first,
         # so retrying every half second while the interface is gone stays quiet
@@ -163,4 +175,4 @@ def _reopen(settings: BusSettings, rx_ids: tuple) -> can.BusABC:
         except OSError as exc:
             raise BusError(f"bus socketcan:{settings.channel}: expected the interface to "
                            f"exist, but got {exc.strerror or exc}") from exc
-    return open_bus(settings, rx_ids)
+    return open_bus(settings, rx_ids, filters=filters, fd=fd)

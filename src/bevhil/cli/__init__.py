@@ -23,6 +23,7 @@ SUBCOMMANDS = {
     "sweep": "sweep",
     "run": "run",
     "check-config": "check_config",
+    "mapping": "mapping",
     "ecu": "ecu",
     "report": "report",
     "demo": "demo",

@@ -1,9 +1,14 @@
-"""``bevhil check-config FILE``: validate a configuration and the DBC it names.
+"""``bevhil check-config FILE``: validate a configuration, its mapping and the DBC.
 
-``bus.dbc`` is resolved relative to the config file's folder, then the current directory,
-then the repository's ``dbc/`` folder (see :mod:`bevhil.canio.dbcpath`); the DBC is loaded
-strictly and checked against the plant's signal map, and the loop rate is checked against
-the DBC cycle times. Exit 0 with one ``OK`` line; exit 2 with one ``error:`` line.
+With ``bus.mapping`` the mapping file (relative to the config file's folder, else the
+current directory) is checked against the DBC its ``dbc`` key names: unknown messages or
+signals, a unit that does not fit the quantity, constants, value tables and SNA values the
+signal cannot carry, counter and checksum placement and scheme, a signal bound twice, a
+message both received and sent, cycle times against the loop rate. Without it, ``bus.dbc``
+is resolved relative to the config file's folder, then the current directory, then the
+repository's ``dbc/`` folder (see :mod:`bevhil.canio.dbcpath`), loaded strictly, checked
+against the plant's signal map and bevhil's own mapping. Exit 0 with one ``OK`` line; exit
+2 with one ``error:`` line.
 """
 
 from __future__ import annotations
@@ -19,17 +24,19 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 
 def run(args) -> int:
-    from bevhil.canio.codec import Codec
     from bevhil.canio.dbc import load_and_check
     from bevhil.canio.dbcpath import resolve_dbc_path
-    from bevhil.canio.tx import tx_schedule
     from bevhil.config import load_config
+    from bevhil.node.mapping import mapping_for
+    from bevhil.node.tables import build_tables
 
     cfg = load_config(args.file)
-    path = resolve_dbc_path(cfg.bus.dbc, cfg.source)
-    db, cycles = load_and_check(path)
-    codec = Codec(db)
-    sched = tx_schedule(codec, 1.0 / cfg.loop.rate_hz)
-    print(f"OK: {args.file}: DBC {path} ({len(db.messages)} messages, "
-          f"{len(sched)} status messages at {cfg.loop.rate_hz:g} Hz)")
+    if not cfg.bus.mapping:
+        load_and_check(resolve_dbc_path(cfg.bus.dbc, cfg.source))
+    mapping = mapping_for(cfg)
+    tables = build_tables(mapping, 1.0 / cfg.loop.rate_hz)
+    ntx = len(tables.schedule())
+    rx = ", ".join(m.name for m in (mapping.command, mapping.control) if m is not None)
+    print(f"OK: {args.file}: mapping {mapping.source}, DBC {mapping.dbc_path} (receives {rx}; "
+          f"{ntx} status messages at {cfg.loop.rate_hz:g} Hz on {', '.join(tables.bus_names)})")
     return 0

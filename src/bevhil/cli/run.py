@@ -31,7 +31,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--record", default=None, metavar="DIR",
                    help="run directory (default: runs/<UTC date-time>)")
     p.add_argument("--no-record", action="store_true", help="do not record")
-    p.add_argument("--rate-hz", type=float, default=None, help="loop rate, 100..5000 Hz")
+    p.add_argument("--rate-hz", type=float, default=None, help="loop rate, 100..10000 Hz")
     p.add_argument("--fifo", type=int, default=None, metavar="PRIO",
                    help="SCHED_FIFO priority 1..99 (0: normal scheduling)")
     p.add_argument("--cpu", type=int, action="append", default=None, metavar="N",
@@ -42,6 +42,12 @@ def add_parser(sub) -> argparse.ArgumentParser:
                         "a time-indexed terrain starts when the ECU first engages")
     p.add_argument("--grade-index", choices=("time", "distance"), default=None,
                    help="terrain indexed by time or by distance (default: the config's)")
+    p.add_argument("--mapping", default=None, metavar="TOML",
+                   help="mapping of the plant's inputs and outputs onto the ECU's DBC "
+                        "(docs/mapping.md; default: the config's [bus] mapping, else bevhil's own)")
+    p.add_argument("--python-can", action="store_true",
+                   help="with --interface socketcan: go through python-can instead of the raw "
+                        "AF_CAN fast path (docs/hil-loop.md)")
     p.add_argument("--can-log", default=None, help="CAN log file name in the run directory "
                    "(suffix picks the format: .asc .blf .log .csv; default: config)")
     return p
@@ -62,6 +68,10 @@ def run(args) -> int:
     from bevhil.rt.sdnotify import Notifier
 
     cfg = load_config(args.config) if args.config else Config()
+    if args.mapping:
+        from bevhil.config.load import with_overrides
+
+        cfg = with_overrides(cfg, bus={"mapping": str(Path(args.mapping).resolve())})
     notifier = Notifier.from_environment(unset_environment=True)
     settings = resolve_bus_settings({"interface": args.interface, "channel": args.channel,
                                      "bitrate": args.bitrate}, cfg.bus)
@@ -88,15 +98,17 @@ def run(args) -> int:
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
     bus = None
+    extra: dict = {}
     try:
-        # Build everything (DBC check, codec) before opening the bus: errors come early.
-        from bevhil.canio.codec import Codec
-        from bevhil.canio.dbc import load_and_check
-        from bevhil.canio.dbcpath import resolve_dbc_path
+        # Build everything (mapping, DBC, tables) before opening the bus: errors come early.
+        from dataclasses import replace
 
-        dbc_path = resolve_dbc_path(cfg.bus.dbc, cfg.source)
-        codec = Codec(load_and_check(dbc_path)[0])
-        rx_ids = (codec.command_frame_id, codec.decoder("PlantControl").frame_id)
+        from bevhil.node.mapping import mapping_for
+        from bevhil.node.tables import build_tables
+
+        mapping = mapping_for(cfg)
+        tables = build_tables(mapping, 1.0 / rate)
+        dbc_path = mapping.dbc_path
         plant = None
         if args.scenario:
             from bevhil.plant.plant import Plant
@@ -104,9 +116,24 @@ def run(args) -> int:
 
             road = get_scenario(args.scenario, args.grade_index or cfg.terrain.grade_index)
             plant = Plant(cfg, 1.0 / rate, terrain=road)
-        bus = open_bus(settings, rx_ids)
-        loop = HilLoop(cfg, bus, codec=codec, plant=plant, recorder=recorder, notifier=notifier,
-                       realtime=req, rate_hz=rate, duration_s=args.duration,
+        names = tables.bus_names
+
+        def open_one(s, name):
+            fd = bool(mapping.buses[name].get("fd", tables.bus_has_fd(name)))
+            if s.interface == "socketcan" and not args.python_can:
+                from bevhil.rt.rawio import RawSocket
+
+                return RawSocket.open_can(s.channel, tables.rx_filters(name), fd)
+            return open_bus(s, filters=tables.rx_filters(name), fd=fd)
+
+        bus = open_one(settings, names[0])
+        for name in names[1:]:
+            spec = mapping.buses[name]
+            extra_settings = replace(settings, interface=spec.get("interface", settings.interface),
+                                     channel=spec["channel"])
+            extra[name] = open_one(extra_settings, name)
+        loop = HilLoop(cfg, bus, mapping=mapping, plant=plant, buses=extra, recorder=recorder,
+                       notifier=notifier, realtime=req, rate_hz=rate, duration_s=args.duration,
                        meta={"bus_settings": settings.to_dict(), "dbc": str(dbc_path),
                              "argv": sys.argv})
         loop_box.append(loop)
@@ -129,6 +156,8 @@ def run(args) -> int:
             signal.signal(s, h)
         if bus is not None:
             bus.shutdown()
+        for b in extra.values():
+            b.shutdown()
         notifier.close()
     print(f"{res.cycles} cycles, {res.overruns} overruns, {res.skipped} skipped, "
           f"rx {res.rx_frames}, tx {res.tx_frames}; stopped: {res.stop_reason}; "

@@ -105,7 +105,7 @@ class Bus:
 
 @dataclass(frozen=True)
 class Loop:
-    rate_hz: float = num(1000.0, lo=100.0, hi=5000.0)
+    rate_hz: float = num(1000.0, lo=100.0, hi=10000.0)
     spin_s: float = num(0.0002, lo=0.0, hi=0.01, doc="busy-wait this long before a deadline")
     sched_fifo_priority: int = integer(0, lo=0, hi=99, doc="0 = normal scheduling")
     cpu_affinity: tuple[int, ...] = int_list((), doc="CPUs to pin the loop to; [] = any")

@@ -82,6 +82,12 @@ class NodeTables:
         return [(self.names[m], int(self.msg[m, M_ID]), int(self.msg[m, M_EVERY]), int(self.msg[m, M_PHASE]))
                 for m in range(self.n_messages) if self.msg[m, M_ROLE] == ROLE_TX]
 
+    def bus_has_fd(self, bus: str) -> bool:
+        """Whether any mapped message on *bus* is a CAN FD frame."""
+        b = self.bus_names.index(bus)
+        return any(self.msg[m, M_BUS] == b and self.msg[m, M_FLAGS] & FL_FD
+                   for m in range(self.n_messages) if self.names[m])
+
     def rx_filters(self, bus: str) -> list[dict]:
         """python-can ``can_filters`` for the messages received on *bus* (exact ids)."""
         b = self.bus_names.index(bus)

@@ -71,6 +71,7 @@ from bevhil.node.node import PlantNode
 from bevhil.node.tables import FL_BRS, FL_ERR, FL_EXT, FL_FD, FL_RTR, build_tables
 from bevhil.plant import indices as ix
 from bevhil.plant.plant import Plant
+from bevhil.rt import rawio
 from bevhil.rt.clock import MonotonicClock
 from bevhil.rt.realtime import RealtimeRequest, RealtimeResult, apply_realtime, restore
 from bevhil.rt.schedule import Scheduler
@@ -248,7 +249,7 @@ class HilLoop:
         self._bus_given = bus
         if reopen is None:
             from bevhil.canio.bus import reopener
-            reopen = reopener(bus)
+            reopen = bus.reopen if isinstance(bus, rawio.RawSocket) else reopener(bus)
         self._reopen = reopen
         self._bus_name = str(getattr(bus, "channel_info", "") or type(bus).__name__)
         self._bus_lost = False
@@ -309,9 +310,30 @@ class HilLoop:
         self._end_k = math.inf
         self._rx_view = memoryview(self.node.rx_data.reshape(-1))
         self._tx_sent = 0
+        #: the raw fast path: every bus is a raw socket (bevhil.rt.rawio)
+        self.raw = all(isinstance(b, rawio.RawSocket) for b in self.bus_list)
+        if self.raw:
+            self._raw_setup()
         #: frames the last cycle took in (their records: node.rx_meta[:last_nrx], with the
         #: message index and the reason each got, bevhil.node.kernel.R_MSG / R_REASON)
         self.last_nrx = 0
+
+    def _raw_setup(self) -> None:
+        nb = len(self.bus_list)
+        self._rxbuf = np.zeros((nb, rawio.CANFD_MTU), dtype=np.uint8)
+        self._ctlbuf = np.zeros((nb, 64), dtype=np.uint8)
+        for i, b in enumerate(self.bus_list):
+            b.attach(self._rxbuf[i], self._ctlbuf[i])
+        self._fds = np.array([b.fileno() for b in self.bus_list], dtype=np.int64)
+        self._hdrs = np.array([b.hdr_addr for b in self.bus_list], dtype=np.int64)
+        self._txbuf = np.zeros(rawio.CANFD_MTU, dtype=np.uint8)
+        self._ts = np.zeros(2, dtype=np.int64)
+        self._ctl = np.zeros(rawio.NCTL, dtype=np.int64)
+        self._rings = rawio.new_rings(self.max_rx)
+        self._packed = np.zeros(rawio.FRAME_RING * 84, dtype=np.uint8)
+        self._chan_index = np.zeros(nb, dtype=np.int64)
+        #: cycles per compiled chunk: about 10 ms (the shell's supervision interval)
+        self.raw_chunk = max(1, int(round(0.01 * self.rate_hz)))
 
     @property
     def fault(self) -> bool:
@@ -345,6 +367,8 @@ class HilLoop:
         self.notifier.extend_timeout(300.0)
         self.plant.warm_up()
         self.node.warm_up()
+        if self.raw:
+            self._raw_warm_up()
         fill_trace_row(np.zeros((1, NCOL)), 0, self.plant.t, self.plant.x, self.plant.u,
                        math.nan, self.plant.y)
         if self.recorder is not None:
@@ -404,13 +428,16 @@ class HilLoop:
             if self.recorder is not None:
                 self.recorder.arm_flush(sched.t0)
             self.state = PlantState.READY
-            cycle = self._cycle
-            while not self._stop:
-                cycle()
-                if sched.next_index >= self._end_k:
-                    if not res.stop_reason:
-                        res.stop_reason = "duration"
-                    break
+            if self.raw:
+                self._raw_run()
+            else:
+                cycle = self._cycle
+                while not self._stop:
+                    cycle()
+                    if sched.next_index >= self._end_k:
+                        if not res.stop_reason:
+                            res.stop_reason = "duration"
+                        break
         finally:
             self._finish()
         return res
@@ -558,6 +585,134 @@ class HilLoop:
             row[n, _T_STATE] = node.state
             self._row_open = True
 
+    # ---- the raw fast path ----
+    def _raw_call(self, ncycles: int, t0: float) -> int:
+        node = self.node
+        frames, fdata, fts, timing, trace = self._rings
+        plant = self.plant
+        return rawio.raw_cycles(
+            node._args, self._fds, len(self.bus_list), self._hdrs, self._rxbuf, self._ctlbuf,
+            self._txbuf, t0, self.period, self.sched.spin_s, self.max_rx, ncycles, self._ctl,
+            frames, fdata, fts, timing, trace, node.rx_meta, node.rx_data, node.tx_meta,
+            node.tx_data, self._ts, plant.x, plant.u, plant.y, time.time() - time.monotonic())
+
+    def _raw_warm_up(self) -> None:
+        """Compile the raw chunk (or load it) without touching any state: zero cycles."""
+        ctl = self._ctl
+        ctl[rawio.C_END_K] = 0
+        self._raw_call(0, 0.0)
+        rawio.pack_frames(*self._rings[:3], 0, self._chan_index, self._packed)
+
+    def _raw_run(self) -> None:
+        sched = self.sched
+        res = self.result
+        ctl = self._ctl
+        ctl[:] = 0
+        ctl[rawio.C_END_K] = self._end_k if math.isfinite(self._end_k) else 2**62
+        ctl[rawio.C_TRACE_EVERY] = self.trace_every
+        ctl[rawio.C_POLICY_SKIP] = 1 if sched.policy == "skip" else 0
+        rec = self.recorder
+        if rec is not None:
+            names = [str(getattr(b, "channel", i)) for i, b in enumerate(self.bus_list)]
+            for i, name in enumerate(names):
+                self._chan_index[i] = rec.channel_index(name)
+        self._channel_names = [str(getattr(b, "channel", i)) for i, b in enumerate(self.bus_list)]
+        while True:
+            ctl[rawio.C_FRAMES] = ctl[rawio.C_TIMING] = ctl[rawio.C_TRACE] = 0
+            ctl[rawio.C_STOP] = 1 if self._stop else 0
+            code = self._raw_call(self.raw_chunk, sched.t0)
+            self._raw_after(code)
+            if code == rawio.EXIT_END:
+                if not res.stop_reason:
+                    res.stop_reason = "duration"
+                break
+            if code == rawio.EXIT_STOP or self._stop:
+                break
+
+    def _raw_after(self, code: int) -> None:
+        """Between chunks: the scheduler's figures, rings to the recorder, events, bus
+        faults, systemd and the status line."""
+        ctl = self._ctl
+        sched = self.sched
+        node = self.node
+        res = self.result
+        sched.k = int(ctl[rawio.C_K])
+        sched._next = int(ctl[rawio.C_NEXT])
+        sched.cycles = int(ctl[rawio.C_CYCLES])
+        sched.overruns = int(ctl[rawio.C_OVERRUNS])
+        sched.skipped = int(ctl[rawio.C_SKIPPED])
+        self.plant.t = node.s[kn.S_T]
+        self.state = _STATES[node.state]
+        res.rx_frames = int(ctl[rawio.C_RXFRAMES])
+        res.rx_limit_hits = int(ctl[rawio.C_LIMIT_HITS])
+        self._tx_sent = int(ctl[rawio.C_TXFRAMES])
+        frames, fdata, fts, timing, trace = self._rings
+        nf = int(ctl[rawio.C_FRAMES])
+        now = self.clock.now()
+        if ctl[rawio.C_TXERR] or self._bus_lost:
+            self._raw_tx_errors(frames, nf, now)
+        rec = self.recorder
+        if rec is not None:
+            if nf:
+                nbytes = rawio.pack_frames(frames, fdata, fts, nf, self._chan_index, self._packed)
+                count = nf - int(np.count_nonzero((frames[:nf, rawio.FR_DIR] == 1)
+                                                  & (frames[:nf, rawio.FR_ERRNO] != 0)))
+                rec.frame_records(self._packed[:nbytes].tobytes(), count, self._channel_names)
+            nt = int(ctl[rawio.C_TIMING])
+            if nt:
+                rec.timing.extend(timing[:nt])
+            ntr = int(ctl[rawio.C_TRACE])
+            if ntr:
+                rec.trace.extend(trace[:ntr])
+            rec.tick(now)
+        if node.s[kn.S_EVENTS] != 0.0:
+            self._log_events(now)
+        if code == rawio.EXIT_RXERR:
+            self._raw_rx_error(int(ctl[rawio.C_ERRBUS]), int(ctl[rawio.C_ERRNO]), now)
+        if self._bus_lost:
+            self._bus_tick(now)
+        self._pinger.tick(now)
+        st = self._status
+        if st.due(now):
+            st.tick(now, self.state.name.lower(), self.plant.soc, node.late_window_max,
+                    sched.overruns)
+        if self.on_cycle is not None:
+            self.on_cycle(self)
+
+    def _raw_rx_error(self, bi: int, code: int, now: float) -> None:
+        name = _errno_name(code)
+        be = self.result.bus_errors
+        be[name] = be.get(name, 0) + 1
+        if bi == 0:
+            self._on_bus_lost("receive", OSError(code, os.strerror(code)), now)
+
+    def _raw_tx_errors(self, frames, nf: int, now: float) -> None:
+        res = self.result
+        ctl = self._ctl
+        ctl[rawio.C_TXERR] = 0
+        for i in range(nf):
+            if frames[i, rawio.FR_DIR] != 1 or frames[i, rawio.FR_ERRNO] == 0:
+                if frames[i, rawio.FR_DIR] == 1 and self._bus_lost and frames[i, rawio.FR_BUS] == 0:
+                    self._bus_ok_sends += 1
+                    if self._bus_ok_sends >= BUS_OK_SENDS:
+                        self._bus_back(now)
+                continue
+            code = int(frames[i, rawio.FR_ERRNO])
+            res.tx_errors += 1
+            name = _errno_name(code)
+            by = res.tx_errors_by_errno
+            by[name] = by.get(name, 0) + 1
+            bi = int(frames[i, rawio.FR_BUS])
+            if bi != 0:
+                continue
+            self._bus_ok_sends = 0
+            if code in _LOST_ERRNOS:
+                self._on_bus_lost("send", OSError(code, os.strerror(code)), now)
+            elif by[name] == 1:
+                log.warning("bus %s: send of %s failed: %s; counting further %s failures "
+                            "(never fatal)", self._bus_name, hex(int(frames[i, rawio.FR_ID])),
+                            os.strerror(code), name)
+
     def _log_events(self, now: float) -> None:
         node = self.node
         ev = node.take_events()
@@ -670,6 +825,11 @@ class HilLoop:
             return
         old = self.bus
         self.bus = new
+        self.bus_list[0] = new
+        if self.raw:
+            new.attach(self._rxbuf[0], self._ctlbuf[0])
+            self._fds[0] = new.fileno()
+            self._hdrs[0] = new.hdr_addr
         res.bus_reopens += 1
         self._bus_lost_reopens += 1
         try:  # also the caller's bus: its later shutdown() is then a no-op

@@ -198,6 +198,25 @@ class Recorder:
         self._pending_frames += 1
         self.frames_queued += 1
 
+    def frame_records(self, records: bytes | memoryview, count: int, channels) -> None:
+        """Queue *count* frames already packed as the writer's FRAME records (the raw
+        path packs them in compiled code, :func:`bevhil.rt.rawio.pack_frames`); their
+        channel indexes are those of *channels* (names, in bus order), registered here."""
+        if self._pending_frames + count > self.queue_size or (self._started and self._wfd < 0):
+            self.dropped_frames += count
+            return
+        for ch in channels:
+            if ch not in self._channels:
+                self._channel_index(ch)
+        self._buf += records
+        self._pending_frames += count
+        self.frames_queued += count
+
+    def channel_index(self, ch) -> int:
+        """The writer's index of channel *ch* (registered on first use)."""
+        idx = self._channels.get(ch)
+        return self._channel_index(ch) if idx is None else idx
+
     def _channel_index(self, ch) -> int:
         idx = 255 if ch is None or len(self._channels) >= 254 else len(self._channels)
         if idx != 255:

@@ -80,6 +80,19 @@ class RowBuffer:
         if self.n == self.rows:
             self.hand_over()
 
+    def extend(self, rows: np.ndarray) -> None:
+        """Append the rows of a 2-D array (its first ``ncols`` columns)."""
+        i, total = 0, rows.shape[0]
+        nc = self.ncols
+        while i < total:
+            take = min(self.rows - self.n, total - i)
+            self.cur[self.n:self.n + take] = rows[i:i + take, :nc]
+            self.n += take
+            self.rows_total += take
+            i += take
+            if self.n == self.rows:
+                self.hand_over()
+
     def hand_over(self) -> None:
         """Send the rows so far to the consumer (nothing if there are none)."""
         n = self.n

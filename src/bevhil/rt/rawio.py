@@ -1,0 +1,546 @@
+"""The raw SocketCAN fast path: waiting, receiving, the node cycle and sending in compiled code.
+
+With ``--interface socketcan`` the loop does not go through python-can: each bus is a raw
+``AF_CAN`` socket (kernel filters for the mapped ids, CAN FD frames where the mapping has
+them, ``SO_TIMESTAMPNS`` receive timestamps) and :func:`raw_cycles` runs a chunk of cycles
+in one ``@njit(nogil=True)`` call: ``clock_nanosleep`` to the deadline minus the spin, spin
+on ``clock_gettime``, ``recvmsg`` until the queue is empty, :func:`bevhil.node.kernel.node_cycle`,
+``send`` of the due frames, the timing row. libc is called through ctypes function pointers
+(numba calls them directly). Frames and timing rows go to preallocated rings that the
+Python shell drains between chunks into the recorder; it also does everything that is rare
+(logging, systemd, bus loss and reopening).
+
+The same code runs on any socket that carries ``struct can_frame`` (16 bytes) /
+``struct canfd_frame`` (72 bytes) records: the benchmark and the host tests use an
+``AF_UNIX`` ``SOCK_SEQPACKET`` pair where the kernel has no CAN.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import errno as _errno
+import math
+import socket
+import struct
+
+import numpy as np
+from llvmlite import ir
+from numba import types
+from numba.core import cgutils
+from numba.extending import intrinsic
+
+from bevhil._jit import njit
+from bevhil.node import kernel as kn
+from bevhil.node.tables import FL_BRS, FL_ERR, FL_EXT, FL_FD, FL_RTR
+from bevhil.sim.trace import NCOL, fill_trace_row
+
+__all__ = ["RawSocket", "raw_cycles", "FRAME_RING", "TIMING_COLS"]
+
+def _extern(name: str, restype, *argtypes):
+    """An intrinsic that calls the C function *name* of this process (libc) directly.
+
+    The call is a plain external symbol in the compiled code, resolved when it is loaded,
+    so the kernel stays cacheable (numba does not cache code that holds ctypes pointers).
+    Arguments are cast to *argtypes*.
+    """
+
+    def codegen(context, builder, signature, llargs):
+        fnty = ir.FunctionType(context.get_value_type(restype),
+                               [context.get_value_type(t) for t in argtypes])
+        fn = cgutils.get_or_insert_function(builder.module, fnty, name)
+        cast = [context.cast(builder, v, t, a) for v, t, a in zip(llargs, signature.args, argtypes)]
+        return builder.call(fn, cast)
+
+    nargs = len(argtypes)
+    if nargs == 0:
+        def impl(typingctx):
+            return restype(), codegen
+    elif nargs == 3:
+        def impl(typingctx, a0, a1, a2):
+            return restype(a0, a1, a2), codegen
+    elif nargs == 2:
+        def impl(typingctx, a0, a1):
+            return restype(a0, a1), codegen
+    elif nargs == 4:
+        def impl(typingctx, a0, a1, a2, a3):
+            return restype(a0, a1, a2, a3), codegen
+    else:  # pragma: no cover
+        raise ValueError(nargs)
+    impl.__name__ = f"c_{name}"
+    return intrinsic(impl)
+
+
+_i32t, _i64t, _u64t = types.int32, types.int64, types.uint64
+# pointers are passed as uint64 addresses (the same bits as a void* on Linux x86-64/arm64)
+c_recvmsg = _extern("recvmsg", _i64t, _i32t, _u64t, _i32t)
+c_send = _extern("send", _i64t, _i32t, _u64t, _u64t, _i32t)
+c_clock_gettime = _extern("clock_gettime", _i32t, _i32t, _u64t)
+c_clock_nanosleep = _extern("clock_nanosleep", _i32t, _i32t, _i32t, _u64t, _u64t)
+c_errno_location = _extern("__errno_location", _u64t)
+
+CLOCK_MONOTONIC = 1
+CLOCK_THREAD_CPUTIME_ID = 3
+TIMER_ABSTIME = 1
+MSG_DONTWAIT = 0x40
+EAGAIN = _errno.EAGAIN
+EINTR = _errno.EINTR
+
+# struct can_frame / canfd_frame
+CAN_EFF_FLAG = 0x80000000
+CAN_RTR_FLAG = 0x40000000
+CAN_ERR_FLAG = 0x20000000
+CAN_EFF_MASK = 0x1FFFFFFF
+CANFD_BRS = 0x01
+CANFD_FDF = 0x04
+CAN_MTU = 16
+CANFD_MTU = 72
+
+# frame ring rows: timestamp (s) | then int64 columns | data
+FRAME_RING = 4096
+FR_DIR, FR_BUS, FR_ID, FR_FLAGS, FR_LEN, FR_ERRNO = range(6)
+FRC = 6
+# timing ring rows (float64): the timing.bin columns, then the thread CPU time of the cycle
+TIMING_RING = 1024
+TIMING_COLS = 10
+T_CPU = 9
+# control / status words (int64 ctl[...])
+(C_STOP, C_K, C_NEXT, C_CYCLES, C_OVERRUNS, C_SKIPPED, C_FRAMES, C_TIMING, C_TRACE,
+ C_EXIT, C_ERRNO, C_ERRBUS, C_RXFRAMES, C_TXFRAMES, C_LIMIT_HITS, C_END_K, C_TRACE_K,
+ C_TRACE_EVERY, C_POLICY_SKIP, C_TXERR) = range(20)
+NCTL = 20
+EXIT_CHUNK, EXIT_STOP, EXIT_END, EXIT_RXERR, EXIT_TXERR, EXIT_EVENT, EXIT_RING = range(7)
+TRACE_RING = 256
+
+
+@intrinsic
+def _load_i32(typingctx, addr):
+    """The int32 at an address (errno)."""
+    sig = types.int32(types.uint64)
+
+    def codegen(context, builder, signature, args):
+        ptr = builder.inttoptr(args[0], context.get_value_type(types.CPointer(types.int32)))
+        return builder.load(ptr)
+
+    return sig, codegen
+
+
+@intrinsic
+def _load_u64(typingctx, addr):
+    sig = types.uint64(types.uint64)
+
+    def codegen(context, builder, signature, args):
+        ptr = builder.inttoptr(args[0], context.get_value_type(types.CPointer(types.uint64)))
+        return builder.load(ptr)
+
+    return sig, codegen
+
+
+@intrinsic
+def _store_u64(typingctx, addr, value):
+    sig = types.void(types.uint64, types.uint64)
+
+    def codegen(context, builder, signature, args):
+        ptr = builder.inttoptr(args[0], context.get_value_type(types.CPointer(types.uint64)))
+        builder.store(args[1], ptr)
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+# offset of msg_controllen in struct msghdr (x86-64 / arm64 Linux)
+_CONTROLLEN = 40
+_CTLBUF = 64
+
+
+@njit(inline="always")
+def _now(ts):
+    c_clock_gettime(CLOCK_MONOTONIC, ts.ctypes.data)
+    return ts[0] + ts[1] * 1e-9
+
+
+@njit(inline="always")
+def _cpu(ts):
+    c_clock_gettime(CLOCK_THREAD_CPUTIME_ID, ts.ctypes.data)
+    return ts[0] + ts[1] * 1e-9
+
+
+@njit(inline="always")
+def _errno():
+    return np.int64(_load_i32(c_errno_location()))
+
+
+@njit(nogil=True)
+def raw_cycles(node_args, fds, nfds, hdr_addr, rxbuf, ctl_buf, txbuf, t0, period, spin,
+               max_rx, ncycles, ctl, frames, fdata, fts, timing, trace, rx_meta, rx_data,
+               tx_meta, tx_data, ts, plant_x, plant_u, plant_y, rt_offset):
+    """Run up to *ncycles* cycles on raw sockets; returns the exit reason (``EXIT_*``).
+
+    *node_args* is the tuple of the node's fixed kernel arguments; *fds* the bus sockets
+    (bus index order); *hdr_addr[i]* the address of bus i's prebuilt ``struct msghdr``
+    whose iovec points at ``rxbuf[i]`` (72 bytes) and whose control buffer at
+    ``ctl_buf[i]``; *ctl* the control words (``C_*``); the rings: *frames*/*fdata*/*fts*
+    (every frame received and sent; timestamps on the wall clock: the kernel's receive
+    stamp, else ``now + rt_offset``), *timing* (one row per cycle), *trace* (plant rows).
+    """
+    (msg, bind, bindf, enum, muxv, reserved, e2e_rows, par, s, n, ms, ring, vals, out, buf,
+     init) = node_args
+    nf = frames.shape[0]
+    ntm = timing.shape[0]
+    ntr = trace.shape[0]
+    skip_policy = ctl[C_POLICY_SKIP] != 0
+    for _ in range(ncycles):
+        if ctl[C_STOP] != 0:
+            return EXIT_STOP
+        k = ctl[C_NEXT]
+        if k >= ctl[C_END_K]:
+            return EXIT_END
+        if ctl[C_FRAMES] + max_rx + 256 > nf or ctl[C_TIMING] + 2 > ntm or ctl[C_TRACE] + 2 > ntr:
+            return EXIT_RING
+        # ---- wait for the deadline (absolute; bevhil.rt.schedule's rules) ----
+        due = t0 + k * period
+        now = _now(ts)
+        overran = False
+        skipped = 0
+        if now > due and k > 0:
+            overran = True
+            ctl[C_OVERRUNS] += 1
+            if skip_policy:
+                nsk = int((now - due) // period) + 1
+                due = t0 + (k + nsk) * period
+                if due <= now:
+                    nsk += 1
+                    due = t0 + (k + nsk) * period
+                k += nsk
+                ctl[C_SKIPPED] += nsk
+                skipped = nsk
+        if now < due:
+            wake_at = due - spin
+            if now < wake_at:
+                sec = math.floor(wake_at)
+                ts[0] = np.int64(sec)
+                ts[1] = np.int64((wake_at - sec) * 1e9)
+                while c_clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, ts.ctypes.data, 0) == EINTR:
+                    pass
+            now = _now(ts)
+            while now < due:
+                now = _now(ts)
+        cpu0 = _cpu(ts)
+        late = now - due
+        if late < 0.0:
+            late = 0.0
+        ctl[C_K] = k
+        ctl[C_NEXT] = k + 1
+        ctl[C_CYCLES] += 1
+        # ---- receive ----
+        nrx = 0
+        exit_code = EXIT_CHUNK
+        for b in range(nfds):
+            while nrx < max_rx:
+                _store_u64(np.uint64(hdr_addr[b] + _CONTROLLEN), np.uint64(_CTLBUF))
+                got = c_recvmsg(fds[b], np.uint64(hdr_addr[b]), MSG_DONTWAIT)
+                if got < 0:
+                    e = _errno()
+                    if e != EAGAIN:
+                        ctl[C_ERRNO] = e
+                        ctl[C_ERRBUS] = b
+                        exit_code = EXIT_RXERR
+                    break
+                rb = rxbuf[b]
+                cid = np.int64(rb[0]) | (np.int64(rb[1]) << 8) | (np.int64(rb[2]) << 16) | (np.int64(rb[3]) << 24)
+                ln = np.int64(rb[4])
+                flags = 0
+                if cid & CAN_EFF_FLAG:
+                    flags |= FL_EXT
+                    fid = cid & CAN_EFF_MASK
+                else:
+                    fid = cid & 0x7FF
+                if cid & CAN_RTR_FLAG:
+                    flags |= FL_RTR
+                if cid & CAN_ERR_FLAG:
+                    flags |= FL_ERR
+                if got == CANFD_MTU:
+                    flags |= FL_FD
+                    if rb[5] & CANFD_BRS:
+                        flags |= FL_BRS
+                    if ln > 64:
+                        ln = 64
+                elif ln > 8:
+                    ln = 8
+                rx_meta[nrx, 0] = b
+                rx_meta[nrx, 1] = fid
+                rx_meta[nrx, 2] = flags
+                rx_meta[nrx, 3] = ln
+                for i in range(ln):
+                    rx_data[nrx, i] = rb[8 + i]
+                # the kernel's receive timestamp (SO_TIMESTAMPNS control message), else now
+                cb = ctl_buf[b]
+                stamp = now + rt_offset
+                got_ctl = _load_u64(np.uint64(hdr_addr[b] + _CONTROLLEN))
+                if got_ctl >= 32 and cb[8] == 1 and cb[12] == 35:  # SOL_SOCKET, SCM_TIMESTAMPNS
+                    sec = 0
+                    nsec = 0
+                    for i in range(8):
+                        sec |= np.int64(cb[16 + i]) << (8 * i)
+                        nsec |= np.int64(cb[24 + i]) << (8 * i)
+                    stamp = sec + nsec * 1e-9
+                fi = ctl[C_FRAMES]
+                frames[fi, FR_DIR] = 0
+                frames[fi, FR_BUS] = b
+                frames[fi, FR_ID] = fid
+                frames[fi, FR_FLAGS] = flags
+                frames[fi, FR_LEN] = ln
+                frames[fi, FR_ERRNO] = 0
+                fts[fi] = stamp
+                for i in range(ln):
+                    fdata[fi, i] = rb[8 + i]
+                ctl[C_FRAMES] = fi + 1
+                nrx += 1
+            if nrx >= max_rx:
+                ctl[C_LIMIT_HITS] += 1
+        ctl[C_RXFRAMES] += nrx
+        # ---- the node ----
+        ntx = kn.node_cycle(msg, bind, bindf, enum, muxv, reserved, e2e_rows, par, s, n, ms, ring,
+                            vals, out, buf, init, rx_meta, rx_data, nrx, now, k, skipped, late,
+                            overran, tx_meta, tx_data)
+        # ---- send ----
+        sent = 0
+        for j in range(ntx):
+            b = tx_meta[j, 0]
+            fid = tx_meta[j, 1]
+            flags = tx_meta[j, 2]
+            ln = tx_meta[j, 3]
+            cid = fid | CAN_EFF_FLAG if flags & FL_EXT else fid
+            for i in range(4):
+                txbuf[i] = (cid >> (8 * i)) & 0xFF
+            txbuf[4] = ln
+            txbuf[5] = 0
+            size = CAN_MTU
+            if flags & FL_FD:
+                size = CANFD_MTU
+                txbuf[5] = CANFD_FDF | (CANFD_BRS if flags & FL_BRS else 0)
+            txbuf[6] = 0
+            txbuf[7] = 0
+            for i in range(ln):
+                txbuf[8 + i] = tx_data[j, i]
+            for i in range(ln, size - 8):
+                txbuf[8 + i] = 0
+            rc = c_send(fds[b], txbuf.ctypes.data, np.uint64(size), MSG_DONTWAIT)
+            fi = ctl[C_FRAMES]
+            frames[fi, FR_DIR] = 1
+            frames[fi, FR_BUS] = b
+            frames[fi, FR_ID] = fid
+            frames[fi, FR_FLAGS] = flags
+            frames[fi, FR_LEN] = ln
+            frames[fi, FR_ERRNO] = 0
+            if rc < 0:
+                e = _errno()
+                frames[fi, FR_ERRNO] = e if e > 0 else 1
+                kn.tx_failed(s, msg, tx_meta[j, 4])
+                ctl[C_TXERR] += 1
+                exit_code = EXIT_TXERR
+            else:
+                sent += 1
+            fts[fi] = now + rt_offset
+            for i in range(ln):
+                fdata[fi, i] = tx_data[j, i]
+            ctl[C_FRAMES] = fi + 1
+        ctl[C_TXFRAMES] += sent
+        # ---- trace and timing ----
+        if k >= ctl[C_TRACE_K]:
+            ti = ctl[C_TRACE]
+            fill_trace_row(trace, ti, s[kn.S_T], plant_x, plant_u, s[kn.S_DESIRED], plant_y)
+            ctl[C_TRACE] = ti + 1
+            every = ctl[C_TRACE_EVERY]
+            ctl[C_TRACE_K] = (k // every + 1) * every
+        end = _now(ts)
+        cpu1 = _cpu(ts)
+        ri = ctl[C_TIMING]
+        timing[ri, 0] = k
+        timing[ri, 1] = due - t0
+        timing[ri, 2] = late
+        timing[ri, 3] = end - now
+        timing[ri, 4] = nrx
+        timing[ri, 5] = ntx
+        timing[ri, 6] = 1.0 if overran else 0.0
+        timing[ri, 7] = skipped
+        timing[ri, 8] = s[kn.S_STATE]
+        timing[ri, T_CPU] = cpu1 - cpu0
+        ctl[C_TIMING] = ri + 1
+        if exit_code != EXIT_CHUNK:
+            return exit_code
+        if s[kn.S_EVENTS] != 0.0:
+            return EXIT_EVENT
+    return EXIT_CHUNK
+
+
+# ---------------------------------------------------------------- the sockets (Python)
+
+SOL_CAN_RAW = 101
+CAN_RAW_FILTER = 1
+CAN_RAW_FD_FRAMES = 5
+SO_TIMESTAMPNS = 35
+
+
+class _Iovec(ctypes.Structure):
+    _fields_ = [("base", ctypes.c_void_p), ("len", ctypes.c_size_t)]
+
+
+class _Msghdr(ctypes.Structure):
+    _fields_ = [("name", ctypes.c_void_p), ("namelen", ctypes.c_uint32), ("iov", ctypes.c_void_p),
+                ("iovlen", ctypes.c_size_t), ("control", ctypes.c_void_p),
+                ("controllen", ctypes.c_size_t), ("flags", ctypes.c_int)]
+
+
+class RawSocket:
+    """A bus as a non-blocking socket carrying CAN frame records, with its recvmsg header.
+
+    :meth:`open_can` opens a raw ``AF_CAN`` socket on *channel* with exact-id kernel
+    filters, FD frames if asked and receive timestamps; :meth:`from_socket` wraps any
+    connected record socket (the AF_UNIX pair of the benchmark and host tests).
+    """
+
+    def __init__(self, sock: socket.socket, channel: str, filters=(), fd: bool = False):
+        self.sock = sock
+        self.channel = channel
+        self.filters = tuple(dict(f) for f in filters)
+        self.fd = fd
+        sock.setblocking(False)
+        self.attach(np.zeros(CANFD_MTU, dtype=np.uint8), np.zeros(_CTLBUF, dtype=np.uint8))
+        self.channel_info = f"raw socketcan channel '{channel}'" if sock.family == getattr(socket, "AF_CAN", -1) else f"raw record socket {channel}"
+
+    def attach(self, rxrow: np.ndarray, ctlrow: np.ndarray) -> None:
+        """Receive into *rxrow* (72 bytes) with control messages in *ctlrow* (64 bytes):
+        rows of the loop's arrays, which the caller keeps alive."""
+        self.rxbuf, self.ctlbuf = rxrow, ctlrow
+        self._iov = _Iovec(rxrow.ctypes.data, CANFD_MTU)
+        self._hdr = _Msghdr(None, 0, ctypes.addressof(self._iov), 1, ctlrow.ctypes.data, _CTLBUF, 0)
+        self.hdr_addr = ctypes.addressof(self._hdr)
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    @classmethod
+    def open_can(cls, channel: str, filters=(), fd: bool = False, rcvbuf: int = 1 << 20) -> "RawSocket":
+        from bevhil.errors import BusError
+
+        if not hasattr(socket, "AF_CAN"):
+            raise BusError("bus socketcan: expected a Python with socket.AF_CAN, but this one has none")
+        try:
+            sock = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+        except OSError as exc:
+            raise BusError(f"bus socketcan:{channel}: expected a raw CAN socket, but got {exc.strerror or exc}") from exc
+        try:
+            if filters:
+                packed = b"".join(
+                    struct.pack("=II", (f["can_id"] | (CAN_EFF_FLAG if f.get("extended") else 0)),
+                                (f["can_mask"] | CAN_EFF_FLAG | CAN_RTR_FLAG) if not f.get("extended")
+                                else (f["can_mask"] | CAN_EFF_FLAG))
+                    for f in filters)
+            else:
+                packed = b""
+            sock.setsockopt(SOL_CAN_RAW, CAN_RAW_FILTER, packed)
+            if fd:
+                sock.setsockopt(SOL_CAN_RAW, CAN_RAW_FD_FRAMES, 1)
+            sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
+            sock.bind((channel,))
+        except OSError as exc:
+            sock.close()
+            raise BusError(f"bus socketcan:{channel}: expected to open the interface, but got "
+                           f"{exc.strerror or exc}") from exc
+        return cls(sock, channel, filters, fd)
+
+    @classmethod
+    def from_socket(cls, sock: socket.socket, name: str = "socketpair") -> "RawSocket":
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+        except OSError:
+            pass
+        return cls(sock, name)
+
+    def reopen(self) -> "RawSocket":
+        """A new socket with the same settings (a deleted interface unbinds the old one)."""
+        if self.sock.family != getattr(socket, "AF_CAN", -1):
+            raise OSError(_errno.ENOTSUP, "only AF_CAN sockets can be reopened")
+        socket.if_nametoindex(self.channel)  # OSError while the interface is missing
+        return RawSocket.open_can(self.channel, self.filters, self.fd)
+
+    def shutdown(self) -> None:
+        try:
+            self.sock.close()
+        except OSError:  # pragma: no cover
+            pass
+
+
+def pack_frame(frame_id: int, data: bytes, *, extended: bool = False, fd: bool = False,
+               brs: bool = False, rtr: bool = False) -> bytes:
+    """A ``struct can_frame`` (16 bytes) or ``canfd_frame`` (72 bytes) record."""
+    cid = frame_id | (CAN_EFF_FLAG if extended else 0) | (CAN_RTR_FLAG if rtr else 0)
+    if fd:
+        return struct.pack("=IBBBB", cid, len(data), CANFD_FDF | (CANFD_BRS if brs else 0), 0, 0) + bytes(data).ljust(64, b"\0")
+    return struct.pack("=IBBBB", cid, len(data), 0, 0, 0) + bytes(data).ljust(8, b"\0")
+
+
+def unpack_frame(rec: bytes) -> tuple[int, bool, bool, bytes]:
+    """(id, extended, fd, data) of a frame record."""
+    cid, ln = struct.unpack_from("=IB", rec)
+    ext = bool(cid & CAN_EFF_FLAG)
+    fid = cid & (CAN_EFF_MASK if ext else 0x7FF)
+    return fid, ext, len(rec) == CANFD_MTU, rec[8:8 + ln]
+
+
+def new_rings(max_rx: int):
+    """(frames, fdata, fts, timing, trace) ring arrays."""
+    return (np.zeros((FRAME_RING, FRC), dtype=np.int64), np.zeros((FRAME_RING, 64), dtype=np.uint8),
+            np.zeros(FRAME_RING), np.zeros((TIMING_RING, TIMING_COLS)), np.zeros((TRACE_RING, NCOL)))
+
+
+
+# the log writer's FRAME record (bevhil.rt.logwriter): HEAD <BI, FRAME_HEAD <dIBBB, data
+_LW_FRAME = 1
+_LW_EXT, _LW_RTR, _LW_ERR, _LW_FD, _LW_BRS, _LW_RX = 1, 2, 4, 8, 16, 64
+
+
+@njit(nogil=True)
+def pack_frames(frames, fdata, fts, count, chan_index, out):
+    """Pack ring frames ``[0, count)`` as the log writer's FRAME records into *out*
+    (uint8); returns the bytes written. Frames whose send failed are left out."""
+    pos = 0
+    written = 0
+    stamps = fts.view(np.uint64)
+    for i in range(count):
+        if frames[i, FR_DIR] == 1 and frames[i, FR_ERRNO] != 0:
+            continue
+        ln = frames[i, FR_LEN]
+        fl = frames[i, FR_FLAGS]
+        lf = 0
+        if fl & FL_EXT:
+            lf |= _LW_EXT
+        if fl & FL_RTR:
+            lf |= _LW_RTR
+        if fl & FL_ERR:
+            lf |= _LW_ERR
+        if fl & FL_FD:
+            lf |= _LW_FD
+        if fl & FL_BRS:
+            lf |= _LW_BRS
+        if frames[i, FR_DIR] == 0:
+            lf |= _LW_RX
+        body = 8 + 4 + 3 + ln
+        out[pos] = _LW_FRAME
+        for j in range(4):
+            out[pos + 1 + j] = (body >> (8 * j)) & 0xFF
+        bits = stamps[i]
+        for j in range(8):
+            out[pos + 5 + j] = (bits >> np.uint64(8 * j)) & np.uint64(0xFF)
+        fid = frames[i, FR_ID]
+        for j in range(4):
+            out[pos + 13 + j] = (fid >> (8 * j)) & 0xFF
+        out[pos + 17] = lf
+        out[pos + 18] = chan_index[frames[i, FR_BUS]]
+        out[pos + 19] = ln
+        for j in range(ln):
+            out[pos + 20 + j] = fdata[i, j]
+        pos += 20 + ln
+        written += 1
+    return pos
