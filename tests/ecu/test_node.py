@@ -32,7 +32,8 @@ def short_scenario(v_top: float = 2.0, t_ramp: float = 0.4, duration: float = 1.
 
 
 def _node(cfg_or_none, scenario, bus, codec, **kw):
-    return EcuNode(cfg_or_none or Config(), scenario, bus, codec=codec, **kw)
+    """The node on bevhil's own mapping (``codec`` is the fake plant's, not the node's)."""
+    return EcuNode(cfg_or_none or Config(), scenario, bus, **kw)
 
 
 def _stop(th, n_frames: int) -> None:

@@ -1,10 +1,12 @@
 """``bevhil ecu``: the reference ECU, a separate CAN node that drives the plant.
 
-It waits for the plant's PlantStatus, tracks the scenario's drive cycle with the speed PID
-(MotorCommand every 10 ms: Torque mode, Enable 1, AliveCounter, CRC-8), derates for the
-BatteryLimits, and ends with a summary line and exit 0 at the scenario's end (after a few
-Enable=0 commands). No plant within --start-timeout, or a plant in SafeState or Fault,
-is a one-line error and a non-zero exit.
+It waits for the plant's state (PlantStatus on bevhil's DBC), tracks the scenario's drive
+cycle with the speed PID (MotorCommand every 10 ms: Torque mode, Enable 1, AliveCounter,
+CRC-8), derates for the BatteryLimits, and ends with a summary line and exit 0 at the
+scenario's end (after a few Enable=0 commands). No plant within --start-timeout, or a plant
+in SafeState or Fault, is a one-line error and a non-zero exit. With --mapping it speaks
+another ECU's DBC: the mapping's command message and the tx messages that carry the
+plant's outputs (docs/mapping.md), as `bevhil run --mapping` does.
 
 Bus settings: --interface/--channel/--bitrate over $CAN_INTERFACE/$CAN_CHANNEL/$CAN_BITRATE
 over the config's [bus] over python-can's config files (as ``bevhil run``).
@@ -28,6 +30,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    "[vehicle] gear and tyre radius, [bus] (default: built-in, the paper's car)")
     p.add_argument("--scenario", default="hill-up", choices=_SPEED_SCENARIOS,
                    help="drive cycle to track (default hill-up)")
+    p.add_argument("--mapping", default=None, metavar="TOML",
+                   help="mapping of the plant's inputs and outputs onto the DBC (docs/mapping.md; "
+                        "default: the config's [bus] mapping, else bevhil's own)")
     p.add_argument("--interface", default=None, help="python-can interface (socketcan, ...)")
     p.add_argument("--channel", default=None, help="python-can channel (can0, vcan0, ...)")
     p.add_argument("--bitrate", type=int, default=None, help="bit/s (default: config, 500000)")
@@ -35,6 +40,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    help="write ecu.csv and ecu-summary.json into DIR")
     p.add_argument("--start-timeout", type=float, default=5.0, metavar="S",
                    help="seconds to wait for the plant's PlantStatus (default 5)")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="end the scenario after S seconds (default: its full length)")
     p.add_argument("--grade-index", choices=("time", "distance"), default=None,
                    help="terrain indexing of the scenario (default: config)")
     return p
@@ -44,10 +51,26 @@ def run(args) -> int:
     from bevhil.canio.bus import open_bus, resolve_bus_settings
     from bevhil.config import Config, load_config
     from bevhil.ecu.node import EcuError, EcuNode
+    from bevhil.errors import ConfigError
     from bevhil.sim.scenarios import get_scenario
 
     cfg = load_config(args.config) if args.config else Config()
+    if args.mapping:
+        from pathlib import Path
+
+        from bevhil.config.load import with_overrides
+
+        cfg = with_overrides(cfg, bus={"mapping": str(Path(args.mapping).resolve())})
     scenario = get_scenario(args.scenario, args.grade_index or cfg.terrain.grade_index)
+    if args.duration is not None:
+        import dataclasses
+        import math
+
+        if not (math.isfinite(args.duration) and args.duration > 0):
+            raise ConfigError(f"--duration: expected a number of seconds > 0, but got "
+                              f"{args.duration:g}")
+        scenario = dataclasses.replace(scenario, duration_s=min(args.duration,
+                                                                scenario.duration_s))
     settings = resolve_bus_settings({"interface": args.interface, "channel": args.channel,
                                      "bitrate": args.bitrate}, cfg.bus)
     stop = threading.Event()
@@ -60,14 +83,16 @@ def run(args) -> int:
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
     bus = None
     try:
-        from bevhil.canio.codec import Codec
-        from bevhil.canio.dbcpath import resolve_dbc_path
+        from bevhil.node.codec import TableCodec
+        from bevhil.node.mapping import mapping_for
 
-        codec = Codec.from_file(resolve_dbc_path(cfg.bus.dbc, cfg.source))  # before the bus
-        probe = EcuNode.status_ids(codec)
-        bus = open_bus(settings, probe)
-        node = EcuNode(cfg, scenario, bus, codec=codec, record_dir=args.record,
-                       start_timeout_s=args.start_timeout)
+        # mapping, DBC, tables and the node before the bus: errors come early
+        mapping = mapping_for(cfg)
+        codec = TableCodec(mapping, 1.0 / cfg.loop.rate_hz)
+        node = EcuNode(cfg, scenario, None, mapping=mapping, codec=codec,
+                       record_dir=args.record, start_timeout_s=args.start_timeout)
+        bus = node.bus = open_bus(settings, filters=EcuNode.rx_filters(mapping),
+                                  fd=EcuNode.bus_fd(mapping))
         summary = node.run(stop)
     finally:
         for s, h in old.items():

@@ -1,31 +1,43 @@
 """``EcuNode``: the reference ECU, an external CAN node that drives the plant.
 
-It plays driver and vehicle controller. It knows only the DBC, the bus and its own
-calibration (the config's ``[driver]`` gains and the ``[vehicle]`` gear ratio and tyre
-radius); it never touches the plant's objects, so it is the template of an external ECU.
+It plays driver and vehicle controller. It knows only the bus, a **mapping** (which
+message and signal of the DBC carries each plant input and output, :mod:`bevhil.node.mapping`;
+default: bevhil's own mapping of the config's DBC) and its own calibration (the config's
+``[driver]`` gains and the ``[vehicle]`` gear ratio and tyre radius); it never touches the
+plant's objects, so it is the template of an external ECU. Frames are encoded and checked
+by :class:`bevhil.node.codec.TableCodec`, the tables the plant itself runs on, so the node
+talks to a plant on any mapping.
 
 Phases (see docs/ecu.md):
 
-1. **Wait**: listen until a PlantStatus arrives whose PlantState is Ready, Running or
-   SafeState (a plant nobody commands sits in SafeState with CommandTimeout: that is its
-   idle state, the ECU's frames recover it). Init keeps waiting; Fault, or nothing within
-   ``start_timeout_s``, ends the run with an error.
-2. **Engage / run**: every ``period_s`` (10 ms, the DBC cycle of MotorCommand) on absolute
-   deadlines (``due += period``; the clock is ``time.perf_counter_ns`` based and injectable)
-   sample the drive cycle and the measured speed, run the speed PID, derate for the
-   BatteryLimits, send MotorCommand (Torque, Enable 1, AliveCounter +1 mod 16, CRC by the
-   Codec), and record the row. Scenario time 0 is the first command. The plant is engaged
-   at the first PlantStatus that says Running; until then (at most ``engage_timeout_s``)
-   SafeState and Ready are tolerated, after it SafeState or Fault end the run with an
-   error. No PlantStatus for ``lost_timeout_s`` is an error too.
-3. **End**: at the scenario's end send ``disable_frames`` commands with Enable 0 and zero
+1. **Wait**: listen until a frame carrying ``plant_state`` (bevhil's DBC: PlantStatus)
+   says Ready, Running or SafeState (a plant nobody commands sits in SafeState with
+   CommandTimeout: that is its idle state, the ECU's frames recover it). Init keeps
+   waiting; Fault, or nothing within ``start_timeout_s``, ends the run with an error.
+2. **Engage / run**: every ``period_s`` (default the DBC cycle of the mapping's command
+   message, 10 ms for MotorCommand; 10 ms if the DBC gives none) on absolute deadlines
+   (``due += period``; the clock is ``time.perf_counter_ns`` based and injectable) sample
+   the drive cycle and the measured speed, run the speed PID, derate for the battery
+   limits, send the command (mode torque, enable 1, torque_request in N*m; counter +1 and
+   checksum filled in by the TableCodec), and record the row. Scenario time 0 is the first
+   command. The plant is engaged at the first plant_state Running; until then (at most
+   ``engage_timeout_s``) SafeState and Ready are tolerated, after it SafeState or Fault end
+   the run with an error. No plant_state frame for ``lost_timeout_s`` is an error too.
+3. **End**: at the scenario's end send ``disable_frames`` commands with enable 0 and zero
    torque, then return the :class:`EcuSummary`.
 
-Measured speed: MotorStatus.MotorSpeed (rpm) x 2 pi / 60 x tyre radius / gear ratio. It is
-the quantity the offline driver feeds its PID (motor speed through the gear, no wheel slip
-in the model), it is sent every 10 ms (VehicleStatus every 20 ms) and its LSB, 0.5 rpm, is
-0.0019 m/s here (VehicleSpeed: 0.01 km/h = 0.0028 m/s). VehicleStatus is used only until
-the first MotorStatus has arrived.
+What it reads, from whichever tx messages of the mapping carry it (SI units): measured
+speed ``motor_speed`` (rad/s) x tyre radius / gear ratio if mapped, else ``vehicle_speed``
+(m/s; also used until the first motor_speed has arrived); ``plant_state`` and the six fault
+flags (or ``faults``) for supervision; ``pack_current``, ``motor_torque``,
+``max_discharge_current`` / ``max_charge_current`` for the derating (not mapped: no
+derating); ``soc``, ``pack_voltage``, ``sim_time`` for the record; ``command_counter_echo``
+for the echo latency (not mapped: no echoes). Motor speed is the quantity the offline driver
+feeds its PID (no wheel slip in the model); on bevhil's DBC it is sent every 10 ms
+(VehicleStatus every 20 ms) and its LSB, 0.5 rpm, is 0.0019 m/s here (VehicleSpeed: 0.01
+km/h = 0.0028 m/s). Only frames whose checks pass (length, checksum, reserved bits, range:
+``TableCodec.check``) are used; the others are counted by reason in
+``EcuSummary.status_rejected``. The node reads and sends on the mapping's ``main`` bus only.
 
 The PID is :func:`bevhil.sim.driver.driver_update` with :func:`~bevhil.sim.driver.driver_gains`
 of the config, its sample time set to ``period_s``: the very controller ``bevhil simulate``
@@ -44,25 +56,37 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
-from bevhil.canio.codec import Codec
 from bevhil.config import Config
-from bevhil.errors import BevhilError, ScenarioError
+from bevhil.errors import BevhilError, ConfigError, ScenarioError
+from bevhil.node import e2e as e2e_mod
+from bevhil.node import quantities as q
+from bevhil.node.codec import TableCodec
+from bevhil.node.mapping import DEFAULT_BUS, Mapping, mapping_for
+from bevhil.node.tables import B_LEN, FL_BRS, M_CTRB, M_E2E, M_FLAGS
 from bevhil.sim.driver import D_KAW, D_PERIOD, NS, S_INT, driver_gains, driver_update
 from bevhil.sim.scenarios import KIND_SPEED, Scenario, get_scenario
 
 from bevhil.ecu.recorder import ECU_COL, ECU_COLUMNS, EcuRecorder
 
-__all__ = ["EcuError", "EcuNode", "EcuSummary", "derate_factor", "FAULT_FLAGS"]
+__all__ = ["EcuError", "EcuNode", "EcuSummary", "derate_factor", "FAULT_FLAGS", "STATE_NAMES"]
 
 log = logging.getLogger(__name__)
 
-_RAD_S_PER_RPM = 2.0 * math.pi / 60.0
-_COUNTER_MOD = 16
-#: PlantStatus fault flags the summary counts (frames with the flag set).
+#: bevhil's status messages (for :meth:`EcuNode.status_ids` of a ``bevhil.canio`` Codec).
 _STATUS_MESSAGES = ("MotorStatus", "BatteryStatus", "VehicleStatus", "BatteryLimits",
                     "PlantStatus")
+#: Fault flags the summary counts (frames with the flag set), by their bevhil DBC names ...
 FAULT_FLAGS = ("CommandTimeout", "ChecksumError", "CounterError", "OutOfRange", "Overrun",
                "BatteryLimit")
+#: ... and the outputs that carry them (``faults`` carries all six as bits 0..5).
+_FLAG_OUTPUTS = ("command_timeout", "checksum_error", "counter_error", "out_of_range",
+                 "overrun", "battery_limit")
+#: Display names of the plant states (canonical index = :data:`bevhil.node.quantities.PLANT_STATES`).
+STATE_NAMES = ("Init", "Ready", "Running", "SafeState", "Fault")
+S_INIT, S_READY, S_RUNNING, S_SAFE, S_FAULT = range(5)
+_MODE_TORQUE = float(q.MODES.index("torque"))
+#: Command period when the DBC gives the command message no GenMsgCycleTime, s.
+DEFAULT_PERIOD_S = 0.010
 #: Below these, the pack-current prediction of :func:`derate_factor` is not trusted.
 MIN_TORQUE_NM = 1.0
 MIN_CURRENT_A = 1.0
@@ -70,7 +94,7 @@ MIN_CURRENT_A = 1.0
 
 class EcuError(BevhilError):
     """The reference ECU could not finish its scenario: the plant never appeared, went to
-    SafeState or Fault, or stopped sending PlantStatus."""
+    SafeState or Fault, or stopped sending its state."""
 
 
 def derate_factor(torque_req_nm: float, pack_current_a: float, motor_torque_nm: float,
@@ -78,12 +102,13 @@ def derate_factor(torque_req_nm: float, pack_current_a: float, motor_torque_nm: 
     """Factor in [0, 1] for the torque request so the pack current stays within the limits.
 
     The pack current is predicted linear in torque at the present speed, from the latest
-    pair of measurements: ``I_pred = I_pack * T_req / T_motor`` (BatteryStatus.PackCurrent,
-    MotorStatus.MotorTorque). If ``I_pred`` exceeds ``max_discharge_a`` (positive,
-    discharge) or ``-max_charge_a`` (negative, charge), the factor is ``limit / |I_pred|``,
-    else 1. With ``|T_motor| < MIN_TORQUE_NM`` or ``|I_pack| < MIN_CURRENT_A`` the ratio is
-    not trusted: the factor is 1 unless the measured current itself is over its limit, then
-    ``limit / |I_pack|``. NaN limits (none received yet) mean no derating.
+    pair of measurements: ``I_pred = I_pack * T_req / T_motor`` (outputs pack_current, A,
+    positive = discharge, and motor_torque, N*m). If ``I_pred`` exceeds ``max_discharge_a``
+    (positive, discharge) or ``-max_charge_a`` (negative, charge), the factor is
+    ``limit / |I_pred|``, else 1. With ``|T_motor| < MIN_TORQUE_NM`` or
+    ``|I_pack| < MIN_CURRENT_A`` the ratio is not trusted: the factor is 1 unless the
+    measured current itself is over its limit, then ``limit / |I_pack|``. NaN limits (none
+    received yet, or not mapped) mean no derating.
     """
     i = pack_current_a
     if not math.isfinite(i):
@@ -115,22 +140,23 @@ class EcuSummary:
     error: str | None = None
     end_reason: str = ""              # "scenario end", "stopped", or the error's kind
     scenario_time_s: float = 0.0      # scenario time reached
-    final_soc_pct: float = math.nan   # last BatteryStatus.SOC
+    final_soc_pct: float = math.nan   # last soc received, percent (NaN: soc not mapped)
     initial_soc_pct: float = math.nan
     rms_speed_error_m_s: float = math.nan
     max_speed_error_m_s: float = math.nan
-    commands_sent: int = 0            # MotorCommand frames, disable frames included
+    commands_sent: int = 0            # command frames, disable frames included
     disable_frames: int = 0
-    echoes: int = 0                   # commands whose AliveCounter came back in an echo
+    echoes: int = 0                   # commands whose counter came back in an echo
     echo_latency_mean_cycles: float = math.nan
     echo_latency_max_cycles: int = 0
     derated_cycles: int = 0
     late_cycles: int = 0              # cycles that woke after the next deadline had passed
     skipped_cycles: int = 0           # deadlines dropped after a late wake
     send_errors: int = 0
-    plant_states_seen: dict = field(default_factory=dict)   # PlantStatus frames per state
-    plant_faults: dict = field(default_factory=dict)        # PlantStatus frames per flag
+    plant_states_seen: dict = field(default_factory=dict)   # plant_state frames per state
+    plant_faults: dict = field(default_factory=dict)        # frames per flag set
     frames_received: int = 0
+    status_rejected: dict = field(default_factory=dict)     # plant frames failing checks, by reason
 
     @property
     def exit_code(self) -> int:
@@ -164,28 +190,28 @@ class EcuSummary:
 
 
 class _PlantView:
-    """Latest decoded plant statuses (physical DBC units), updated frame by frame."""
+    """Latest decoded plant outputs (SI units; soc in percent), updated frame by frame."""
 
-    __slots__ = ("motor_speed_rpm", "motor_torque_nm", "echo", "pack_v", "pack_i", "soc",
-                 "vehicle_speed_kmh", "max_dis", "max_chg", "state", "sim_time", "flags",
+    __slots__ = ("motor_speed", "motor_torque_nm", "echo", "pack_v", "pack_i", "soc",
+                 "vehicle_speed", "max_dis", "max_chg", "state", "sim_time", "flags",
                  "have_motor", "have_vehicle", "status_time", "status_frames")
 
     def __init__(self):
-        self.motor_speed_rpm = 0.0
+        self.motor_speed = 0.0       # rad/s
         self.motor_torque_nm = 0.0
         self.echo = -1
         self.pack_v = math.nan
         self.pack_i = math.nan
-        self.soc = math.nan
-        self.vehicle_speed_kmh = 0.0
+        self.soc = math.nan          # percent
+        self.vehicle_speed = 0.0     # m/s
         self.max_dis = math.nan
         self.max_chg = math.nan
-        self.state = -1
+        self.state = -1              # canonical plant state (-1: none yet)
         self.sim_time = math.nan
-        self.flags = ()
+        self.flags = [False] * len(FAULT_FLAGS)
         self.have_motor = False
         self.have_vehicle = False
-        self.status_time = math.nan  # clock time of the last PlantStatus
+        self.status_time = math.nan  # clock time of the last plant_state frame
         self.status_frames = 0
 
 
@@ -195,31 +221,108 @@ def _default_clock():
     return MonotonicClock()
 
 
+@dataclass(frozen=True)
+class _Plan:
+    """What the node sends and reads, resolved from a mapping (see :func:`_plan`)."""
+
+    command: str
+    extended: bool
+    fd: bool
+    brs: bool
+    state_message: str       # the first tx message carrying plant_state
+    state_signal: str
+    state_cycle_ms: float
+    reads: tuple[str, ...]   # outputs mapped on the main bus
+
+
+def _plan(mapping: Mapping) -> _Plan:
+    """Check that *mapping* gives the ECU what it needs; ConfigError (one line) if not."""
+    src = mapping.source
+    cmd = mapping.command
+    if cmd.bus != DEFAULT_BUS:
+        raise ConfigError(f"{src}: command {cmd.name}.bus: expected {DEFAULT_BUS} (the ECU "
+                          f"sends on the main bus only), but got {cmd.bus}")
+    kinds = {b.quantity: b for b in cmd.bindings if b.quantity}
+    tq = kinds.get("torque_request")
+    if tq is None or tq.kind != "quantity":
+        raise ConfigError(f"{src}: command {cmd.name}.signals.torque_request: expected a "
+                          f"signal (the ECU commands torque), but got "
+                          f"{'none' if tq is None else 'a constant'}")
+    mode = kinds.get("mode")
+    if mode is not None:
+        torque = int(_MODE_TORQUE)
+        ok = (mode.const == torque if mode.kind == "const"
+              else any(c == torque for c, _ in mode.enum))
+        if not ok:
+            raise ConfigError(f"{src}: command {cmd.name}.signals.mode: expected a value for "
+                              f"mode torque (the ECU commands torque), but got none")
+    reads: list[str] = []
+    state = None
+    for m in mapping.tx:
+        if m.bus != DEFAULT_BUS:
+            continue
+        for b in m.bindings:
+            if b.kind != "quantity":
+                continue
+            if b.quantity not in reads:
+                reads.append(b.quantity)
+            if b.quantity == "plant_state" and state is None:
+                state = (m.name, b.field.name, m.cycle_ms)
+    if state is None:
+        raise ConfigError(f"{src}: tx: expected a message on bus {DEFAULT_BUS} carrying "
+                          f"plant_state (the ECU supervises the plant), but got none")
+    if "motor_speed" not in reads and "vehicle_speed" not in reads:
+        raise ConfigError(f"{src}: tx: expected a message on bus {DEFAULT_BUS} carrying "
+                          f"motor_speed or vehicle_speed (the ECU's measured speed), but "
+                          f"got none")
+    return _Plan(cmd.name, cmd.extended, cmd.fd, cmd.brs, state[0], state[1], state[2],
+                 tuple(reads))
+
+
+def _command_period_s(mapping: Mapping) -> float:
+    """The DBC's GenMsgCycleTime of the command message in s (:data:`DEFAULT_PERIOD_S` if none)."""
+    from bevhil.canio.dbc import load_dbc
+
+    try:
+        ct = load_dbc(mapping.dbc_path).get_message_by_name(mapping.command.name).cycle_time
+    except KeyError:  # pragma: no cover - the mapping was checked against this DBC
+        ct = None
+    return ct / 1000.0 if ct and ct > 0 and math.isfinite(ct) else DEFAULT_PERIOD_S
+
+
 class EcuNode:
     """The reference ECU on an open python-can bus.
 
-    ``EcuNode(cfg, scenario, bus, *, clock=None, codec=None, record_dir=None,
+    ``EcuNode(cfg, scenario, bus, *, clock=None, mapping=None, codec=None, record_dir=None,
     start_timeout_s=5.0, engage_timeout_s=1.0, lost_timeout_s=1.0, period_s=None,
     disable_frames=5)``:
 
     - ``cfg``: :class:`Config` (``[driver]`` gains, ``[vehicle]`` gear and tyre radius,
-      ``[bus] dbc``); ``scenario``: a :class:`Scenario` or a built-in name (speed cycles
-      only); ``bus``: an open python-can bus, not closed here;
+      ``[bus]`` mapping or dbc, ``[loop] rate_hz``); ``scenario``: a :class:`Scenario` or a
+      built-in name (speed cycles only); ``bus``: an open python-can bus on the mapping's
+      main bus, not closed here;
+    - ``mapping``: a :class:`bevhil.node.mapping.Mapping` (default
+      :func:`bevhil.node.mapping.mapping_for` ``cfg``: ``bus.mapping``, else bevhil's own
+      mapping of ``bus.dbc``); ``codec``: a :class:`TableCodec` of it (built if None; a
+      ``bevhil.canio`` Codec is accepted for old callers and not used);
     - ``clock``: anything with ``now()`` and ``sleep_until(t)`` in seconds
       (:mod:`bevhil.rt.clock`; default :class:`~bevhil.rt.clock.MonotonicClock`);
-    - ``period_s``: command period, default the DBC ``GenMsgCycleTime`` of MotorCommand;
+    - ``period_s``: command period, default the DBC ``GenMsgCycleTime`` of the command;
     - ``record_dir``: where ``ecu.csv`` and ``ecu-summary.json`` go (None: no files; the
       in-memory :attr:`trace` is always kept).
 
-    :meth:`run` blocks until the scenario is over, an error, or ``stop_event`` is set, and
-    returns an :class:`EcuSummary` (errors are reported in it, not raised: the node can run
-    on a thread; call ``summary.raise_for_error()`` to turn one into :class:`EcuError`).
+    A mapping that lacks what the node needs (a torque_request signal, plant_state, a speed)
+    raises :class:`ConfigError`. :meth:`run` blocks until the scenario is over, an error,
+    or ``stop_event`` is set, and returns an :class:`EcuSummary` (errors are reported in it,
+    not raised: the node can run on a thread; ``summary.raise_for_error()`` turns one into
+    :class:`EcuError`).
     """
 
     def __init__(self, cfg: Config, scenario: Scenario | str, bus, *, clock=None,
-                 codec: Codec | None = None, record_dir=None, start_timeout_s: float = 5.0,
-                 engage_timeout_s: float = 1.0, lost_timeout_s: float = 1.0,
-                 period_s: float | None = None, disable_frames: int = 5):
+                 mapping: Mapping | None = None, codec=None, record_dir=None,
+                 start_timeout_s: float = 5.0, engage_timeout_s: float = 1.0,
+                 lost_timeout_s: float = 1.0, period_s: float | None = None,
+                 disable_frames: int = 5):
         self.cfg = cfg
         sc = get_scenario(scenario, cfg.terrain.grade_index) if isinstance(scenario, str) \
             else scenario
@@ -229,13 +332,16 @@ class EcuNode:
         self.scenario = sc
         self.bus = bus
         self.clock = clock if clock is not None else _default_clock()
-        if codec is None:
-            from bevhil.canio.dbcpath import resolve_dbc_path
-
-            codec = Codec.from_file(resolve_dbc_path(cfg.bus.dbc, cfg.source))
+        if not isinstance(codec, TableCodec):
+            codec = None  # a bevhil.canio Codec of old callers: the tables do the work
+        if mapping is None:
+            mapping = codec.tables.mapping if codec is not None else mapping_for(cfg)
+        if codec is None or codec.tables.mapping is not mapping:
+            codec = TableCodec(mapping, 1.0 / cfg.loop.rate_hz)
+        self.mapping = mapping
         self.codec = codec
-        cyc = codec.cycle_times_ms.get("MotorCommand", 10)
-        self.period = float(period_s if period_s is not None else cyc / 1000.0)
+        self.plan = plan = _plan(mapping)
+        self.period = float(period_s if period_s is not None else _command_period_s(mapping))
         if not (self.period > 0 and math.isfinite(self.period)):
             raise ValueError(f"period_s: expected a number > 0, but got {period_s}")
         if abs(self.period - cfg.driver.period_s) > 1e-9:
@@ -255,39 +361,30 @@ class EcuNode:
         self._cycle_t = np.ascontiguousarray(sc.cycle_t, dtype=np.float64)
         self._cycle_v = np.ascontiguousarray(sc.cycle_v, dtype=np.float64)
         self.n_cycles = int(math.ceil(sc.duration_s / self.period - 1e-9))
-        # DBC tables, built once
-        self.enc = codec.encoder("MotorCommand", ("TorqueRequest", "SpeedRequest",
-                                                  "ControlMode", "Enable", "AliveCounter"))
-        self.cmd_id = self.enc.frame_id
-        dec = {name: codec.decoder(name, sigs) for name, sigs in (
-            ("MotorStatus", ("MotorSpeed", "MotorTorque", "CommandCounterEcho")),
-            ("BatteryStatus", ("PackVoltage", "PackCurrent", "SOC")),
-            ("VehicleStatus", ("VehicleSpeed",)),
-            ("BatteryLimits", ("MaxDischargeCurrent", "MaxChargeCurrent")),
-            ("PlantStatus", ("PlantState", "SimTime") + FAULT_FLAGS),
-        )}
-        self._dec = dec
-        self.rx_ids = tuple(d.frame_id for d in dec.values())
-        self._id_motor = dec["MotorStatus"].frame_id
-        self._id_batt = dec["BatteryStatus"].frame_id
-        self._id_veh = dec["VehicleStatus"].frame_id
-        self._id_lim = dec["BatteryLimits"].frame_id
-        self._id_stat = dec["PlantStatus"].frame_id
-        states = {label: int(v) for v, label in
-                  dec["PlantStatus"].choices.get("PlantState", {}).items()}
-        self._state_names = {v: k for k, v in states.items()}
-        mode_of = {label: int(v) for v, label in
-                   codec.command.choices.get("ControlMode", {}).items()}
-        self.mode_torque = mode_of.get("Torque", 1)
-        self.S_INIT = states.get("Init", 0)
-        self.S_READY = states.get("Ready", 1)
-        self.S_RUNNING = states.get("Running", 2)
-        self.S_SAFE = states.get("SafeState", 3)
-        self.S_FAULT = states.get("Fault", 4)
+        # the command frame
+        self.cmd_name = plan.command
+        self.cmd_id = codec.frame_id(plan.command)
+        t = codec.tables
+        row = t.msg[codec.index(plan.command)]
+        self.brs = bool(row[M_FLAGS] & FL_BRS)
+        if row[M_CTRB] >= 0:
+            mod = 1 << int(t.bind[row[M_CTRB], B_LEN])
+            if row[M_E2E] >= 0 and t.e2e[row[M_E2E], e2e_mod.COL_CNT_LEN] > 0:
+                mod = int(t.e2e[row[M_E2E], e2e_mod.COL_CNT_MOD])  # 15 for AUTOSAR P1
+            self.has_counter = True
+        else:
+            mod, self.has_counter = 1, False
+        self.counter_mod = mod
+        self._cmd = {"torque_request": 0.0, "speed_request": 0.0, "mode": _MODE_TORQUE,
+                     "enable": 1.0}
+        #: the status frames read: (frame id, extended) -> message name
+        self._rx = {(m.frame_id, m.extended): m.name for m in mapping.tx if m.bus == DEFAULT_BUS}
+        self.rx_ids = tuple(fid for fid, _ in self._rx)
+        self._reads_motor = "motor_speed" in plan.reads
         # run state
         self.view = _PlantView()
         self.counter = 0
-        self._sent_k = np.full(_COUNTER_MOD, -1, dtype=np.int64)  # cycle each counter went
+        self._sent_k = np.full(mod, -1, dtype=np.int64)  # cycle each counter value went
         self._last_echo_k = -1
         self._echo_lat_sum = 0
         self._last_lat = -1
@@ -298,53 +395,127 @@ class EcuNode:
         self._k = -1
         self._engaged = False
         self._sending = False
-        self._t_first_cmd = math.nan
-        # compile the PID kernel now, not in the first cycle
+        # compile the kernels now (PID, encoder, frame check), not in the first cycle
         driver_update(0.0, 0.0, self.gains, np.zeros(NS))
+        data = codec.encode(plan.command, {"enable": 0.0}, counter=0)
+        codec.check(self.cmd_id, data, extended=plan.extended, fd=plan.fd)
 
     @staticmethod
-    def status_ids(codec: Codec) -> tuple[int, ...]:
-        """Frame ids the node reads (kernel receive filters on socketcan)."""
-        return tuple(codec.decoder(n).frame_id for n in _STATUS_MESSAGES)
+    def status_ids(source) -> tuple[int, ...]:
+        """Frame ids the node reads: the tx messages on the main bus of a :class:`Mapping`
+        or :class:`TableCodec` (bevhil's five status ids for a ``bevhil.canio`` Codec)."""
+        if isinstance(source, TableCodec):
+            source = source.tables.mapping
+        if isinstance(source, Mapping):
+            return tuple(m.frame_id for m in source.tx if m.bus == DEFAULT_BUS)
+        return tuple(source.decoder(n).frame_id for n in _STATUS_MESSAGES)
+
+    @staticmethod
+    def rx_filters(source) -> list[dict]:
+        """python-can ``can_filters`` (exact id, 11 or 29 bits) for what the node reads."""
+        if isinstance(source, TableCodec):
+            source = source.tables.mapping
+        return [{"can_id": m.frame_id, "can_mask": 0x1FFFFFFF if m.extended else 0x7FF,
+                 "extended": m.extended} for m in source.tx if m.bus == DEFAULT_BUS]
+
+    @staticmethod
+    def bus_fd(source) -> bool:
+        """Whether the main bus must be opened for CAN FD (a mapped FD message on it, or
+        ``[buses.main] fd = true``)."""
+        if isinstance(source, TableCodec):
+            source = source.tables.mapping
+        spec = source.buses.get(DEFAULT_BUS, {})
+        if "fd" in spec:
+            return bool(spec["fd"])
+        return any(m.fd for m in source.messages if m.bus == DEFAULT_BUS)
 
     # ---- frames ----------------------------------------------------------------------
     def _on_frame(self, msg) -> None:
         s = self.summary
         s.frames_received += 1
-        if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
+        if msg.is_error_frame or msg.is_remote_frame:
             return
-        fid = msg.arbitration_id
+        fid, ext = msg.arbitration_id, msg.is_extended_id
+        if (fid, ext) not in self._rx:
+            return
+        _, reason, vals = self.codec.check(fid, msg.data, extended=ext, fd=msg.is_fd)
+        if reason != "OK":
+            s.status_rejected[reason] = s.status_rejected.get(reason, 0) + 1
+            return
         v = self.view
-        if fid == self._id_motor:
-            v.motor_speed_rpm, v.motor_torque_nm, echo = self._dec["MotorStatus"].decode(msg.data)
+        get = vals.get
+        x = get("motor_speed")
+        if x is not None:
+            v.motor_speed = x
             v.have_motor = True
-            v.echo = echo
-            self._on_echo(int(echo))
-        elif fid == self._id_batt:
-            v.pack_v, v.pack_i, v.soc = self._dec["BatteryStatus"].decode(msg.data)
-        elif fid == self._id_veh:
-            v.vehicle_speed_kmh = self._dec["VehicleStatus"].decode(msg.data)[0]
+        x = get("vehicle_speed")
+        if x is not None:
+            v.vehicle_speed = x
             v.have_vehicle = True
-        elif fid == self._id_lim:
-            v.max_dis, v.max_chg = self._dec["BatteryLimits"].decode(msg.data)
-        elif fid == self._id_stat:
-            vals = self._dec["PlantStatus"].decode(msg.data)
-            v.state = int(vals[0])
-            v.sim_time = vals[1]
-            v.flags = vals[2:]
+        x = get("motor_torque")
+        if x is not None:
+            v.motor_torque_nm = x
+        x = get("pack_voltage")
+        if x is not None:
+            v.pack_v = x
+        x = get("pack_current")
+        if x is not None:
+            v.pack_i = x
+        x = get("soc")
+        if x is not None:
+            v.soc = 100.0 * x
+        x = get("max_discharge_current")
+        if x is not None:
+            v.max_dis = x
+        x = get("max_charge_current")
+        if x is not None:
+            v.max_chg = x
+        x = get("sim_time")
+        if x is not None:
+            v.sim_time = x
+        x = get("command_counter_echo")
+        if x is not None:
+            v.echo = int(x)
+            self._on_echo(v.echo)
+        self._on_flags(vals)
+        x = get("plant_state")
+        if x is not None:
+            v.state = int(x)
             v.status_time = self.clock.now()
             v.status_frames += 1
-            name = self._state_names.get(v.state, str(v.state))
+            name = self._state_name(v.state)
             s.plant_states_seen[name] = s.plant_states_seen.get(name, 0) + 1
-            if self._sending:
-                for flag, on in zip(FAULT_FLAGS, v.flags):
-                    # CommandTimeout is the idle plant's normal flag until it is engaged
-                    if on and (self._engaged or flag != "CommandTimeout"):
-                        s.plant_faults[flag] = s.plant_faults.get(flag, 0) + 1
+
+    def _on_flags(self, vals: dict) -> None:
+        """Latest fault flags; while sending, count the frames that carry each one set."""
+        flags = self.view.flags
+        seen = False
+        bits = vals.get("faults")
+        if bits is not None:
+            b = int(bits)
+            flags[:] = [bool(b >> i & 1) for i in range(len(FAULT_FLAGS))]
+            seen = True
+        for i, name in enumerate(_FLAG_OUTPUTS):
+            x = vals.get(name)
+            if x is not None:
+                flags[i] = x != 0.0
+                seen = True
+        if not (seen and self._sending):
+            return
+        faults = self.summary.plant_faults
+        for flag, on in zip(FAULT_FLAGS, flags):
+            # CommandTimeout is the idle plant's normal flag until it is engaged
+            if on and (self._engaged or flag != "CommandTimeout"):
+                faults[flag] = faults.get(flag, 0) + 1
+
+    @staticmethod
+    def _state_name(state: int) -> str:
+        return STATE_NAMES[state] if 0 <= state < len(STATE_NAMES) else str(state)
 
     def _on_echo(self, echo: int) -> None:
-        """Map the echoed counter to the most recent cycle that sent it (latency <= 15)."""
-        if not self._sending or not 0 <= echo < _COUNTER_MOD:
+        """Map the echoed counter to the most recent cycle that sent it (latency below the
+        counter's modulus)."""
+        if not self._sending or not self.has_counter or not 0 <= echo < self.counter_mod:
             return
         k_sent = int(self._sent_k[echo])
         if k_sent < 0 or k_sent <= self._last_echo_k:
@@ -379,17 +550,21 @@ class EcuNode:
     # ---- sending -----------------------------------------------------------------------
     def _send(self, torque: float, enable: int) -> int:
         counter = self.counter
-        data = self.enc.encode([torque, 0.0, self.mode_torque, enable, counter])
-        msg = can.Message(arbitration_id=self.cmd_id, data=data, is_extended_id=False,
-                          dlc=len(data))
+        cmd = self._cmd
+        cmd["torque_request"] = torque
+        cmd["enable"] = float(enable)
+        p = self.plan
+        data = self.codec.encode(p.command, cmd, counter=counter)
+        msg = can.Message(arbitration_id=self.cmd_id, data=data, is_extended_id=p.extended,
+                          is_fd=p.fd, bitrate_switch=self.brs, dlc=len(data))
         try:
             self.bus.send(msg, 0.005)
         except Exception as exc:  # can.CanError and backend errors: count, keep the cycle
             self.summary.send_errors += 1
             if self.summary.send_errors == 1:
-                log.warning("MotorCommand send failed: %s; counting further failures", exc)
+                log.warning("%s send failed: %s; counting further failures", p.command, exc)
         self._sent_k[counter] = self._k
-        self.counter = (counter + 1) % _COUNTER_MOD
+        self.counter = (counter + 1) % self.counter_mod
         self.summary.commands_sent += 1
         return counter
 
@@ -423,24 +598,25 @@ class EcuNode:
     def _wait_for_plant(self, stop_event) -> str | None:
         clock = self.clock
         v = self.view
+        p = self.plan
         deadline = clock.now() + self.start_timeout_s
-        ok = (self.S_READY, self.S_RUNNING, self.S_SAFE)
+        ok = (S_READY, S_RUNNING, S_SAFE)
         while True:
             now = clock.now()
             if v.state in ok:
-                log.info("plant present: PlantState %s, SimTime %.3f s",
-                         self._state_names.get(v.state, v.state), v.sim_time)
+                log.info("plant present: %s %s, SimTime %.3f s", p.state_signal,
+                         self._state_name(v.state), v.sim_time)
                 return None
-            if v.state == self.S_FAULT:
-                return self._fail("plant fault", "plant: expected PlantState Ready, Running "
-                                  "or SafeState before starting, but got Fault")
+            if v.state == S_FAULT:
+                return self._fail("plant fault", f"plant: expected {p.state_signal} Ready, "
+                                  f"Running or SafeState before starting, but got Fault")
             if now >= deadline or (stop_event is not None and stop_event.is_set()):
                 if stop_event is not None and stop_event.is_set():
                     return None
-                got = ("no PlantStatus frame" if v.status_frames == 0 else
-                       f"PlantState {self._state_names.get(v.state, v.state)}")
-                return self._fail("no plant", f"plant: expected PlantStatus with PlantState "
-                                  f"Ready, Running or SafeState within "
+                got = (f"no {p.state_message} frame" if v.status_frames == 0 else
+                       f"{p.state_signal} {self._state_name(v.state)}")
+                return self._fail("no plant", f"plant: expected {p.state_message} with "
+                                  f"{p.state_signal} Ready, Running or SafeState within "
                                   f"{self.start_timeout_s:g} s, but got {got}")
             self._wait_until(min(deadline, now + 0.05))
 
@@ -448,13 +624,14 @@ class EcuNode:
         clock = self.clock
         v = self.view
         s = self.summary
+        p = self.plan
         T = self.trace
         C = ECU_COL
         period = self.period
         gains, pstate = self.gains, self.pid_state
         kaw, dt = gains[D_KAW], gains[D_PERIOD]
         ct, cv = self._cycle_t, self._cycle_v
-        wheel = self.wheel_m_per_rad * _RAD_S_PER_RPM
+        wheel = self.wheel_m_per_rad
         n = self.n_cycles
         self._sending = True
         self._drain()
@@ -482,26 +659,25 @@ class EcuNode:
             t = k * period
             # supervision
             st = v.state
-            if st == self.S_RUNNING and not self._engaged:
+            if st == S_RUNNING and not self._engaged:
                 self._engaged = True
                 log.info("plant engaged (Running) at t = %.3f s", t)
-            if st == self.S_FAULT:
-                return self._fail("plant fault", f"plant: expected PlantState Running, but "
-                                  f"got Fault at t = {t:.2f} s")
-            if self._engaged and st == self.S_SAFE:
+            if st == S_FAULT:
+                return self._fail("plant fault", f"plant: expected {p.state_signal} Running, "
+                                  f"but got Fault at t = {t:.2f} s")
+            if self._engaged and st == S_SAFE:
                 flags = [f for f, on in zip(FAULT_FLAGS, v.flags) if on]
-                return self._fail("plant safe state", f"plant: expected PlantState Running, "
-                                  f"but got SafeState at t = {t:.2f} s (flags: "
+                return self._fail("plant safe state", f"plant: expected {p.state_signal} "
+                                  f"Running, but got SafeState at t = {t:.2f} s (flags: "
                                   f"{', '.join(flags) or 'none'})")
             if not self._engaged and t >= self.engage_timeout_s:
-                return self._fail("plant not engaged", f"plant: expected PlantState Running "
-                                  f"within {self.engage_timeout_s:g} s of the first "
-                                  f"MotorCommand, but got "
-                                  f"{self._state_names.get(st, st)}")
+                return self._fail("plant not engaged", f"plant: expected {p.state_signal} "
+                                  f"Running within {self.engage_timeout_s:g} s of the first "
+                                  f"{p.command}, but got {self._state_name(st)}")
             if now - v.status_time > self.lost_timeout_s:
-                return self._fail("plant lost", f"plant: expected PlantStatus every 100 ms, "
-                                  f"but got none for {now - v.status_time:.2f} s at "
-                                  f"t = {t:.2f} s")
+                return self._fail("plant lost", f"plant: expected {p.state_message} every "
+                                  f"{p.state_cycle_ms:g} ms, but got none for "
+                                  f"{now - v.status_time:.2f} s at t = {t:.2f} s")
             if stop_event is not None and stop_event.is_set():
                 s.end_reason = "stopped"
                 s.scenario_time_s = t
@@ -509,9 +685,9 @@ class EcuNode:
             # control
             v_des = float(np.interp(t, ct, cv))
             if v.have_motor:
-                v_meas = v.motor_speed_rpm * wheel
+                v_meas = v.motor_speed * wheel
             elif v.have_vehicle:
-                v_meas = v.vehicle_speed_kmh / 3.6
+                v_meas = v.vehicle_speed
             else:
                 v_meas = 0.0
             u = driver_update(v_des, v_meas, gains, pstate)
@@ -535,7 +711,7 @@ class EcuNode:
             row[C["torque_request_nm"]] = u_cmd
             row[C["derate"]] = f
             row[C["enable"]] = 1
-            row[C["alive_counter"]] = counter
+            row[C["alive_counter"]] = counter if self.has_counter else math.nan
             self._fill_view(row, late)
             self.rows = r + 1
             if rec is not None and self.rows - flushed >= 100:
@@ -570,7 +746,7 @@ class EcuNode:
         row[C["late_s"]] = late
 
     def _disable(self, rec) -> None:
-        """``disable_frames`` commands with Enable 0 and zero torque, on the same grid."""
+        """``disable_frames`` commands with enable 0 and zero torque, on the same grid."""
         clock = self.clock
         due = clock.now()
         T, C = self.trace, ECU_COL
@@ -586,7 +762,7 @@ class EcuNode:
                 row[C["torque_request_nm"]] = 0.0
                 row[C["derate"]] = 1.0
                 row[C["enable"]] = 0
-                row[C["alive_counter"]] = counter
+                row[C["alive_counter"]] = counter if self.has_counter else math.nan
                 self._fill_view(row, clock.now() - due)
                 self.rows += 1
             due += self.period

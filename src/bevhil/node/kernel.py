@@ -394,6 +394,16 @@ def _refresh(t, buf, ngrade):
 
 
 @njit
+def _decode_qty(tb_msg, bind, bindf, enum, m, qty, data):
+    """The SI value of quantity *qty* in a frame of message *m* (NaN: invalid or unbound)."""
+    b0 = tb_msg[m, M_B0]
+    for b in range(b0, b0 + tb_msg[m, M_NB]):
+        if bind[b, B_KIND] == K_QTY and bind[b, B_QTY] == qty:
+            return _decode(bind, bindf, enum, b, data)
+    return math.nan
+
+
+@njit
 def _on_control(tb_msg, bind, bindf, enum, reserved, e2e_rows, s, par, n, flags, length, data,
                 vals, now, buf, init):
     """Apply one PlantControl frame; returns its reason."""
@@ -414,8 +424,8 @@ def _on_control(tb_msg, bind, bindf, enum, reserved, e2e_rows, s, par, n, flags,
     n[N_CTRL_REASON0 + reason] += 1
     if reason != OK:
         n[N_CTRL_REJECTED] += 1
-        if reason == OUT_OF_RANGE and action < 0:
-            n[N_ACTION0 + len(q.CONTROL_ACTIONS)] += 1  # UNKNOWN
+        if reason == OUT_OF_RANGE and math.isnan(_decode_qty(tb_msg, bind, bindf, enum, 1, I_CTRL, data)):
+            n[N_ACTION0 + len(q.CONTROL_ACTIONS)] += 1  # UNKNOWN: not in the value table
         return reason
     ngrade = int(par[P_NGRADE])
     if action == A_SET_GRADE:

@@ -197,6 +197,11 @@ def machine_facts() -> dict:
     return facts
 
 
+class _Discard:
+    def extend(self, values) -> None:
+        pass
+
+
 class _MonitorView:
     """The command monitor's figures, read from the node's state (the monitor itself is
     compiled: :mod:`bevhil.node.kernel`)."""
@@ -332,6 +337,8 @@ class HilLoop:
         self._rings = rawio.new_rings(self.max_rx)
         self._packed = np.zeros(rawio.FRAME_RING * 84, dtype=np.uint8)
         self._chan_index = np.zeros(nb, dtype=np.int64)
+        #: thread CPU time of each cycle (s), for benchmarks: kept only while a list is set
+        self._cpu_times = _Discard()
         #: cycles per compiled chunk: about 10 ms (the shell's supervision interval)
         self.raw_chunk = max(1, int(round(0.01 * self.rate_hz)))
 
@@ -618,7 +625,7 @@ class HilLoop:
                 self._chan_index[i] = rec.channel_index(name)
         self._channel_names = [str(getattr(b, "channel", i)) for i, b in enumerate(self.bus_list)]
         while True:
-            ctl[rawio.C_FRAMES] = ctl[rawio.C_TIMING] = ctl[rawio.C_TRACE] = 0
+            ctl[rawio.C_FRAMES] = ctl[rawio.C_TRACE] = 0
             ctl[rawio.C_STOP] = 1 if self._stop else 0
             code = self._raw_call(self.raw_chunk, sched.t0)
             self._raw_after(code)
@@ -628,6 +635,10 @@ class HilLoop:
                 break
             if code == rawio.EXIT_STOP or self._stop:
                 break
+        nt = int(ctl[rawio.C_TIMING])  # the last row: no wait after it
+        if nt and self.recorder is not None:
+            self.recorder.timing.extend(self._rings[3][:nt])
+        ctl[rawio.C_TIMING] = 0
 
     def _raw_after(self, code: int) -> None:
         """Between chunks: the scheduler's figures, rings to the recorder, events, bus
@@ -658,9 +669,14 @@ class HilLoop:
                 count = nf - int(np.count_nonzero((frames[:nf, rawio.FR_DIR] == 1)
                                                   & (frames[:nf, rawio.FR_ERRNO] != 0)))
                 rec.frame_records(self._packed[:nbytes].tobytes(), count, self._channel_names)
-            nt = int(ctl[rawio.C_TIMING])
-            if nt:
-                rec.timing.extend(timing[:nt])
+        nt = int(ctl[rawio.C_TIMING])
+        if nt > 1:  # the last row stays open for the next wait's overrun and skipped
+            if rec is not None:
+                rec.timing.extend(timing[:nt - 1])
+            self._cpu_times.extend(timing[:nt - 1, rawio.T_CPU])
+            timing[0] = timing[nt - 1]
+            ctl[rawio.C_TIMING] = 1
+        if rec is not None:
             ntr = int(ctl[rawio.C_TRACE])
             if ntr:
                 rec.trace.extend(trace[:ntr])

@@ -225,6 +225,9 @@ def raw_cycles(node_args, fds, nfds, hdr_addr, rxbuf, ctl_buf, txbuf, t0, period
             while now < due:
                 now = _now(ts)
         cpu0 = _cpu(ts)
+        if ctl[C_TIMING] > 0:  # the wait's findings belong to the previous cycle's row
+            timing[ctl[C_TIMING] - 1, 6] = 1.0 if overran else 0.0
+            timing[ctl[C_TIMING] - 1, 7] = skipped
         late = now - due
         if late < 0.0:
             late = 0.0
@@ -361,8 +364,8 @@ def raw_cycles(node_args, fds, nfds, hdr_addr, rxbuf, ctl_buf, txbuf, t0, period
         timing[ri, 3] = end - now
         timing[ri, 4] = nrx
         timing[ri, 5] = ntx
-        timing[ri, 6] = 1.0 if overran else 0.0
-        timing[ri, 7] = skipped
+        timing[ri, 6] = 0.0  # filled in by the next wait
+        timing[ri, 7] = 0.0
         timing[ri, 8] = s[kn.S_STATE]
         timing[ri, T_CPU] = cpu1 - cpu0
         ctl[C_TIMING] = ri + 1
