@@ -89,6 +89,7 @@ class MessageMap:
     bindings: tuple[Binding, ...]
     mux_values: tuple[int, ...]  # tx: cycled through; () if not multiplexed
     e2e: dict | None  # checksum spec for bevhil.node.e2e.build, or None
+    e2e_row: Any  # its parameter row (numpy int64), or None
     checksum: Field | None
     counter: Field | None
     max_counter_delta: int
@@ -123,6 +124,7 @@ class _Ctx:
 
     def err(self, where: str, expected: str, got: Any) -> ConfigError:
         shown = got if isinstance(got, str) and got.startswith("<") else show(got)
+        where = where[1:] if where.startswith(".") else where
         return ConfigError(f"{self.source}: {where}: expected {expected}, but got {shown}")
 
 
@@ -443,9 +445,20 @@ def _message(ctx: _Ctx, db, spec: Any, role: str, where: str, buses: dict) -> Me
     for bit in range(msg.length * 8):
         if bit not in covered:
             reserved[bit // 8] |= 1 << (bit % 8)
+    e2e_row = None
+    if e2e is not None:
+        from bevhil.node import e2e as e2e_mod
+
+        e2e_row = e2e_mod.build(
+            dict(e2e), length=int(msg.length), frame_id=int(msg.frame_id),
+            is_extended=bool(msg.is_extended_frame),
+            checksum_field=(checksum.start, checksum.length, checksum.big_endian),
+            counter_field=None if counter is None else (counter.start, counter.length, counter.big_endian),
+            where=f"{ctx.source}: {where}.checksum",
+        )
     return MessageMap(name, role, bus, int(msg.frame_id), bool(msg.is_extended_frame), fd, brs,
-                      int(msg.length), cycle, tuple(bindings), mux_values, e2e, checksum, counter,
-                      max_delta, timeout, bytes(reserved))
+                      int(msg.length), cycle, tuple(bindings), mux_values, e2e, e2e_row, checksum,
+                      counter, max_delta, timeout, bytes(reserved))
 
 
 # ---------------------------------------------------------------- the file
@@ -456,7 +469,7 @@ def mapping_from_dict(data: MappingABC[str, Any], source: str, base_dir: str | o
     """Check a parsed mapping; *dbc* overrides its ``dbc`` key (relative to *base_dir*)."""
     ctx = _Ctx(source)
     data = dict(data)
-    _keys(ctx, data, {"dbc", "buses", "command", "control", "tx"}, "mapping")
+    _keys(ctx, data, {"dbc", "buses", "command", "control", "tx"}, "")
     dbc_name = dbc if dbc is not None else data.get("dbc")
     if not isinstance(dbc_name, (str, os.PathLike)):
         raise ctx.err("dbc", "the path of the DBC file", dbc_name if dbc_name is not None else "<none>")

@@ -184,15 +184,8 @@ def build_tables(mapping: Mapping, period_s: float) -> NodeTables:
         row[M_MAXDELTA] = mm.max_counter_delta
         row[M_RES] = len(reserved)
         reserved.extend(mm.reserved_mask)
-        if mm.e2e is not None:
-            where = f"{mapping.source}: {mm.role} {mm.name} checksum"
-            cs, ct = mm.checksum, mm.counter
-            e2e_rows.append(e2e_mod.build(
-                dict(mm.e2e), length=mm.length, frame_id=mm.frame_id, is_extended=mm.extended,
-                checksum_field=(cs.start, cs.length, cs.big_endian),
-                counter_field=None if ct is None else (ct.start, ct.length, ct.big_endian),
-                where=where,
-            ))
+        if mm.e2e_row is not None:
+            e2e_rows.append(mm.e2e_row)
             row[M_E2E] = len(e2e_rows) - 1
         else:
             row[M_E2E] = -1

@@ -197,11 +197,6 @@ def machine_facts() -> dict:
     return facts
 
 
-class _Discard:
-    def extend(self, values) -> None:
-        pass
-
-
 class _MonitorView:
     """The command monitor's figures, read from the node's state (the monitor itself is
     compiled: :mod:`bevhil.node.kernel`)."""
@@ -315,6 +310,9 @@ class HilLoop:
         self._end_k = math.inf
         self._rx_view = memoryview(self.node.rx_data.reshape(-1))
         self._tx_sent = 0
+        #: set to a list to collect each cycle's thread CPU time (s, CLOCK_THREAD_CPUTIME_ID,
+        #: from the wake-up to the end of the cycle's work; benchmarks)
+        self.cycle_cpu: list | None = None
         #: the raw fast path: every bus is a raw socket (bevhil.rt.rawio)
         self.raw = all(isinstance(b, rawio.RawSocket) for b in self.bus_list)
         if self.raw:
@@ -337,8 +335,7 @@ class HilLoop:
         self._rings = rawio.new_rings(self.max_rx)
         self._packed = np.zeros(rawio.FRAME_RING * 84, dtype=np.uint8)
         self._chan_index = np.zeros(nb, dtype=np.int64)
-        #: thread CPU time of each cycle (s), for benchmarks: kept only while a list is set
-        self._cpu_times = _Discard()
+
         #: cycles per compiled chunk: about 10 ms (the shell's supervision interval)
         self.raw_chunk = max(1, int(round(0.01 * self.rate_hz)))
 
@@ -491,6 +488,9 @@ class HilLoop:
     def _cycle(self) -> None:
         sched = self.sched
         late = sched.wait()
+        cpu_list = self.cycle_cpu
+        if cpu_list is not None:
+            cpu0 = time.thread_time_ns()
         now = sched.wake
         k = sched.k
         res = self.result
@@ -575,6 +575,8 @@ class HilLoop:
                     sched.overruns)
         if self.on_cycle is not None:
             self.on_cycle(self)
+        if cpu_list is not None:
+            cpu_list.append((time.thread_time_ns() - cpu0) * 1e-9)
         # 5. timing row (committed at the next wait, which knows about an overrun)
         if rec is not None:
             end = self.clock.now()
@@ -638,6 +640,8 @@ class HilLoop:
         nt = int(ctl[rawio.C_TIMING])  # the last row: no wait after it
         if nt and self.recorder is not None:
             self.recorder.timing.extend(self._rings[3][:nt])
+        if nt and self.cycle_cpu is not None:
+            self.cycle_cpu.extend(self._rings[3][:nt, rawio.T_CPU].tolist())
         ctl[rawio.C_TIMING] = 0
 
     def _raw_after(self, code: int) -> None:
@@ -673,7 +677,8 @@ class HilLoop:
         if nt > 1:  # the last row stays open for the next wait's overrun and skipped
             if rec is not None:
                 rec.timing.extend(timing[:nt - 1])
-            self._cpu_times.extend(timing[:nt - 1, rawio.T_CPU])
+            if self.cycle_cpu is not None:
+                self.cycle_cpu.extend(timing[:nt - 1, rawio.T_CPU].tolist())
             timing[0] = timing[nt - 1]
             ctl[rawio.C_TIMING] = 1
         if rec is not None:
