@@ -383,7 +383,8 @@ class Generator:
         self.soc_lo = math.ceil(o.soc_min / soc_scale)
         self.soc_hi = math.floor(o.soc_max / soc_scale)
         self.soc_top = int(dec(CTRL_SIG["SOCValue"].maximum) / dec(CTRL_SIG["SOCValue"].scale))
-        self.grade_lim = int(dec(CTRL_SIG["GradeValue"].maximum) / dec(CTRL_SIG["GradeValue"].scale))
+        grade = CTRL_SIG["GradeValue"]
+        self.grade_lim = int(dec(grade.maximum) / dec(grade.scale))
 
     def _rand_bytes(self, n: int) -> bytes:
         return self.rng.integers(0, 256, n, dtype=np.uint8).tobytes()
@@ -644,7 +645,8 @@ def run_fuzz(seed: int, cycles: int, frames_per_cycle: int, control_enabled: boo
             mismatch(f"cycle {k}: took in {len(recs)} frames, {len(expected)} were queued")
         for i, (rec, (cat, msg, exp_m, exp_reason)) in enumerate(zip(recs, expected)):
             code = int(rec[kn.R_REASON])
-            got = (int(rec[kn.R_ID]), int(rec[kn.R_MSG]), kn.REASON_NAMES[code] if code >= 0 else None)
+            got = (int(rec[kn.R_ID]), int(rec[kn.R_MSG]),
+                   kn.REASON_NAMES[code] if code >= 0 else None)
             if got != (msg.arbitration_id, exp_m, exp_reason):
                 mismatch(f"cycle {k} frame {i}: {cat} {describe(msg)} got (id, message, reason) "
                          f"{got}, oracle {(msg.arbitration_id, exp_m, exp_reason)}")
@@ -827,7 +829,7 @@ def test_oracle_crc_and_builder_match_the_documented_examples():
     assert CMD_RESERVED == bytes([0, 0, 0, 0, 0xE0, 0xFF, 0xF0, 0])
     assert CTRL_RESERVED == bytes(5) + b"\xff\xff\xff"
     all_reserved = command_bytes(0, 0, 0, 0, 0, reserved=(1 << 15) - 1)
-    assert bytes(b & m for b, m in zip(all_reserved, CMD_RESERVED)) == CMD_RESERVED[:7] + b"\0"
+    assert bytes(b & m for b, m in zip(all_reserved, CMD_RESERVED)) == CMD_RESERVED
     assert all_reserved[:4] == bytes(4) and all_reserved[4] & 0x1F == 0
     assert all_reserved[6] & 0x0F == 0
     assert REASONS == tuple(kn.REASON_NAMES)  # the names of the rx records' stable codes

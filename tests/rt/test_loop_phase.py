@@ -53,15 +53,15 @@ def test_rate_not_dividing_the_cycle_times(codec):
 
 
 def test_skip_policy_keeps_phase_on_the_deadline_grid(make_loop):
-    """A stall of 2.5 periods in cycle 8 drops cycles 9 and 10: MotorStatus (k % 10 == 0)
-    is not sent on 10, and the next is on 20: phase kept."""
+    """A stall of 2.5 periods in cycle 8 drops cycles 9 and 10: MotorStatus, due on 10, goes
+    out late in cycle 11 (none missing), and the next is on 20: phase kept."""
     def stall(loop):
         if loop.sched.k == 8:
             clock.advance(2.5e-3)
 
     loop, bus, clock = make_loop(duration_s=0.03, on_cycle=stall)
     loop.run()
-    assert bus.ids_at(0x200) == [0, 20]
+    assert bus.ids_at(0x200) == [0, 11, 20]
     assert bus.ids_at(0x210) == [1, 11, 21]
     assert loop.result.overruns == 1 and loop.result.skipped == 2
     assert loop.result.cycles == 28

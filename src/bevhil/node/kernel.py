@@ -620,14 +620,17 @@ def node_cycle(msg, bind, bindf, enum, muxv, reserved, e2e_rows, par, s, n, ms, 
     ri = int(s[S_RI])
     ring[ri] = late
     s[S_RI] = float((ri + 1) % w)
-    # 4. the tx messages due on k
+    # 4. the tx messages due on k (or on the deadlines dropped before it)
     ntx = 0
     filled = False
     for m in range(nmsg):
         if msg[m, M_ROLE] != ROLE_TX:
             continue
         every = msg[m, M_EVERY]
-        if k % every != msg[m, M_PHASE]:
+        ph = msg[m, M_PHASE]
+        # due on k, or on a deadline the scheduler dropped since the last cycle: sent now
+        # (late, once), so no status frame goes missing
+        if (k - ph) // every == (k - skipped - 1 - ph) // every:
             continue
         if not filled:
             late_max = ring[0]

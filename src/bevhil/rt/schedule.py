@@ -14,7 +14,8 @@ end and this call, took the loop past the next cycle's start). It is counted in
   next deadline in the future: ``k`` jumps over every deadline ``<= now`` (counted in
   :attr:`skipped`, :attr:`skipped_now` for this wait), then sleeps until that deadline. The
   deadline grid (``t0 + k * period``) never moves, so messages stay phase-locked. No
-  frames are sent for a skipped deadline, but the loop steps the plant once for each in the
+  frames are sent at a skipped deadline: the messages due on it go out, late, in the next
+  cycle (once each), and the loop steps the plant once for each in the
   next cycle (up to ``MAX_CATCHUP_STEPS``, :mod:`bevhil.rt.loop`), so plant time keeps to
   the wall clock.
 * ``"catch-up"``: the missed cycles run back to back, without sleeping, until the loop is
