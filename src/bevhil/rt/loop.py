@@ -539,7 +539,9 @@ class HilLoop:
                                 | (FL_BRS if msg.bitrate_switch else 0)
                                 | (FL_RTR if msg.is_remote_frame else 0)
                                 | (FL_ERR if msg.is_error_frame else 0))
-                meta[nrx, 3] = msg.dlc if not msg.is_fd else nd
+                # a classic frame whose DLC claims more bytes than it carries is as long as
+                # what it carries (WRONG_LENGTH): never bytes left in the slot by another
+                meta[nrx, 3] = nd if msg.is_fd else min(msg.dlc, nd)
                 if nd:
                     off = nrx * 64
                     view[off:off + nd] = data[:nd]
