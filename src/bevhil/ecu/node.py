@@ -300,7 +300,7 @@ class EcuNode:
     - ``cfg``: :class:`Config` (``[driver]`` gains, ``[vehicle]`` gear and tyre radius,
       ``[bus]`` mapping or dbc, ``[loop] rate_hz``); ``scenario``: a :class:`Scenario` or a
       built-in name (speed cycles only); ``bus``: an open python-can bus on the mapping's
-      main bus, not closed here;
+      main bus, not closed here (None is allowed until :meth:`run`: set ``node.bus``);
     - ``mapping``: a :class:`bevhil.node.mapping.Mapping` (default
       :func:`bevhil.node.mapping.mapping_for` ``cfg``: ``bus.mapping``, else bevhil's own
       mapping of ``bus.dbc``); ``codec``: a :class:`TableCodec` of it (built if None; a

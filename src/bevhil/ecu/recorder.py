@@ -3,7 +3,10 @@
 
 Rows come from the node's preallocated trace array (:data:`ECU_COLUMNS` order) and are
 appended to the CSV in blocks (:meth:`EcuRecorder.write_rows`), so a run that is killed
-keeps what was flushed. Units are in the column names; SOC is in percent, as on the bus.
+keeps what was flushed. Units are in the column names (SI; SOC in percent); the plant's
+values are the mapping's outputs as last received (the bevhil DBC message that carries
+each on bevhil's own mapping in the comments), NaN or -1 while none was, or when the
+mapping does not carry them.
 """
 
 from __future__ import annotations
@@ -20,21 +23,21 @@ __all__ = ["ECU_COLUMNS", "ECU_COL", "EcuRecorder"]
 ECU_COLUMNS = (
     "t_s",                    # scenario time of the cycle (nominal deadline), s
     "desired_speed_m_s",      # drive-cycle set point
-    "measured_speed_m_s",     # from MotorStatus.MotorSpeed (VehicleStatus before the first)
+    "measured_speed_m_s",     # motor_speed x radius / gear (vehicle_speed before the first)
     "torque_pid_nm",          # speed PID output
-    "torque_request_nm",      # sent TorqueRequest, after BatteryLimits derating
+    "torque_request_nm",      # sent torque_request, after the battery-limit derating
     "derate",                 # factor applied (1 = none)
-    "enable",                 # Enable sent
-    "alive_counter",          # AliveCounter sent
-    "pack_voltage_v",         # BatteryStatus.PackVoltage (last received)
-    "pack_current_a",         # BatteryStatus.PackCurrent, positive = discharge
-    "soc_pct",                # BatteryStatus.SOC
-    "max_discharge_a",        # BatteryLimits.MaxDischargeCurrent (NaN before the first)
-    "max_charge_a",           # BatteryLimits.MaxChargeCurrent
-    "motor_torque_nm",        # MotorStatus.MotorTorque
-    "plant_state",            # PlantStatus.PlantState (-1 before the first)
-    "plant_sim_time_s",       # PlantStatus.SimTime
-    "echo",                   # MotorStatus.CommandCounterEcho (-1 before the first)
+    "enable",                 # enable sent
+    "alive_counter",          # command counter sent (NaN: the command has none)
+    "pack_voltage_v",         # pack_voltage (BatteryStatus.PackVoltage)
+    "pack_current_a",         # pack_current, positive = discharge (BatteryStatus)
+    "soc_pct",                # 100 x soc (BatteryStatus.SOC)
+    "max_discharge_a",        # max_discharge_current (BatteryLimits)
+    "max_charge_a",           # max_charge_current (BatteryLimits)
+    "motor_torque_nm",        # motor_torque (MotorStatus)
+    "plant_state",            # plant_state 0..4 = Init..Fault (PlantStatus; -1: none yet)
+    "plant_sim_time_s",       # sim_time (PlantStatus.SimTime)
+    "echo",                   # command_counter_echo (MotorStatus; -1: none yet)
     "echo_latency_cycles",    # of the last echo seen: cycles from sending that counter (-1: none)
     "late_s",                 # how late the cycle woke after its deadline
 )

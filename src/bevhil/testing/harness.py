@@ -3,9 +3,11 @@
 It runs the real HIL loop (:class:`bevhil.rt.loop.HilLoop`, real time, real CAN frames
 encoded from the DBC) on its own thread on python-can's ``virtual`` bus (default, one
 process) or on SocketCAN (``vcan0``), and gives the test a second bus handle of its own to
-act as the ECU: send MotorCommands (counter and checksum done), run a controller, read the
+act as the ECU: send commands (counter and checksum done), run a controller, read the
 latest decoded status messages, set grade or SOC and pause/reset through PlantControl,
-inject malformed frames, and read the recorded run afterwards.
+inject malformed frames, and read the recorded run afterwards. It speaks the config's
+mapping (``[bus] mapping``, else bevhil's own DBC): it encodes and decodes through the same
+tables the plant node uses (:class:`bevhil.node.codec.TableCodec`).
 """
 
 from __future__ import annotations
@@ -22,21 +24,23 @@ from pathlib import Path
 import can
 import numpy as np
 
+import math
+
 from bevhil.canio.bus import BusSettings, open_bus, resolve_bus_settings
-from bevhil.canio.codec import Codec
-from bevhil.canio.dbc import load_and_check
-from bevhil.canio.dbcpath import resolve_dbc_path
+from bevhil.canio.dbc import load_dbc
 from bevhil.config import Config, as_config, with_overrides
 from bevhil.errors import BevhilError
+from bevhil.node import quantities as q
+from bevhil.node.bits import field_bytes
+from bevhil.node.codec import TableCodec
+from bevhil.node.mapping import Mapping, mapping_for
 
 log = logging.getLogger(__name__)
 
 __all__ = ["PlantHarness", "HarnessError"]
 
 _channel_ids = itertools.count()
-MODES = {"off": 0, "torque": 1, "speed": 2}
-CONTROL = {"noop": 0, "set_grade": 1, "release_grade": 2, "set_soc": 3, "reset": 4,
-           "pause": 5, "resume": 6}
+_RAD_S_PER_RPM = 2.0 * math.pi / 60.0
 
 
 class HarnessError(BevhilError):
@@ -51,13 +55,15 @@ class PlantHarness:
     and SOC. ``interface``/``channel``: ``virtual`` with a unique channel by default;
     ``socketcan``/``vcan0`` for vcan. ``record_dir``: where the run directory goes (a
     temporary folder by default). ``scenario``: a road (terrain) for the plant, e.g.
-    ``"hill-up"``.
+    ``"hill-up"``. ``mapping``: a :class:`~bevhil.node.mapping.Mapping` (default: the
+    config's).
     """
 
     def __init__(self, config: Config | str | None = None, *, interface: str = "virtual",
                  channel: str | None = None, record_dir: str | Path | None = None,
                  can_log: str = "can.blf", rate_hz: float | None = None,
-                 scenario: str | None = None, grade_index: str | None = None):
+                 scenario: str | None = None, grade_index: str | None = None,
+                 mapping: Mapping | None = None):
         cfg = as_config(config)
         self.cfg = with_overrides(cfg, control={"plant_control_enabled": True})
         if channel is None:
@@ -75,19 +81,17 @@ class PlantHarness:
         self.rate_hz = rate_hz
         self.scenario = scenario
         self.grade_index = grade_index
-        dbc = resolve_dbc_path(self.cfg.bus.dbc, self.cfg.source)
-        self.dbc_path = dbc
-        db = load_and_check(dbc)[0]
-        self.codec = Codec(db)
-        # value tables (PlantState: Init/Ready/Running/SafeState/Fault) decode to names
-        self._choices = {(m.name, sig.name): {int(k): str(v) for k, v in sig.choices.items()}
-                         for m in db.messages for sig in m.signals if sig.choices}
-        self._cmd = self.codec.encoder("MotorCommand")
-        self._ctl = self.codec.encoder("PlantControl")
-        self._decoders = {self.codec.decoder(n).frame_id: self.codec.decoder(n)
-                          for n in ("BatteryStatus", "BatteryLimits", "MotorStatus",
-                                    "VehicleStatus", "PlantStatus")}
+        self.mapping = mapping if mapping is not None else mapping_for(self.cfg)
+        self.dbc_path = Path(self.mapping.dbc_path)
+        self.codec = TableCodec(self.mapping)
+        # status() decodes with cantools (DBC units, value-table names), outputs() with the
+        # plant's own tables (SI quantities)
+        self._db = load_dbc(self.dbc_path)
+        self._tx_keys = {(m.frame_id, m.extended): m.name for m in self.mapping.tx}
+        self._cmd = self.mapping.command
+        self._ctl = self.mapping.control
         self._latest: dict[str, dict] = {}
+        self._outputs: dict[str, float | str] = {}
         self._counts: dict[str, int] = {}
         self._lock = threading.Lock()
         self._counter = 0
@@ -107,10 +111,14 @@ class PlantHarness:
         from bevhil.rt.recorder import Recorder
         from bevhil.sim.scenarios import get_scenario
 
+        from bevhil.node.tables import build_tables
+
         rate = self.rate_hz or self.cfg.loop.rate_hz
-        rx_ids = (self.codec.command_frame_id, self._ctl.frame_id)
-        self._plant_bus = open_bus(self.settings, rx_ids)
-        self.bus = open_bus(self.settings, tuple(self._decoders))
+        tables = build_tables(self.mapping, 1.0 / rate)
+        main = tables.bus_names[0]
+        fd = tables.bus_has_fd(main)
+        self._plant_bus = open_bus(self.settings, filters=tables.rx_filters(main), fd=fd)
+        self.bus = open_bus(self.settings, filters=self._client_filters(), fd=fd)
         self._notifier = can.Notifier(self.bus, [self._on_frame], timeout=0.05)
         recorder = Recorder(self.run_dir, can_log=self.can_log, period_s=1.0 / rate,
                             flush_interval_s=self.cfg.recording.flush_interval_s)
@@ -118,7 +126,7 @@ class PlantHarness:
         if self.scenario:
             road = get_scenario(self.scenario, self.grade_index or self.cfg.terrain.grade_index)
             plant = Plant(self.cfg, 1.0 / rate, terrain=road)
-        self.loop = HilLoop(self.cfg, self._plant_bus, codec=self.codec, plant=plant,
+        self.loop = HilLoop(self.cfg, self._plant_bus, mapping=self.mapping, plant=plant,
                             recorder=recorder, rate_hz=rate,
                             meta={"harness": True, "bus_settings": self.settings.to_dict(),
                                   "dbc": str(self.dbc_path)})
@@ -132,8 +140,7 @@ class PlantHarness:
 
         self._thread = threading.Thread(target=body, name="bevhil-plant", daemon=True)
         self._thread.start()
-        self.wait_for(lambda h: h.status("PlantStatus") is not None, timeout_s,
-                      "the plant's first PlantStatus")
+        self.wait_for(lambda h: bool(h._outputs), timeout_s, "the plant's first status frame")
         return self
 
     def stop(self):
@@ -168,25 +175,33 @@ class PlantHarness:
     def open_client_bus(self) -> can.BusABC:
         """Another bus handle on the plant's channel (for an ECU of your own: each handle
         receives every frame; the caller shuts it down)."""
-        return open_bus(self.settings, tuple(self._decoders))
+        return open_bus(self.settings, filters=self._client_filters())
+
+    def _client_filters(self) -> list[dict]:
+        return [{"can_id": m.frame_id, "can_mask": 0x1FFFFFFF if m.extended else 0x7FF,
+                 "extended": m.extended} for m in self.mapping.tx]
 
     # ---- receiving ----
     def _on_frame(self, msg: can.Message) -> None:
-        dec = self._decoders.get(msg.arbitration_id)
-        if dec is None or msg.is_error_frame:
+        name = self._tx_keys.get((msg.arbitration_id, bool(msg.is_extended_id)))
+        if name is None or msg.is_error_frame:
             return
+        data = bytes(msg.data)
         try:
-            values = dec.decode_dict(bytes(msg.data))
-        except Exception:  # pragma: no cover - the plant only sends valid frames
+            values = self._db.get_message_by_name(name).decode(data, decode_choices=True)
+        except Exception as exc:  # pragma: no cover - the plant only sends valid frames
+            log.warning("harness: %s frame %s not decoded: %s", name, data.hex(), exc)
             return
-        for key, v in list(values.items()):
-            names = self._choices.get((dec.name, key))
-            if names is not None:
-                values[key] = names.get(int(v), int(v))
+        values = {k: (str(v) if not isinstance(v, (int, float)) else v) for k, v in values.items()}
         values["timestamp"] = msg.timestamp
+        outputs = self.codec.decode(msg.arbitration_id, data, extended=bool(msg.is_extended_id))
         with self._lock:
-            self._latest[dec.name] = values
-            self._counts[dec.name] = self._counts.get(dec.name, 0) + 1
+            self._latest[name] = values
+            self._counts[name] = self._counts.get(name, 0) + 1
+            for key, v in outputs.items():
+                family = q.OUTPUTS[key][0]
+                self._outputs[key] = (q.ENUMS[family[5:]][int(v)] if family.startswith("enum:")
+                                      else v)
 
     def status(self, message: str) -> dict | None:
         """The latest decoded ``message`` (e.g. "BatteryStatus") from the plant, or None:
@@ -195,6 +210,13 @@ class PlantHarness:
         with self._lock:
             v = self._latest.get(message)
             return dict(v) if v is not None else None
+
+    def outputs(self) -> dict[str, float | str]:
+        """The latest value of every plant output the mapping carries, by quantity name in
+        SI units (``vehicle_speed`` m/s, ``soc`` fraction; enumerations by member name:
+        ``plant_state`` "running"), decoded through the plant's own tables."""
+        with self._lock:
+            return dict(self._outputs)
 
     def received(self, message: str) -> int:
         """How many ``message`` frames the test's bus has received."""
@@ -220,20 +242,21 @@ class PlantHarness:
     def send_command(self, torque_nm: float = 0.0, *, speed_rpm: float = 0.0,
                      mode: str = "torque", enable: bool = True,
                      counter: int | None = None) -> bytes:
-        """Send one valid MotorCommand (next AliveCounter, CRC-8 checksum) and return it."""
-        if counter is None:
-            counter = self._counter
-            self._counter = (self._counter + 1) % 16
-        vals = {"TorqueRequest": torque_nm, "SpeedRequest": speed_rpm,
-                "ControlMode": MODES[mode], "Enable": 1 if enable else 0,
-                "AliveCounter": counter}
-        data = self._cmd.encode([vals[s] for s in self._cmd.signal_names])
+        """Send one valid command (the mapping's message: next counter, checksum) and
+        return its bytes."""
+        data = self._encode_next(torque_nm, speed_rpm, mode, enable, counter)
         self.send_raw(self._cmd.frame_id, data)
         return data
 
-    def send_raw(self, frame_id: int, data: bytes, dlc: int | None = None) -> None:
-        """Send any frame (for fault injection: bad checksum, wrong length, ...)."""
-        self.bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False,
+    def send_raw(self, frame_id: int, data: bytes, dlc: int | None = None, *,
+                 extended: bool | None = None, fd: bool | None = None) -> None:
+        """Send any frame (for fault injection: bad checksum, wrong length, ...). Extended
+        and FD default to those of the mapped message with this id."""
+        m = next((m for m in self.mapping.messages if m.frame_id == frame_id), None)
+        ext = (m.extended if m is not None else False) if extended is None else extended
+        is_fd = (m.fd if m is not None else False) if fd is None else fd
+        self.bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=ext,
+                                  is_fd=is_fd, bitrate_switch=bool(is_fd and m is not None and m.brs),
                                   dlc=len(data) if dlc is None else dlc, check=False))
 
     def hold_command(self, torque_nm: float = 0.0, duration_s: float = 1.0, **kw) -> None:
@@ -261,7 +284,11 @@ class PlantHarness:
             return
         good = bytearray(self._encode_next())
         if kind == "checksum":
-            good[7] ^= 0xFF
+            cs = self._cmd.checksum
+            if cs is None:
+                raise HarnessError(f"inject_fault checksum: expected a checksum on {self._cmd.name}, "
+                                   f"but the mapping has none")
+            good[field_bytes(cs.start, cs.length, cs.big_endian)[0]] ^= 0xFF
             self.send_raw(self._cmd.frame_id, bytes(good))
         elif kind == "counter":
             self.send_raw(self._cmd.frame_id, bytes(good))
@@ -272,20 +299,28 @@ class PlantHarness:
             raise ValueError(f"fault kind: expected checksum, counter, length or range, "
                              f"but got {kind!r}")
 
-    def _encode_next(self, torque_nm: float = 0.0) -> bytes:
-        counter = self._counter
-        self._counter = (self._counter + 1) % 16
-        vals = {"TorqueRequest": torque_nm, "SpeedRequest": 0.0, "ControlMode": 1,
-                "Enable": 1, "AliveCounter": counter}
-        return self._cmd.encode([vals[s] for s in self._cmd.signal_names])
+    def _encode_next(self, torque_nm: float = 0.0, speed_rpm: float = 0.0, mode: str = "torque",
+                     enable: bool = True, counter: int | None = None) -> bytes:
+        if counter is None:
+            counter = self._counter
+            width = self._cmd.counter.length if self._cmd.counter is not None else 4
+            self._counter = (self._counter + 1) % (1 << width)
+        return self.codec.encode(self._cmd.name, {
+            "torque_request": torque_nm, "speed_request": speed_rpm * _RAD_S_PER_RPM,
+            "mode": mode, "enable": 1.0 if enable else 0.0}, counter=counter)
 
     def control(self, command: str, *, grade_percent: float = 0.0,
                 soc_percent: float = 0.0) -> None:
         """Send a PlantControl frame (set_grade, release_grade, set_soc, reset, pause, resume)."""
-        vals = {"Command": CONTROL[command], "GradeValue": grade_percent,
-                "SOCValue": soc_percent}
-        self.send_raw(self._ctl.frame_id, self._ctl.encode([vals[s] for s in
-                                                            self._ctl.signal_names]))
+        if self._ctl is None:
+            raise HarnessError("control: expected a [control] message in the mapping, but it has none")
+        if command not in q.CONTROL_ACTIONS:
+            raise ValueError(f"control command: expected one of {', '.join(q.CONTROL_ACTIONS)}, "
+                             f"but got {command!r}")
+        data = self.codec.encode(self._ctl.name, {
+            "control_command": command, "grade_value": math.atan(grade_percent / 100.0),
+            "soc_value": soc_percent / 100.0})
+        self.send_raw(self._ctl.frame_id, data)
 
     def set_grade(self, percent: float | None) -> None:
         self.control("release_grade" if percent is None else "set_grade",

@@ -1,0 +1,86 @@
+"""The workload bench/bench_node.py runs under valgrind's callgrind: N loop cycles.
+
+A ``HilLoop`` on an in-memory bus (python-can ``BusABC``: received frames from a deque,
+sent frames counted) under a manual clock (``bevhil.rt.clock.ManualClock``: waiting jumps
+the clock to the deadline, so no cycle sleeps or spins), no recorder, GC untouched, the
+default configuration at 1 kHz. A valid MotorCommand (20 N*m, torque mode, enabled, the
+AliveCounter advancing) is queued every 10 cycles from ``on_cycle``. The same script runs
+against any bevhil with that API (``PYTHONPATH`` picks the code: this tree, or the code
+before the plant node). With ``--cycles 0`` it stops after ``HilLoop.prepare()``: the
+start-up that bench_node.py subtracts. Prints one JSON line.
+
+Usage: ``PYTHONPATH=<src> valgrind --tool=callgrind .venv/bin/python
+bench/node_callgrind_driver.py --cycles 2000 --dbc dbc/bevhil.dbc``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+
+import can
+
+import bevhil
+from bevhil.canio.codec import Codec
+from bevhil.config import Config
+from bevhil.rt.clock import ManualClock
+from bevhil.rt.loop import HilLoop
+from bevhil.rt.realtime import RealtimeRequest
+
+
+class MemBus(can.BusABC):
+    def __init__(self):
+        self.rx = collections.deque()
+        self.sent = 0
+        self.channel_info = "mem"
+        self._periodic_tasks = []
+        self._filters = None
+        self._is_shutdown = False
+
+    def _recv_internal(self, timeout):
+        if self.rx:
+            return self.rx.popleft(), True
+        return None, True
+
+    def send(self, msg, timeout=None):
+        self.sent += 1
+
+    def shutdown(self):
+        self._is_shutdown = True
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cycles", type=int, default=2000)
+    ap.add_argument("--dbc", required=True)
+    args = ap.parse_args()
+    codec = Codec.from_file(args.dbc)
+    enc = codec.encoder("MotorCommand")
+    cmds = [can.Message(arbitration_id=enc.frame_id, is_extended_id=False,
+                        data=enc.encode([20.0, 0.0, 1, 1, c])) for c in range(16)]
+    bus = MemBus()
+    queued = [0]
+
+    def on_cycle(loop):
+        k = loop.sched.k
+        if k % 10 == 0:
+            bus.rx.append(cmds[(k // 10) % 16])
+            queued[0] += 1
+
+    rate = 1000.0
+    loop = HilLoop(Config(), bus, clock=ManualClock(100.0), codec=codec,
+                   duration_s=max(args.cycles, 1) / rate, on_cycle=on_cycle,
+                   realtime=RealtimeRequest(freeze_gc=False, switch_interval_s=None))
+    loop.prepare()
+    out = {"bevhil": bevhil.__file__, "cycles": 0}
+    if args.cycles > 0:
+        res = loop.run()
+        out.update(cycles=res.cycles, ok=res.command_reasons.get("OK", 0), queued=queued[0],
+                   sent=bus.sent, state=res.final_state)
+    bus.shutdown()
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
