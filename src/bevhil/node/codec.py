@@ -107,4 +107,6 @@ class TableCodec:
 
     def decode(self, frame_id: int, data: bytes, *, extended: bool = False) -> dict[str, float]:
         """The SI values of a frame (whatever its checks say; invalid signals are left out)."""
-        return self.check(frame_id, data, extended=extended, fd=len(data) > 8)[2]
+        m = self._by_key.get((int(frame_id), bool(extended)))
+        fd = m is not None and bool(self.tables.msg[m, M_FLAGS] & FL_FD)
+        return self.check(frame_id, data, extended=extended, fd=fd)[2]

@@ -40,7 +40,7 @@ from bevhil.node.tables import (
     B_BE, B_ENUM0, B_HASSNA, B_KIND, B_LEN, B_MUX, B_NENUM, B_QTY, B_RAWMAX, B_RAWMIN,
     B_SIGNED, B_SNA, B_START, B_CONV, F_ADD, F_CONST, F_FACTOR, F_MAX, F_MIN, F_OFFSET,
     F_SCALE, FL_ERR, FL_EXT, FL_FD, FL_RTR, K_CONST, K_COUNTER, K_MUX, K_QTY, M_B0, M_BUS,
-    M_CTRB, M_E2E, M_EVERY, M_FAULTS, M_FLAGS, M_ID, M_LEN, M_MAXDELTA, M_MUX0, M_MUXB,
+    M_CTRB, M_CTRMOD, M_E2E, M_EVERY, M_FAULTS, M_FLAGS, M_ID, M_LEN, M_MAXDELTA, M_MUX0, M_MUXB,
     M_NB, M_NMUX, M_PHASE, M_RES, M_ROLE, ROLE_COMMAND, ROLE_CONTROL, ROLE_TX,
 )
 from bevhil.plant import indices as ix
@@ -226,7 +226,7 @@ def encode_message(msg, bind, bindf, enum, muxv, e2e_rows, ms, m, out, data):
     elif cb >= 0:
         set_raw(data, bind[cb, B_START], bind[cb, B_LEN], bind[cb, B_BE] != 0, np.uint64(counter))
     if cb >= 0:
-        ms[m, MS_COUNTER] = (counter + 1) % (1 << bind[cb, B_LEN])
+        ms[m, MS_COUNTER] = (counter + 1) % msg[m, M_CTRMOD]
     return clamped
 
 
@@ -255,8 +255,7 @@ def check_frame(msg, bind, bindf, enum, reserved, e2e_rows, m, flags, length, da
         if (data[i] & reserved[res0 + i]) != 0:
             return RESERVED_BITS, counter
     if cb >= 0 and ref >= 0:
-        mod = 1 << bind[cb, B_LEN]
-        delta = (counter - ref) % mod
+        delta = (counter - ref) % msg[m, M_CTRMOD]
         if delta == 0:
             return COUNTER_REPEAT, counter
         if delta > msg[m, M_MAXDELTA]:

@@ -37,8 +37,8 @@ ROLE_NONE = 3
 
 # msg columns
 M_ROLE, M_BUS, M_ID, M_FLAGS, M_LEN, M_EVERY, M_PHASE, M_B0, M_NB = range(9)
-M_MUXB, M_MUX0, M_NMUX, M_E2E, M_CTRB, M_MAXDELTA, M_RES, M_FAULTS = range(9, 17)
-MC = 17
+M_MUXB, M_MUX0, M_NMUX, M_E2E, M_CTRB, M_MAXDELTA, M_RES, M_FAULTS, M_CTRMOD = range(9, 18)
+MC = 18
 
 # bind columns
 K_QTY, K_CONST, K_COUNTER, K_CHECKSUM, K_MUX = range(5)
@@ -184,6 +184,11 @@ def build_tables(mapping: Mapping, period_s: float) -> NodeTables:
         row[M_MAXDELTA] = mm.max_counter_delta
         row[M_RES] = len(reserved)
         reserved.extend(mm.reserved_mask)
+        if mm.counter is not None:  # the counter's modulus: the E2E profile's (P1: 15), else 2^bits
+            mod = 1 << mm.counter.length
+            if mm.e2e_row is not None and mm.e2e_row[e2e_mod.COL_CNT_LEN] > 0:
+                mod = int(mm.e2e_row[e2e_mod.COL_CNT_MOD])
+            row[M_CTRMOD] = mod
         if mm.e2e_row is not None:
             e2e_rows.append(mm.e2e_row)
             row[M_E2E] = len(e2e_rows) - 1
