@@ -29,6 +29,7 @@ import math
 from typing import NamedTuple
 
 from bevhil.canio.codec import Codec, Reason
+from bevhil.node.quantities import Fault, Mode
 
 __all__ = [
     "Reason",
@@ -48,14 +49,6 @@ _COUNTER_MOD = 16
 _TIME_EPS = 1e-9  # s; makes "now >= deadline" robust to float sums of the tick period
 
 
-class Mode(enum.IntEnum):
-    """ControlMode of MotorCommand (DBC value table)."""
-
-    OFF = 0
-    TORQUE = 1
-    SPEED = 2
-
-
 class MonitorState(enum.IntEnum):
     """Command-side state; values equal PlantState in the DBC (Init=0 and Fault=4 are the
     loop's)."""
@@ -63,16 +56,6 @@ class MonitorState(enum.IntEnum):
     READY = 1
     RUNNING = 2
     SAFE_STATE = 3
-
-
-class Fault(enum.IntFlag):
-    """Fault flags owned by the command monitor (PlantStatus signals of the same name)."""
-
-    NONE = 0
-    COMMAND_TIMEOUT = 1
-    CHECKSUM_ERROR = 2
-    COUNTER_ERROR = 4
-    OUT_OF_RANGE = 8
 
 
 #: Which fault flag a rejection sets.

@@ -57,12 +57,13 @@ NREASON = 10
 REASON_NAMES = ("OK", "WRONG_LENGTH", "BAD_CHECKSUM", "COUNTER_REPEAT", "COUNTER_JUMP",
                 "OUT_OF_RANGE", "NON_FINITE", "WRONG_ID", "WRONG_FORMAT", "RESERVED_BITS")
 
-# ---- fault flags (PlantStatus bits, bevhil.canio.command.Fault) ----
-F_TIMEOUT, F_CHECKSUM, F_COUNTER, F_OOR = 1, 2, 4, 8
+# ---- fault flags (PlantStatus bits, bevhil.node.quantities.Fault) ----
+F_TIMEOUT, F_CHECKSUM, F_COUNTER, F_OOR = (int(q.Fault[n]) for n in (
+    "COMMAND_TIMEOUT", "CHECKSUM_ERROR", "COUNTER_ERROR", "OUT_OF_RANGE"))
 _FAULT_OF = (0, F_CHECKSUM, F_CHECKSUM, F_COUNTER, F_COUNTER, F_OOR, F_OOR, 0, F_CHECKSUM, F_OOR)
 
-# ---- plant / monitor states (PlantState values) ----
-INIT, READY, RUNNING, SAFE_STATE, FAULT = range(5)
+# ---- plant / monitor states (bevhil.node.quantities.PlantState) ----
+INIT, READY, RUNNING, SAFE_STATE, FAULT = (int(v) for v in q.PlantState)
 
 # ---- node state vector s (float64) ----
 (S_STATE, S_MON, S_DEADLINE, S_ARMED, S_STREAK, S_NEED, S_REF, S_LATCHED, S_ACTIVE,
@@ -107,7 +108,8 @@ O_STATE, O_F_TIMEOUT, O_F_CHECKSUM, O_F_COUNTER, O_F_OOR, O_F_OVR, O_F_BATT, O_F
 _I = {name: i for i, name in enumerate(q.INPUTS)}
 I_TORQUE, I_SPEED, I_MODE, I_ENABLE, I_CTRL, I_GRADE, I_SOC = (_I[n] for n in q.INPUTS)
 NIN = len(q.INPUTS)
-A_NOOP, A_SET_GRADE, A_RELEASE_GRADE, A_SET_SOC, A_RESET, A_PAUSE, A_RESUME = range(7)
+A_NOOP, A_SET_GRADE, A_RELEASE_GRADE, A_SET_SOC, A_RESET, A_PAUSE, A_RESUME = (
+    int(v) for v in q.ControlCommand)
 
 _LAY = packed_layout(0)
 OFF_X, OFF_U, OFF_P, OFF_C, OFF_WORK, OFF_Y, OFF_GX = (_LAY[n][0] for n in ("x", "u", "p", "c", "work", "y", "gx"))

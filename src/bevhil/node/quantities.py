@@ -9,11 +9,13 @@ carry canonical small integers, mapped to the DBC's raw values by the mapping.
 
 from __future__ import annotations
 
+import enum
 import math
 
 __all__ = [
     "UNITS", "OUTPUTS", "INPUTS", "ENUMS", "CONV_LINEAR", "CONV_TAN_PCT", "conversion",
     "PLANT_STATES", "MODES", "CONTROL_ACTIONS", "output_index", "input_index",
+    "PlantState", "Mode", "ControlCommand", "Fault",
 ]
 
 _RPM = 60.0 / (2.0 * math.pi)
@@ -41,6 +43,48 @@ UNITS: dict[str, dict[str, float]] = {
 PLANT_STATES = ("init", "ready", "running", "safe_state", "fault")
 MODES = ("off", "torque", "speed")
 CONTROL_ACTIONS = ("noop", "set_grade", "release_grade", "set_soc", "reset", "pause", "resume")
+
+
+class PlantState(enum.IntEnum):
+    """The plant's state (canonical values; bevhil's DBC uses the same raw values)."""
+
+    INIT = 0
+    READY = 1
+    RUNNING = 2
+    SAFE_STATE = 3
+    FAULT = 4
+
+
+class Mode(enum.IntEnum):
+    """The command's control mode."""
+
+    OFF = 0
+    TORQUE = 1
+    SPEED = 2
+
+
+class ControlCommand(enum.IntEnum):
+    """PlantControl actions."""
+
+    NOOP = 0
+    SET_GRADE = 1
+    RELEASE_GRADE = 2
+    SET_SOC = 3
+    RESET = 4
+    PAUSE = 5
+    RESUME = 6
+
+
+class Fault(enum.IntFlag):
+    """Command fault flags (bits of the ``faults`` output, PlantStatus signals)."""
+
+    NONE = 0
+    COMMAND_TIMEOUT = 1
+    CHECKSUM_ERROR = 2
+    COUNTER_ERROR = 4
+    OUT_OF_RANGE = 8
+
+
 #: enumeration name -> canonical members (index = canonical value)
 ENUMS: dict[str, tuple[str, ...]] = {
     "plant_state": PLANT_STATES, "mode": MODES, "control_command": CONTROL_ACTIONS,

@@ -50,7 +50,6 @@ hands its latched flags to the next one, so each event still reaches the bus. me
 
 from __future__ import annotations
 
-import enum
 import errno
 import logging
 import math
@@ -66,6 +65,7 @@ import numpy as np
 from bevhil.canio.codec import Codec
 from bevhil.config import Config
 from bevhil.node import kernel as kn
+from bevhil.node.quantities import ControlCommand, PlantState
 from bevhil.node.mapping import Mapping, mapping_for
 from bevhil.node.node import PlantNode
 from bevhil.node.tables import FL_BRS, FL_ERR, FL_EXT, FL_FD, FL_RTR, build_tables
@@ -84,29 +84,8 @@ log = logging.getLogger(__name__)
 __all__ = ["HilLoop", "LoopResult", "PlantState", "ControlCommand", "machine_facts"]
 
 
-class PlantState(enum.IntEnum):
-    """PlantState of PlantStatus (DBC value table)."""
-
-    INIT = 0
-    READY = 1
-    RUNNING = 2
-    SAFE_STATE = 3
-    FAULT = 4
-
-
 _STATES = tuple(PlantState)
 
-
-class ControlCommand(enum.IntEnum):
-    """Command of PlantControl (DBC value table)."""
-
-    NOOP = 0
-    SET_GRADE = 1
-    RELEASE_GRADE = 2
-    SET_SOC = 3
-    RESET = 4
-    PAUSE = 5
-    RESUME = 6
 
 
 #: Plant steps a cycle may add for deadlines the "skip" policy dropped (0.1 s at 1 kHz);
