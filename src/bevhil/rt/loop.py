@@ -72,6 +72,7 @@ from bevhil.node.tables import FL_BRS, FL_ERR, FL_EXT, FL_FD, FL_RTR, build_tabl
 from bevhil.plant import indices as ix
 from bevhil.plant.plant import Plant
 from bevhil.rt import rawio
+from bevhil.rt.buslink import BUS_OK_SENDS, BUS_RETRY_S, BusLink, errno_name, errno_of  # noqa: F401 (re-exported)
 from bevhil.rt.clock import MonotonicClock
 from bevhil.rt.realtime import RealtimeRequest, RealtimeResult, apply_realtime, restore
 from bevhil.rt.schedule import Scheduler
@@ -91,30 +92,9 @@ _STATES = tuple(PlantState)
 #: Plant steps a cycle may add for deadlines the "skip" policy dropped (0.1 s at 1 kHz);
 #: beyond that the plant's time falls behind the wall clock (``sim_time_lost_s``).
 MAX_CATCHUP_STEPS = 100
-#: Seconds between attempts to open the bus again while it is lost.
-BUS_RETRY_S = 0.5
-#: Consecutive successful sends that end a bus loss (about 25 ms of status traffic).
-BUS_OK_SENDS = 10
-#: errno values of a send that mean the interface is gone (down, deleted, socket closed).
-_LOST_ERRNOS = frozenset((errno.ENETDOWN, errno.ENODEV, errno.ENXIO, errno.EBADF))
 _T_CYCLE, _T_DUE, _T_LATE, _T_COMPUTE, _T_RX, _T_TX, _T_OVERRUN, _T_SKIPPED, _T_STATE = (
     TC[c] for c in ("cycle", "due_s", "late_s", "compute_s", "rx", "tx", "overrun", "skipped",
                     "state"))
-
-
-def _errno_of(exc: BaseException) -> int | None:
-    code = getattr(exc, "error_code", None)
-    if code is None:
-        code = getattr(exc, "errno", None)
-    if code is None and isinstance(exc.__cause__, OSError):
-        code = exc.__cause__.errno
-    return code
-
-
-def _errno_name(code: int | None) -> str:
-    if code is None:
-        return "TX_BUFFER_FULL"  # python-can socketcan: the socket was not writable
-    return errno.errorcode.get(code, f"errno {code}")
 
 
 @dataclass
@@ -230,12 +210,6 @@ class HilLoop:
             from bevhil.canio.bus import reopener
             reopen = bus.reopen if isinstance(bus, rawio.RawSocket) else reopener(bus)
         self._reopen = reopen
-        self._bus_name = str(getattr(bus, "channel_info", "") or type(bus).__name__)
-        self._bus_lost = False
-        self._bus_lost_at = 0.0
-        self._bus_retry_at = math.inf
-        self._bus_lost_reopens = 0
-        self._bus_ok_sends = 0
         self.clock = clock if clock is not None else MonotonicClock()
         lp = cfg.loop
         self.rate_hz = float(rate_hz if rate_hz is not None else lp.rate_hz)
@@ -276,6 +250,10 @@ class HilLoop:
         self.rx_ids = tuple(i for i in (self.cmd_id, self.ctrl_id) if i is not None)
         self.state = PlantState.INIT
         self.result = LoopResult()
+        self.link = BusLink(bus, reopen, self.result, on_new_bus=self._new_bus,
+                            describe_loss=self._loss_text)
+        self.link._after_back = (f"; commands are accepted after {lp.recover_count} "
+                                 f"consecutive valid frames")
         self._stop = False
         self._prepared = False
         rec_rate = cfg.recording.trace_rate_hz
@@ -317,6 +295,18 @@ class HilLoop:
 
         #: cycles per compiled chunk: about 10 ms (the shell's supervision interval)
         self.raw_chunk = max(1, int(round(0.01 * self.rate_hz)))
+
+    def _new_bus(self, new) -> None:
+        self.bus = new
+        self.bus_list[0] = new
+        if self.raw:
+            new.attach(self._rxbuf[0], self._ctlbuf[0])
+            self._fds[0] = new.fileno()
+            self._hdrs[0] = new.hdr_addr
+
+    def _loss_text(self) -> str:
+        return (f" at t = {self.plant.t:.3f} s: the plant keeps integrating, safe state after "
+                f"the command timeout ({self.monitor.timeout_s:g} s)")
 
     @property
     def fault(self) -> bool:
@@ -453,13 +443,7 @@ class HilLoop:
         res.final_state = self.state.name
         res.sim_time_s = self.plant.t
         res.tx_frames = self._tx_sent
-        if self._bus_lost:
-            res.bus_lost_s += max(0.0, self.clock.now() - self._bus_lost_at)
-        if self.bus is not self._bus_given:  # opened here after a bus fault: ours to close
-            try:
-                self.bus.shutdown()
-            except Exception as exc:  # pragma: no cover
-                log.warning("bus %s: shutdown failed: %s", self._bus_name, exc)
+        self.link.finish(self.clock.now())
         if self.recorder is not None:
             self.recorder.stop({"loop": res.to_dict()})
 
@@ -494,12 +478,11 @@ class HilLoop:
                 try:
                     msg = recv(0.0)
                 except (can.CanError, OSError) as exc:
-                    code = _errno_of(exc)
-                    name = _errno_name(code) if code is not None else type(exc).__name__
-                    be = res.bus_errors
-                    be[name] = be.get(name, 0) + 1
                     if bi == 0:
-                        self._on_bus_lost("receive", exc, now)
+                        self.link.rx_failed(errno_of(exc), exc, now)
+                    else:
+                        name = errno_name(errno_of(exc))
+                        res.bus_errors[name] = res.bus_errors.get(name, 0) + 1
                     break
                 if msg is None:
                     break
@@ -529,8 +512,8 @@ class HilLoop:
                 res.rx_limit_hits += 1
         res.rx_frames += nrx
         self.last_nrx = nrx
-        if self._bus_lost:
-            self._bus_tick(now)
+        if self.link.lost:
+            self.link.tick(now)
         # 2. the compiled cycle: checks, monitor, PlantControl, plant, tx encoding
         ntx = node.cycle(nrx, now, k, sched.skipped_now, late, sched.overran)
         self.state = _STATES[node.state]
@@ -645,8 +628,8 @@ class HilLoop:
         frames, fdata, fts, timing, trace = self._rings
         nf = int(ctl[rawio.C_FRAMES])
         now = self.clock.now()
-        if ctl[rawio.C_TXERR] or self._bus_lost:
-            self._raw_tx_errors(frames, nf, now)
+        if ctl[rawio.C_TXERR] or self.link.lost:
+            self._raw_tx_results(frames, nf, now)
         rec = self.recorder
         if rec is not None:
             if nf:
@@ -671,8 +654,8 @@ class HilLoop:
             self._log_events(now)
         if code == rawio.EXIT_RXERR:
             self._raw_rx_error(int(ctl[rawio.C_ERRBUS]), int(ctl[rawio.C_ERRNO]), now)
-        if self._bus_lost:
-            self._bus_tick(now)
+        if self.link.lost:
+            self.link.tick(now)
         self._pinger.tick(now)
         st = self._status
         if st.due(now):
@@ -682,38 +665,34 @@ class HilLoop:
             self.on_cycle(self)
 
     def _raw_rx_error(self, bi: int, code: int, now: float) -> None:
-        name = _errno_name(code)
-        be = self.result.bus_errors
-        be[name] = be.get(name, 0) + 1
+        exc = OSError(code, os.strerror(code))
         if bi == 0:
-            self._on_bus_lost("receive", OSError(code, os.strerror(code)), now)
+            self.link.rx_failed(code, exc, now)
+        else:
+            name = errno_name(code)
+            self.result.bus_errors[name] = self.result.bus_errors.get(name, 0) + 1
 
-    def _raw_tx_errors(self, frames, nf: int, now: float) -> None:
+    def _raw_tx_results(self, frames, nf: int, now: float) -> None:
+        """Send results of a chunk's frames, in order: failures counted, successes end a loss."""
+        self._ctl[rawio.C_TXERR] = 0
+        link = self.link
         res = self.result
-        ctl = self._ctl
-        ctl[rawio.C_TXERR] = 0
         for i in range(nf):
-            if frames[i, rawio.FR_DIR] != 1 or frames[i, rawio.FR_ERRNO] == 0:
-                if frames[i, rawio.FR_DIR] == 1 and self._bus_lost and frames[i, rawio.FR_BUS] == 0:
-                    self._bus_ok_sends += 1
-                    if self._bus_ok_sends >= BUS_OK_SENDS:
-                        self._bus_back(now)
+            if frames[i, rawio.FR_DIR] != 1:
                 continue
             code = int(frames[i, rawio.FR_ERRNO])
-            res.tx_errors += 1
-            name = _errno_name(code)
-            by = res.tx_errors_by_errno
-            by[name] = by.get(name, 0) + 1
-            bi = int(frames[i, rawio.FR_BUS])
-            if bi != 0:
+            main = frames[i, rawio.FR_BUS] == 0
+            if code == 0:
+                if main:
+                    link.tx_ok(now)
                 continue
-            self._bus_ok_sends = 0
-            if code in _LOST_ERRNOS:
-                self._on_bus_lost("send", OSError(code, os.strerror(code)), now)
-            elif by[name] == 1:
-                log.warning("bus %s: send of %s failed: %s; counting further %s failures "
-                            "(never fatal)", self._bus_name, hex(int(frames[i, rawio.FR_ID])),
-                            os.strerror(code), name)
+            if main:
+                link.tx_failed(code, OSError(code, os.strerror(code)), now,
+                               hex(int(frames[i, rawio.FR_ID])))
+            else:
+                res.tx_errors += 1
+                name = errno_name(code)
+                res.tx_errors_by_errno[name] = res.tx_errors_by_errno.get(name, 0) + 1
 
     def _log_events(self, now: float) -> None:
         node = self.node
@@ -760,85 +739,26 @@ class HilLoop:
             except (can.CanError, OSError) as exc:
                 self._send_failed(int(meta[j, 4]), exc, bi)
                 continue
-            if self._bus_lost and bi == 0:
-                self._bus_ok_sends += 1
-                if self._bus_ok_sends >= BUS_OK_SENDS:
-                    self._bus_back(self.sched.wake)
+            if bi == 0:
+                self.link.tx_ok(self.sched.wake)
             self._tx_sent += 1
             if rec is not None:
                 rec.frame(msg)
 
     def _send_failed(self, m: int, exc: BaseException, bi: int) -> None:
+        self.node.tx_failed(m)  # latched flags go out with the message's next frame
+        code = errno_of(exc)
+        if bi == 0:
+            self.link.tx_failed(code, exc, self.sched.wake, self.tables.names[m])
+            return
         res = self.result
         res.tx_errors += 1
-        code = _errno_of(exc)
-        name = _errno_name(code)
+        name = errno_name(code)
         by = res.tx_errors_by_errno
         by[name] = by.get(name, 0) + 1
-        self.node.tx_failed(m)  # latched flags go out with the message's next frame
-        if bi != 0:
-            if by[name] == 1:
-                log.warning("bus %s: send of %s failed: %s; counting further failures",
-                            self.tables.bus_names[bi], self.tables.names[m], exc)
-            return
-        self._bus_ok_sends = 0
-        if code in _LOST_ERRNOS:
-            self._on_bus_lost("send", exc, self.sched.wake)
-        elif by[name] == 1:
-            log.warning("bus %s: send of %s failed: %s; counting further %s failures "
-                        "(never fatal)", self._bus_name, self.tables.names[m], exc, name)
-
-    # ---- bus faults ----
-    def _on_bus_lost(self, what: str, exc: BaseException, now: float) -> None:
-        if self._bus_lost:
-            return
-        res = self.result
-        self._bus_lost = True
-        self._bus_lost_at = now
-        self._bus_retry_at = now + BUS_RETRY_S
-        self._bus_lost_reopens = 0
-        self._bus_ok_sends = 0
-        res.bus_faults += 1
-        log.error("bus %s: %s failed: %s; bus lost at t = %.3f s: the plant keeps "
-                  "integrating, safe state after the command timeout (%g s); reopening "
-                  "every %g s", self._bus_name, what, exc, self.plant.t,
-                  self.monitor.timeout_s, BUS_RETRY_S)
-
-    def _bus_back(self, now: float) -> None:
-        self._bus_lost = False
-        self._bus_retry_at = math.inf
-        lost = max(0.0, now - self._bus_lost_at)
-        self.result.bus_lost_s += lost
-        log.warning("bus %s: working again after %.3f s (%d reopen(s)); commands are "
-                    "accepted after %d consecutive valid frames", self._bus_name, lost,
-                    self._bus_lost_reopens, self.cfg.loop.recover_count)
-
-    def _bus_tick(self, now: float) -> None:
-        """While the bus is lost: open it again when due (unless sends work again)."""
-        if self._bus_ok_sends or now < self._bus_retry_at or self._reopen is None:
-            return
-        self._bus_retry_at = now + BUS_RETRY_S
-        res = self.result
-        try:
-            new = self._reopen()
-        except Exception as exc:  # BusError from open_bus: the interface is still missing
-            res.bus_reopen_failures += 1
-            log.debug("bus %s: reopen failed: %s", self._bus_name, exc)
-            return
-        old = self.bus
-        self.bus = new
-        self.bus_list[0] = new
-        if self.raw:
-            new.attach(self._rxbuf[0], self._ctlbuf[0])
-            self._fds[0] = new.fileno()
-            self._hdrs[0] = new.hdr_addr
-        res.bus_reopens += 1
-        self._bus_lost_reopens += 1
-        try:  # also the caller's bus: its later shutdown() is then a no-op
-            old.shutdown()
-        except Exception:  # pragma: no cover - a dead socket may fail to close
-            pass
-        log.debug("bus %s: reopened (attempt %d)", self._bus_name, self._bus_lost_reopens)
+        if by[name] == 1:
+            log.warning("bus %s: send of %s failed: %s; counting further failures",
+                        self.tables.bus_names[bi], self.tables.names[m], exc)
 
     # ---- live view (other threads may read it) ----
     def snapshot(self) -> dict:

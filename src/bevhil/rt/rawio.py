@@ -431,7 +431,8 @@ class RawSocket:
         try:
             sock = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
         except OSError as exc:
-            raise BusError(f"bus socketcan:{channel}: expected a raw CAN socket, but got {exc.strerror or exc}") from exc
+            raise BusError(f"bus socketcan:{channel}: expected to open the interface, but got a raw "
+                           f"CAN socket refused: {exc.strerror or exc}") from exc
         try:
             if filters:
                 packed = b"".join(
