@@ -91,15 +91,13 @@ def run_demo(config: str | None = None, scenario: str = "hill-up", *,
             cmd += ["--config", str(config)]
         plant_proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL)
         from bevhil.canio.bus import open_bus, resolve_bus_settings
-        from bevhil.canio.codec import Codec
+        from bevhil.node.mapping import mapping_for
 
         settings = resolve_bus_settings({"interface": interface, "channel": channel},
                                         cfg.bus)
-        from bevhil.canio.dbc import load_and_check
-        from bevhil.canio.dbcpath import resolve_dbc_path
-
-        codec = Codec(load_and_check(resolve_dbc_path(cfg.bus.dbc, cfg.source))[0])
-        ecu_bus = open_bus(settings, EcuNode.status_ids(codec))
+        mapping = mapping_for(cfg)
+        ecu_bus = open_bus(settings, filters=EcuNode.rx_filters(mapping),
+                           fd=EcuNode.bus_fd(mapping))
         start_timeout = 120.0  # the plant process compiles or loads its kernels first
     else:
         harness = PlantHarness(cfg, interface="virtual", channel=channel or "bevhil-demo",

@@ -67,7 +67,7 @@ CASES = [
     ("[terrain]\ngrade_index = \"space\"\n",
      'terrain.grade_index: expected one of "time", "distance", but got "space"'),
     ("[limits]\nenabled = 1\n", "limits.enabled: expected true or false, but got 1"),
-    ("[loop]\nrate_hz = 50\n", "loop.rate_hz: expected a number >= 100 and <= 5000, but got 50"),
+    ("[loop]\nrate_hz = 50\n", "loop.rate_hz: expected a number >= 100 and <= 10000, but got 50"),
     ("[loop]\ncpu_affinity = [0, -1]\n",
      "loop.cpu_affinity: expected a list of integers >= 0, but got [0, -1]"),
     ("[vehicle]\nfriction_brake = true\n",

@@ -142,7 +142,17 @@ def test_statistics_with_dbc(tmp_path, dbc):
     assert motor["outside_10pct"] == 3
     lat = motor["lateness_us"]
     assert lat["max"] == pytest.approx(1200 + 63, abs=1e-3)
-    assert (lat["p50"], lat["p90"], lat["p99"]) == (36.0, 81.0, 81.0)
+    # Against each frame's own slot: the sender's offsets (k % 10) * 9 us, exactly; the
+    # frames after the gap are not re-anchored on (lateness is not shifted by frame 203's).
+    assert (lat["p50"], lat["p90"], lat["p99"]) == (45.0, 81.0, 81.0)
+    assert lat["count"] == 396
+    assert sum(lat["histogram"]["count"]) == 396
+    assert lat["histogram"]["us"] == [0, 9, 18, 27, 36, 45, 54, 63, 72, 81, 1262]
+    missed = motor["missed"]
+    assert (missed["count"], missed["run_count"], missed["longest_run"]) == (3, 1, 3)
+    assert missed["runs"] == [{"at_s": pytest.approx(2.0, abs=1e-9), "slots": 3}]
+    assert missed["fraction"] == pytest.approx(3 / 400)
+    assert by_hex(r)[("0x18FF0001", "rx")]["missed"]["count"] == 0
     bms = m[("0x18FF0001", "rx")]
     assert (bms["name"], bms["extended"], bms["nominal_period_s"]) == ("BmsStatus", True, 0.1)
     assert bms["period"]["std_s"] < 1e-9 and bms["outside_10pct"] == 0
@@ -198,8 +208,16 @@ def assert_same(a, b):
             assert v == pytest.approx(b["period"][k], abs=1e-6), (a["id_hex"], k)
     if a["gaps"] is not None:
         assert a["gaps"]["count"] == b["gaps"]["count"]
+    if a["missed"] is not None:
+        for k in ("count", "run_count", "longest_run", "resyncs"):
+            assert a["missed"][k] == b["missed"][k], (a["id_hex"], k)
+        for x, y in zip(a["missed"]["runs"], b["missed"]["runs"], strict=True):
+            assert x["slots"] == y["slots"] and x["at_s"] == pytest.approx(y["at_s"], abs=1e-6)
     if a["lateness_us"] is not None:
         for k, v in a["lateness_us"].items():
+            if k == "histogram":  # 1 us bins: a value may fall into the next one
+                assert sum(v["count"]) == sum(b["lateness_us"][k]["count"]), a["id_hex"]
+                continue
             assert v == pytest.approx(b["lateness_us"][k], abs=1.0), (a["id_hex"], k)
 
 
@@ -355,9 +373,14 @@ def test_cli_table_and_json(tmp_path, dbc, capsys):
     text = capsys.readouterr().out
     lines = text.splitlines()
     assert lines[0] == f"{path}: 638 frames in 3.990 s (.log, 0 error, 0 remote)"
-    assert lines[2].split()[:4] == ["id", "name", "dir", "count"]
-    assert lines[4].split()[:5] == ["0x123", "MotorStatus", "rx", "397", "10.000"]
-    assert lines[5].split()[:5] == ["0x555", "-", "rx", "200", "20.000~"]
+    assert lines[2].split()[:5] == ["id", "name", "dir", "count", "missed"]
+    assert lines[4].split()[:6] == ["0x123", "MotorStatus", "rx", "397", "3", "10.000"]
+    assert lines[5].split()[:6] == ["0x555", "-", "rx", "200", "0", "20.000~"]
+    assert lines[-2:] == [
+        "missed frames (time of the first slot of each run, since the first frame):",
+        "  0x123 MotorStatus rx: 3 missed (0.75 % of 400 slots of 10 ms) in 1 run, longest 3; "
+        "at 2.000 s (3 in a row)",
+    ]
     data = json.loads(out.read_text())
     check(data, RESULT_SCHEMA)
     assert [m["id_hex"] for m in data["messages"]] == ["0x123", "0x555"]

@@ -75,9 +75,14 @@ def test_gaps_count_max_and_time():
     assert r["gaps"]["at_s"] == pytest.approx(299 * T, abs=1e-12)
     assert r["outside_10pct"] == 3  # 4T, 3T, 2T
     assert r["period"]["max_s"] == pytest.approx(4 * T, abs=1e-12)
-    # The frame after a gap has no lateness sample; the 2T period is a late frame.
-    assert r["lateness_us"]["count"] == ts.size - 1 - 2
-    assert r["lateness_us"]["max"] == pytest.approx(T * 1e6, abs=1e-6)
+    # Lost frames are misses, not lateness: every frame is on its own slot.
+    assert r["lateness_us"]["count"] == ts.size - 1
+    assert r["lateness_us"]["max"] == pytest.approx(0, abs=1e-6)
+    missed = r["missed"]
+    assert (missed["count"], missed["run_count"], missed["longest_run"]) == (6, 3, 3)
+    assert [x["slots"] for x in missed["runs"]] == [3, 2, 1]
+    assert [x["at_s"] for x in missed["runs"]] == pytest.approx([3.0, 7.0, 8.5], abs=1e-9)
+    assert missed["fraction"] == pytest.approx(6 / 1000)
 
 
 def jittered(n=1000):
@@ -139,7 +144,11 @@ def test_slow_sender_clock_does_not_accumulate_lateness():
     assert one(a)["lateness_us"]["max"] < 2 * 16 * 100e-6 * T * 1e6  # bound in periods.py
     b = PeriodAnalyzer({1: T}, drift_window=0)
     b.add_chunk(np.ones(n, dtype=np.int64), ts)
-    assert one(b)["lateness_us"]["max"] == pytest.approx((n - 1) * T * 100e-6 * 1e6, rel=1e-6)
+    # Without it lateness grows 1 us a frame until a frame is (1 - SLOT_TOLERANCE) T late:
+    # then it is taken for the next slot's frame (a miss that was not).
+    rb = one(b)
+    assert rb["lateness_us"]["max"] == pytest.approx(8999, abs=0.01)
+    assert rb["missed"]["count"] == 2 and one(a)["missed"]["count"] == 0
 
 
 def test_unknown_nominal_estimated_from_median_with_replay():

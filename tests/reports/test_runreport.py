@@ -96,9 +96,9 @@ def test_schema_rejects_a_broken_report(tmp_path):
         validate(rep)
     rep = build_report(tmp_path)
     rep["schema"] = "other"
-    with pytest.raises(ReportError, match="report.schema: expected 'bevhil.report/1'"):
+    with pytest.raises(ReportError, match="report.schema: expected 'bevhil.report/2'"):
         validate(rep)
-    assert REPORT_SCHEMA["properties"]["schema"]["const"] == "bevhil.report/1"
+    assert REPORT_SCHEMA["properties"]["schema"]["const"] == "bevhil.report/2"
 
 
 def test_missing_run_dir_and_timing(tmp_path):
@@ -153,3 +153,46 @@ def test_real_recorded_run_produces_png_and_self_contained_html(tmp_path):
     assert not chk.errors and chk.stack == []
     assert chk.srcs and all(s.startswith("data:image/png;base64,") for s in chk.srcs)
     assert "http://" not in html and "https://" not in html
+
+
+def test_lost_frames_are_missed_in_json_html_and_figure(tmp_path):
+    """Issue 22: MotorCommand frames 30 and 60..62 lost (the echo after each still comes):
+    report.json counts 4 missed slots at their times, lateness stays 0; report.html lists
+    them; report.png is drawn (looked at as a PNG when the figure changed)."""
+    run = _synthetic_run(tmp_path)
+    path = run / "can.log"
+    with can.LogReader(str(path)) as reader:
+        msgs = [m for m in reader]
+    lost = {round(100.0 + i * 0.010, 6) for i in (30, 60, 61, 62)}
+    keep = [m for m in msgs if not (m.arbitration_id == 0x100 and round(m.timestamp, 6) in lost)]
+    assert len(keep) == len(msgs) - 4
+    path.unlink()
+    with can.Logger(str(path)) as log:
+        for m in keep:
+            log(m)
+    out = write_report(run)
+    rep = json.loads(out["json"].read_text())
+    validate(rep)
+    assert rep["schema"] == "bevhil.report/2"
+    cmd = {m["name"]: m for m in rep["messages"]}["MotorCommand"]
+    assert cmd["count"] == 96
+    assert cmd["missed"]["count"] == 4 and cmd["missed"]["longest_run"] == 3
+    assert [(round(r["at_s"], 6), r["slots"]) for r in cmd["missed"]["runs"]] == [(0.3, 1), (0.6, 3)]
+    assert cmd["lateness_us"]["max"] == pytest.approx(0, abs=1.0)  # not a period late
+    st = {m["name"]: m for m in rep["messages"]}["MotorStatus"]
+    assert st["missed"]["count"] == 0
+    html = out["html"].read_text()
+    assert "<h2>Missed frames</h2>" in html
+    assert ("<tr><td>MotorCommand</td><td>0x100</td><td>rx</td><td>4</td><td>100</td>"
+            "<td>4 %</td><td>2</td><td>3</td>") in html
+    assert "0.300, 0.600 ×3" in html
+    chk = _Checker()
+    chk.feed(html)
+    assert not chk.errors and chk.stack == []
+    assert out["png"].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_html_without_misses_says_so(tmp_path):
+    out = write_report(_synthetic_run(tmp_path))
+    html = out["html"].read_text()
+    assert "No missed frames: every grid slot" in html

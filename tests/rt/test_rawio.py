@@ -46,14 +46,20 @@ PEER = textwrap.dedent(r"""
     odd = [pack_frame(0x100, command(0), rtr=True), pack_frame(0x100, command(0), extended=True),
            pack_frame(0x100, command(0).ljust(12, b"\0"), fd=True), pack_frame(0x123, b"\x01")]
     got = []
+    print("ready", flush=True)
     t_end = time.monotonic() + float(sys.argv[4])
     n = 0
     due = time.monotonic()
+    def send(rec):  # the plant stops reading at its end: never block on a full queue
+        try:
+            sock.send(rec, socket.MSG_DONTWAIT)
+        except (BlockingIOError, TimeoutError):
+            pass
     while time.monotonic() < t_end:
-        sock.send(pack_frame(0x100, command(n)))
+        send(pack_frame(0x100, command(n)))
         if n == 50:
             for rec in odd:
-                sock.send(rec)
+                send(rec)
         n += 1
         due += 0.01
         while time.monotonic() < due:
@@ -98,6 +104,7 @@ def test_raw_path_with_a_peer_process(pair, tmp_path):
     peer = subprocess.Popen([sys.executable, "-c", PEER, str(b.fileno()), str(DBC_PATH), str(out), "2.2"],
                             pass_fds=(b.fileno(),), stdout=subprocess.PIPE, text=True)
     b.close()
+    assert peer.stdout.readline() == "ready\n"  # imports done: its commands start now
     res = loop.run()
     sent = int(peer.communicate(timeout=30)[0])
     assert res.final_state == "RUNNING"

@@ -24,15 +24,11 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 
 def run(args) -> int:
-    from bevhil.canio.dbc import load_and_check
-    from bevhil.canio.dbcpath import resolve_dbc_path
     from bevhil.config import load_config
     from bevhil.node.mapping import mapping_for
     from bevhil.node.tables import build_tables
 
     cfg = load_config(args.file)
-    if not cfg.bus.mapping:
-        load_and_check(resolve_dbc_path(cfg.bus.dbc, cfg.source))
     mapping = mapping_for(cfg)
     tables = build_tables(mapping, 1.0 / cfg.loop.rate_hz)
     ntx = len(tables.schedule())

@@ -542,5 +542,8 @@ def mapping_for(cfg) -> Mapping:
                                   f"but {cfg.bus.mapping!r} is not in " + ", ".join(str(t.parent) for t in tried))
             path = found
         return load_mapping(path)
+    from bevhil.canio.dbc import load_and_check
+
     dbc = resolve_dbc_path(cfg.bus.dbc, cfg.source)
+    load_and_check(dbc)  # bevhil's own signals: a DBC error names the DBC and the signal
     return load_mapping(default_mapping_path(), dbc)

@@ -43,7 +43,7 @@ __all__ = [
     "load_dbc_timing",
 ]
 
-SCHEMA_ID = "bevhil.jitter/1"
+SCHEMA_ID = "bevhil.jitter/2"
 #: File suffixes read (each also gzip-compressed, e.g. ``.log.gz``).
 SUFFIXES = (".asc", ".blf", ".csv", ".db", ".log", ".mf4", ".trc")
 CHUNK_FRAMES = 1 << 16
@@ -114,6 +114,20 @@ RESULT_SCHEMA: dict = _obj(
                         {"count": _INT, "max_s": _NUM_OR_NULL, "at_s": _NUM_OR_NULL},
                         nullable=True,
                     ),
+                    "missed": _obj(
+                        {
+                            "count": _INT,
+                            "fraction": _NUM,
+                            "run_count": _INT,
+                            "longest_run": _INT,
+                            "resyncs": _INT,
+                            "runs": {
+                                "type": "array",
+                                "items": _obj({"at_s": _NUM, "slots": _INT}),
+                            },
+                        },
+                        nullable=True,
+                    ),
                     "lateness_us": _obj(
                         {
                             "count": _INT,
@@ -124,6 +138,12 @@ RESULT_SCHEMA: dict = _obj(
                             "p90": _NUM,
                             "p99": _NUM,
                             "p99_9": _NUM,
+                            "histogram": _obj(
+                                {
+                                    "us": {"type": "array", "items": _INT},
+                                    "count": {"type": "array", "items": _INT},
+                                }
+                            ),
                         },
                         nullable=True,
                     ),
@@ -594,15 +614,38 @@ def _us(v: float | None) -> str:
     return "-" if v is None else f"{v:.0f}" if abs(v) >= 100 else f"{v:.1f}"
 
 
+#: Runs of missed frames listed per message by :func:`format_table`.
+TABLE_MISSED_RUNS = 5
+
+
+def _missed_line(m: dict) -> str:
+    mi = m["missed"]
+    period = m["nominal_period_s"]
+    runs = ", ".join(
+        f"{r['at_s']:.3f} s" + (f" ({r['slots']} in a row)" if r["slots"] > 1 else "")
+        for r in mi["runs"][:TABLE_MISSED_RUNS]
+    )
+    more = mi["run_count"] - min(len(mi["runs"]), TABLE_MISSED_RUNS)
+    if more > 0:
+        runs += f", and {more} more run{'s' if more > 1 else ''}"
+    plural = "s" if mi["run_count"] != 1 else ""
+    return (
+        f"  {m['id_hex']} {m['name'] or '-'} {m['direction']}: {mi['count']} missed "
+        f"({100 * mi['fraction']:.3g} % of {mi['count'] + m['count']} slots of "
+        f"{period * 1e3:g} ms) in {mi['run_count']} run{plural}, longest {mi['longest_run']}; "
+        f"at {runs}"
+    )
+
+
 def format_table(result: dict) -> str:
-    """A fixed-width text table of :func:`analyze_capture`'s result."""
+    """A fixed-width text table of :func:`analyze_capture`'s result, then the missed frames."""
     cap = result["capture"]
     head = (
         f"{cap['path']}: {result['frames']} frames in {result['duration_s']:.3f} s"
         f" ({cap['format']}, {cap['error_frames']} error, {cap['remote_frames']} remote)"
     )
     cols = [
-        ("id", "<"), ("name", "<"), ("dir", "<"), ("count", ">"),
+        ("id", "<"), ("name", "<"), ("dir", "<"), ("count", ">"), ("missed", ">"),
         ("nominal ms", ">"), ("mean ms", ">"), ("std ms", ">"), ("min ms", ">"),
         ("max ms", ">"), ("out10%", ">"), ("gaps", ">"), ("max gap ms", ">"),
         ("lat p50", ">"), ("p99", ">"), ("p99.9", ">"), ("max us", ">"),
@@ -610,11 +653,13 @@ def format_table(result: dict) -> str:
     rows = []
     for m in result["messages"]:
         per, gaps, lat = m["period"] or {}, m["gaps"], m["lateness_us"] or {}
+        missed = m["missed"]
         nominal = _ms(m["nominal_period_s"])
         if m["nominal_source"] == "estimated":
             nominal += "~"
         rows.append([
-            m["id_hex"], m["name"] or "-", m["direction"], str(m["count"]), nominal,
+            m["id_hex"], m["name"] or "-", m["direction"], str(m["count"]),
+            "-" if missed is None else str(missed["count"]), nominal,
             _ms(per.get("mean_s")), _ms(per.get("std_s")), _ms(per.get("min_s")),
             _ms(per.get("max_s")),
             "-" if m["outside_10pct"] is None else str(m["outside_10pct"]),
@@ -634,8 +679,13 @@ def format_table(result: dict) -> str:
     if not rows:
         out.append("(no frames)")
     out.append("")
-    out.append("~ nominal period estimated (median of the first periods); lateness in us")
+    out.append("~ nominal period estimated (median of the first periods)")
+    out.append("missed: grid slots without a frame; lateness (us): against each frame's own slot")
+    lost = [m for m in result["messages"] if m["missed"] and m["missed"]["count"]]
+    if lost:
+        out.append("")
+        out.append("missed frames (time of the first slot of each run, since the first frame):")
+        out += [_missed_line(m) for m in lost]
     if result.get("not_seen"):
         out.append(f"not seen: {', '.join(result['not_seen'])}")
     return "\n".join(out) + "\n"
-

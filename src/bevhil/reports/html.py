@@ -22,6 +22,40 @@ def _dist_row(name: str, d: dict, unit: str) -> str:
     return f"<tr><th>{html.escape(name)} ({unit})</th>{cells}</tr>"
 
 
+#: Runs of missed frames listed per message (the counts are complete).
+HTML_MISSED_RUNS = 50
+
+
+def _ms_or_none(v):
+    return None if v is None else v * 1e3
+
+
+def _missed_section(messages: list[dict]) -> str:
+    lost = [m for m in messages if m.get("missed") and m["missed"]["count"]]
+    if not lost:
+        return ("<p>No missed frames: every grid slot between a message's first and last "
+                "frame has its frame.</p>")
+    out = ["<p>A missed frame is a slot of the message's grid (its nominal period) with no "
+           "frame; times are the slot's, in seconds since the capture's first frame.</p>",
+           "<table><tr><th>name</th><th>id</th><th>dir</th><th>missed</th><th>of slots</th>"
+           "<th>fraction</th><th>runs</th><th>longest run</th><th>runs: first slot (s) × slots"
+           "</th></tr>"]
+    for m in lost:
+        mi = m["missed"]
+        runs = ", ".join(f"{r['at_s']:.3f}" + (f" ×{r['slots']}" if r["slots"] > 1 else "")
+                         for r in mi["runs"][:HTML_MISSED_RUNS])
+        more = mi["run_count"] - min(len(mi["runs"]), HTML_MISSED_RUNS)
+        if more > 0:
+            runs += f", … and {more} more"
+        cells = (m.get("name") or "", m.get("id_hex"), m.get("direction"), mi["count"],
+                 mi["count"] + m["count"], f"{100 * mi['fraction']:.3g} %", mi["run_count"],
+                 mi["longest_run"])
+        out.append("<tr>" + "".join(f"<td>{_fmt(v)}</td>" for v in cells)
+                   + f'<td style="text-align:left">{html.escape(runs)}</td></tr>')
+    out.append("</table>")
+    return "\n".join(out)
+
+
 def render_html(rep: dict, png: Path) -> str:
     loop = rep["loop"]
     img = base64.b64encode(Path(png).read_bytes()).decode("ascii")
@@ -31,15 +65,15 @@ def render_html(rep: dict, png: Path) -> str:
     for m in rep["messages"]:
         per = m.get("period") or {}
         lat = m.get("lateness_us") or {}
+        missed = m.get("missed")
         msg_rows.append(
             "<tr>" + "".join(f"<td>{_fmt(v)}</td>" for v in (
                 m.get("name") or "", m.get("id_hex"), m.get("direction"), m.get("count"),
-                None if m.get("nominal_period_s") is None else m["nominal_period_s"] * 1e3,
-                None if per.get("mean_s") is None else per["mean_s"] * 1e3,
-                None if per.get("std_s") is None else per["std_s"] * 1e3,
-                None if per.get("min_s") is None else per["min_s"] * 1e3,
-                None if per.get("max_s") is None else per["max_s"] * 1e3,
-                m.get("outside_10pct"), lat.get("p99"), lat.get("max"))) + "</tr>")
+                None if missed is None else missed["count"],
+                _ms_or_none(m.get("nominal_period_s")), _ms_or_none(per.get("mean_s")),
+                _ms_or_none(per.get("std_s")), _ms_or_none(per.get("min_s")),
+                _ms_or_none(per.get("max_s")), m.get("outside_10pct"), lat.get("p50"),
+                lat.get("p99"), lat.get("max"))) + "</tr>")
     cl = rep["command_latency"]
     run = rep.get("run") or {}
     settings = json.dumps({k: run[k] for k in run if k not in ("config",)}, indent=2,
@@ -69,12 +103,18 @@ Frames in: {loop["frames_in"]}, out: {loop["frames_out"]}.</p>
 MotorStatus period); within bound at p99: {_fmt(cl["within_bound"])}.</p>
 <table>{head}{_dist_row("latency", cl["latency_ms"], "ms")}</table>
 <h2>Messages</h2>
-<table><tr><th>name</th><th>id</th><th>dir</th><th>frames</th><th>nominal (ms)</th>
-<th>mean (ms)</th><th>std (ms)</th><th>min (ms)</th><th>max (ms)</th><th>outside ±10%</th>
-<th>lateness p99 (µs)</th><th>lateness max (µs)</th></tr>
+<p>Lateness is each frame's time minus the time of its own slot on the message's grid
+(cyclictest style); a lost frame is a missed slot, not lateness.</p>
+<table><tr><th>name</th><th>id</th><th>dir</th><th>frames</th><th>missed</th>
+<th>nominal (ms)</th><th>mean (ms)</th><th>std (ms)</th><th>min (ms)</th><th>max (ms)</th>
+<th>outside ±10%</th><th>lateness p50 (µs)</th><th>lateness p99 (µs)</th>
+<th>lateness max (µs)</th></tr>
 {"".join(msg_rows)}</table>
+<h2>Missed frames</h2>
+{_missed_section(rep["messages"])}
 <h2>Figures</h2>
-<img alt="lateness histogram, timeline and message periods" src="data:image/png;base64,{img}">
+<img alt="loop lateness histogram and timeline, missed frames over time, lateness histogram \
+of every message" src="data:image/png;base64,{img}">
 <h2>Run settings</h2>
 <pre>{html.escape(settings)}</pre>
 </body></html>

@@ -1,78 +1,161 @@
-"""report.png: loop lateness histogram (log count) and timeline, per-message periods."""
+"""report.png: the loop's lateness (histogram, timeline with overruns and deadline misses),
+the missed CAN frames of every cyclic message over time, and each message's lateness
+histogram (cyclictest style, against the frame's own grid slot).
+
+Everything drawn comes from the report dict (``report.json``) and the timing rows.
+"""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
-import can
 import numpy as np
 
+#: Per-message lateness histograms drawn (messages the DBC names first).
+MAX_MESSAGE_PANELS = 12
+_MISS_COLOR = "tab:red"
 
-def _periods_by_message(log_path: Path | None, names: dict[int, str], limit: int = 12):
-    """Frame periods (s) per arbitration id and direction, from the CAN log."""
-    if log_path is None:
-        return {}
-    last: dict[tuple[int, bool], float] = {}
-    per: dict[tuple[int, bool], list[float]] = {}
-    with can.LogReader(str(log_path)) as reader:
-        for msg in reader:
-            if msg.is_error_frame:
-                continue
-            key = (msg.arbitration_id, bool(msg.is_rx))
-            t0 = last.get(key)
-            if t0 is not None:
-                per.setdefault(key, []).append(msg.timestamp - t0)
-            last[key] = msg.timestamp
-    keys = sorted(per, key=lambda k: (k[0] not in names, k))[:limit]
-    return {k: np.asarray(per[k]) for k in keys}
+
+def _label(m: dict) -> str:
+    name = m.get("name") or m["id_hex"]
+    return f"{name} ({m['direction']})"
+
+
+def _title(report: dict) -> str:
+    run = report.get("run") or {}
+    started = (run.get("bevhil") or {}).get("started_utc")
+    parts = [f"bevhil run {Path(report['run_dir']).name}"]
+    if run.get("config_source"):
+        parts.append(f"config {run['config_source']}")
+    if started:
+        parts.append(f"started {started.replace('T', ' ')}")
+    loop = report["loop"]
+    parts.append(f"{loop['cycles']} cycles of {loop['period_s'] * 1e3:g} ms "
+                 f"({loop['duration_s']:.1f} s)")
+    return " · ".join(parts)
+
+
+def _cyclic(report: dict) -> list[dict]:
+    """Messages with a nominal period and at least two frames, named ones first."""
+    msgs = [m for m in report["messages"] if m.get("missed") is not None]
+    return sorted(msgs, key=lambda m: (m.get("name") is None, m["id"], m["direction"]))
+
+
+def _loop_panels(fig, gs, rows: np.ndarray, loop: dict) -> None:
+    from bevhil.rt.timing import TC
+
+    late_us = rows[:, TC["late_s"]] * 1e6
+    comp_us = rows[:, TC["compute_s"]] * 1e6
+    ax = fig.add_subplot(gs[0, 0])
+    if late_us.size:
+        hi = max(10.0, float(late_us.max()), float(comp_us.max()))
+        bins = np.linspace(0.0, hi * 1.02, 101)
+        ax.hist(late_us, bins=bins, log=True, color="tab:blue", label="wake lateness")
+        ax.hist(comp_us, bins=bins, log=True, color="tab:orange", alpha=0.5, label="compute")
+        ax.legend(fontsize=8)
+    ax.set(xlabel="µs", ylabel="cycles (log)", title="Loop: lateness and compute time")
+    ax = fig.add_subplot(gs[0, 1:])
+    due = rows[:, TC["due_s"]]
+    ax.plot(due, late_us, ".", ms=2, color="tab:blue", label="wake lateness")
+    # events as ticks along the top edge: an overrun's wake may well have been on time
+    trans = ax.get_xaxis_transform()
+    over = rows[:, TC["overrun"]] > 0.5
+    if over.any():
+        ax.plot(due[over], np.full(int(over.sum()), 0.96), "|", ms=8, mew=1.0,
+                color=_MISS_COLOR, transform=trans,
+                label=f"overrun ({loop['overruns']['count']})")
+    misses = np.asarray(loop["deadline_misses"]["times_s"], dtype=float)
+    if misses.size:
+        ax.plot(misses, np.full(misses.size, 0.90), "|", ms=8, mew=1.0, color="black",
+                transform=trans, label=f"deadline miss ({loop['deadline_misses']['count']})")
+    if due.size:
+        ax.set_ylim(0.0, max(10.0, float(late_us.max())) * 1.3)  # ticks above the data
+    ax.set(xlabel="time since start (s)", ylabel="lateness (µs)")
+    ax.set_title("Loop: wake lateness per cycle", loc="left")
+    # above the axes, right of the title: nothing of the data is covered
+    ax.legend(fontsize=8, loc="lower right", bbox_to_anchor=(1.0, 1.0), ncol=3,
+              frameon=False, borderaxespad=0.2)
+
+
+def _missed_panel(ax, msgs: list[dict], duration_s: float) -> None:
+    """One row per message; a red bar over every run of missed slots."""
+    total = sum(m["missed"]["count"] for m in msgs)
+    labels = []
+    for y, m in enumerate(msgs):
+        mi = m["missed"]
+        T = m["nominal_period_s"]
+        labels.append(f"{_label(m)}  {mi['count']} of {mi['count'] + m['count']}")
+        if mi["runs"]:
+            starts = np.array([r["at_s"] for r in mi["runs"]]) - 0.5 * T
+            widths = np.array([r["slots"] for r in mi["runs"]]) * T
+            # a run is drawn at least 0.2 % of the time axis wide, so one slot shows
+            widths = np.maximum(widths, 0.002 * max(duration_s, T))
+            ax.broken_barh(list(zip(starts, widths, strict=True)), (y - 0.35, 0.7),
+                           color=_MISS_COLOR)
+        if mi["run_count"] > len(mi["runs"]):
+            ax.text(1.0, y, f" +{mi['run_count'] - len(mi['runs'])} runs", va="center",
+                    fontsize=7, transform=ax.get_yaxis_transform())
+    ax.set_yticks(range(len(msgs)), labels, fontsize=8)
+    ax.set_ylim(len(msgs) - 0.5, -0.5)
+    ax.set_xlim(0.0, max(duration_s, 1e-3))
+    ax.grid(True, axis="x", alpha=0.3)
+    ax.set(xlabel="time since the first frame (s)")
+    ax.set_title(f"Missed CAN frames (grid slots without a frame): {total} in total"
+                 if msgs else "Missed CAN frames: no cyclic messages")
+    if msgs and not total:
+        ax.text(0.5, 0.5, "no missed frames", ha="center", va="center",
+                transform=ax.transAxes, color="0.4")
+
+
+def _message_panel(ax, m: dict) -> None:
+    lat = m.get("lateness_us")
+    mi = m["missed"]
+    T = m["nominal_period_s"]
+    ax.set_title(f"{_label(m)}, {T * 1e3:g} ms: {m['count']} frames, "
+                 f"{mi['count']} missed", fontsize=9,
+                 color=_MISS_COLOR if mi["count"] else "black")
+    ax.set(xlabel="lateness against own slot (µs)", ylabel="frames (log)")
+    if not lat:
+        ax.text(0.5, 0.5, "no lateness samples", ha="center", va="center",
+                transform=ax.transAxes, color="0.4")
+        return
+    us = np.asarray(lat["histogram"]["us"], dtype=float)
+    cnt = np.asarray(lat["histogram"]["count"], dtype=float)
+    hi = max(float(lat["max"]), 1.0)
+    nbins = int(min(80, math.ceil(hi) + 1))
+    edges = np.linspace(0.0, math.ceil(hi) + 1.0, nbins + 1)
+    ax.hist(us, bins=edges, weights=cnt, log=True, color="tab:green")
+    ax.axvline(lat["p99"], color="k", ls="--", lw=0.8)
+    right = lat["p99"] > 0.75 * edges[-1]
+    ax.text(lat["p99"], 0.97, f" p99 {lat['p99']:.0f} " if right else f" p99 {lat['p99']:.0f}",
+            transform=ax.get_xaxis_transform(), va="top", ha="right" if right else "left",
+            fontsize=7)
+    ax.set_xlim(0.0, edges[-1])
 
 
 def plot_report(report: dict, rows: np.ndarray, log_path: Path | None, path: Path) -> Path:
+    """Draw report.png from ``report`` and the timing ``rows``; ``log_path`` is not read
+    (the per-message figures come from the report) and is kept for callers."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from bevhil.rt.timing import TC
-
-    names = {m["id"]: m["name"] for m in report["messages"] if m.get("name")}
-    nominal = {m["id"]: m.get("nominal_period_s") for m in report["messages"]}
-    periods = _periods_by_message(log_path, names)
+    msgs = _cyclic(report)
+    panels = msgs[:MAX_MESSAGE_PANELS]
     ncols = 3
-    nper = max(1, len(periods))
-    nrows = 1 + (nper + ncols - 1) // ncols
-    fig = plt.figure(figsize=(13, 3.6 * nrows))
-    gs = fig.add_gridspec(nrows, ncols)
-    late_us = rows[:, TC["late_s"]] * 1e6
-    comp_us = rows[:, TC["compute_s"]] * 1e6
-    ax = fig.add_subplot(gs[0, 0])
-    if late_us.size:
-        hi = max(10.0, float(late_us.max()))
-        bins = np.arange(0.0, hi + 2.0, max(1.0, hi / 200.0))
-        ax.hist(late_us, bins=bins, log=True, color="tab:blue", label="wake lateness")
-        ax.hist(comp_us, bins=bins, log=True, color="tab:orange", alpha=0.5,
-                label="compute")
-    ax.set(xlabel="µs", ylabel="cycles (log)", title="Loop lateness histogram")
-    ax.legend(fontsize=8)
-    ax = fig.add_subplot(gs[0, 1:])
-    due = rows[:, TC["due_s"]]
-    ax.plot(due, late_us, ".", ms=2, color="tab:blue", label="wake lateness")
-    over = rows[:, TC["overrun"]] > 0.5
-    if over.any():
-        ax.plot(due[over], late_us[over], "rx", ms=4, label="overrun")
-    ax.set(xlabel="time since start (s)", ylabel="lateness (µs)", title="Lateness timeline")
-    ax.legend(fontsize=8, loc="upper right")
-    for i, (key, per) in enumerate(periods.items()):
-        ax = fig.add_subplot(gs[1 + i // ncols, i % ncols])
-        arb, rx = key
-        ax.hist(per * 1e3, bins=60, log=True, color="tab:green")
-        nom = nominal.get(arb)
-        if nom:
-            for f in (0.9, 1.0, 1.1):
-                ax.axvline(nom * 1e3 * f, color="k", ls="--" if f != 1.0 else "-", lw=0.8)
-        label = names.get(arb, f"0x{arb:X}")
-        ax.set(xlabel="period (ms)", ylabel="frames (log)",
-               title=f"{label} ({'rx' if rx else 'tx'})")
+    nmsg_rows = (len(panels) + ncols - 1) // ncols
+    miss_h = 0.6 + 0.28 * max(1, len(msgs))
+    heights = [3.4, miss_h] + [3.0] * nmsg_rows
+    fig = plt.figure(figsize=(14, sum(heights) + 0.8))
+    gs = fig.add_gridspec(len(heights), ncols, height_ratios=heights)
+    _loop_panels(fig, gs, rows, report["loop"])
+    duration = max((m["last_s"] for m in report["messages"]), default=0.0)
+    _missed_panel(fig.add_subplot(gs[1, :]), msgs, duration)
+    for i, m in enumerate(panels):
+        _message_panel(fig.add_subplot(gs[2 + i // ncols, i % ncols]), m)
+    fig.suptitle(_title(report), fontsize=11)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)

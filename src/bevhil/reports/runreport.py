@@ -2,7 +2,7 @@
 
 Inputs (written by :mod:`bevhil.rt.recorder`): ``timing.bin`` (one row per loop cycle),
 the CAN log (any python-can format), ``meta.json``. Outputs ``report.json`` (schema
-:data:`REPORT_SCHEMA`, id ``bevhil.report/1``), ``report.png`` and a self-contained
+:data:`REPORT_SCHEMA`, id ``bevhil.report/2``), ``report.png`` and a self-contained
 ``report.html``.
 
 Lateness is computed the way cyclictest reports latency: for every cycle, the wake time
@@ -28,7 +28,7 @@ import numpy as np
 from bevhil.errors import BevhilError
 from bevhil.reports.capture import analyze_capture
 
-SCHEMA_ID = "bevhil.report/1"
+SCHEMA_ID = "bevhil.report/2"
 MAX_EVENTS = 1000  # times listed per event kind (the counts are complete)
 PCTS = (("p50", 50.0), ("p90", 90.0), ("p99", 99.0), ("p99_9", 99.9))
 
