@@ -39,7 +39,7 @@ from bevhil.node.bits import from_signed, get_raw, set_raw, to_signed
 from bevhil.node.tables import (
     B_BE, B_ENUM0, B_HASSNA, B_KIND, B_LEN, B_MUX, B_NENUM, B_QTY, B_RAWMAX, B_RAWMIN,
     B_SIGNED, B_SNA, B_START, B_CONV, F_ADD, F_CONST, F_FACTOR, F_MAX, F_MIN, F_OFFSET,
-    F_SCALE, FL_ERR, FL_EXT, FL_FD, FL_RTR, K_CONST, K_COUNTER, K_MUX, K_QTY, M_B0, M_BUS,
+    F_SCALE, FL_ERR, FL_EXT, FL_FD, FL_RTR, K_CONST, K_MUX, K_QTY, M_B0, M_BUS,
     M_CTRB, M_CTRMOD, M_E2E, M_EVERY, M_FAULTS, M_FLAGS, M_ID, M_LEN, M_MAXDELTA, M_MUX0, M_MUXB,
     M_NB, M_NMUX, M_PHASE, M_RES, M_ROLE, ROLE_COMMAND, ROLE_CONTROL, ROLE_TX,
 )

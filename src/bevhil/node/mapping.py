@@ -16,7 +16,6 @@ from collections.abc import Mapping as MappingABC
 from pathlib import Path
 from typing import Any
 
-import cantools
 
 from bevhil.config.fields import show
 from bevhil.config.load import read_toml

@@ -50,7 +50,6 @@ hands its latched flags to the next one, so each event still reaches the bus. me
 
 from __future__ import annotations
 
-import errno
 import logging
 import math
 import os
