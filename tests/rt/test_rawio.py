@@ -144,8 +144,33 @@ def test_send_errors_are_counted_and_never_stop_the_loop(pair):
     loop = HilLoop(Config(), rawio.RawSocket.from_socket(a, "pair0"), duration_s=1.0,
                    realtime=RealtimeRequest(freeze_gc=False))
     res = loop.run()
-    assert res.cycles >= 900
+    assert res.cycles + res.skipped >= 999  # every deadline of the second, run or dropped
     assert res.tx_errors > 0 and res.tx_errors == res.tx_errors_by_errno.get("EAGAIN", 0)
     assert res.tx_frames + res.tx_errors == sum(
         1000 // e for e in (10, 10, 20, 100, 100)) or res.skipped > 0
     assert res.bus_faults == 0  # a full queue is no bus loss
+
+
+def test_ten_kilohertz_mode(pair):
+    """10 kHz on the raw path: a 100 us period, statuses every 100 (10 ms) and 1,000 cycles."""
+    a, b = pair
+    cfg = with_overrides(Config(), loop={"rate_hz": 10000.0, "spin_s": 5e-5})
+    loop = HilLoop(cfg, rawio.RawSocket.from_socket(a, "pair0"), duration_s=0.5,
+                   realtime=RealtimeRequest(freeze_gc=False))
+    assert loop.period == 1e-4 and loop.raw_chunk == 100
+    assert dict((n, e) for n, _, e, _ in loop.tables.schedule()) == {
+        "MotorStatus": 100, "BatteryStatus": 100, "VehicleStatus": 200, "BatteryLimits": 1000,
+        "PlantStatus": 1000}
+    b.setblocking(False)
+    res = loop.run()
+    got = []
+    while True:
+        try:
+            got.append(rawio.unpack_frame(b.recv(72))[0])
+        except BlockingIOError:
+            break
+    assert res.cycles + res.skipped >= 4900
+    # every status frame of the 0.5 s, skipped deadlines or not (they go out late)
+    assert got.count(0x200) == 50 and got.count(0x220) == 25 and got.count(0x310) == 5
+    # plant time keeps to the deadlines (dropped ones stepped in the next cycle)
+    assert loop.plant.t == pytest.approx(0.5 - res.sim_time_lost_s, abs=2e-4)

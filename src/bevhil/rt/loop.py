@@ -450,6 +450,8 @@ class HilLoop:
     def _cycle(self) -> None:
         sched = self.sched
         late = sched.wait()
+        if sched.k >= self._end_k:  # dropped deadlines reached the end: no cycle past it
+            return
         cpu_list = self.cycle_cpu
         if cpu_list is not None:
             cpu0 = time.thread_time_ns()
