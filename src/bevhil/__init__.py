@@ -15,11 +15,17 @@ __all__ = [
 ]
 
 
-def simulate(*args, **kwargs):
-    """Offline simulation; see :func:`bevhil.sim.offline.simulate`."""
+def simulate(config=None, scenario="hill-up", *, step_s=None, record_every_s=None,
+             driver_period_s=None, grade_index=None, initial_soc=None):
+    """Offline simulation of a scenario; returns a :class:`bevhil.sim.trace.Trace`.
+
+    See :func:`bevhil.sim.offline.simulate` (imported on first use: numba compiles there).
+    """
     from bevhil.sim.offline import simulate as _simulate
 
-    return _simulate(*args, **kwargs)
+    return _simulate(config, scenario, step_s=step_s, record_every_s=record_every_s,
+                     driver_period_s=driver_period_s, grade_index=grade_index,
+                     initial_soc=initial_soc)
 
 
 __all__.append("simulate")

@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import math
 import subprocess
 import sys
 import threading
@@ -72,6 +73,10 @@ def run_demo(config: str | None = None, scenario: str = "hill-up", *,
 
     cfg = as_config(config)
     sc = get_scenario(scenario, cfg.terrain.grade_index)
+    if duration_s is not None and not (math.isfinite(duration_s) and duration_s > 0):
+        from bevhil.errors import ConfigError
+
+        raise ConfigError(f"duration_s: expected a number > 0 (s), but got {duration_s!r}")
     if duration_s is not None:
         sc = dataclasses.replace(sc, duration_s=min(float(duration_s), sc.duration_s))
     run_dir = Path(out) if out else Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S",
@@ -82,22 +87,25 @@ def run_demo(config: str | None = None, scenario: str = "hill-up", *,
     harness = None
     if two_process:
         if not channel:
-            raise ValueError("channel: expected a SocketCAN channel (e.g. vcan0) with "
-                             f"interface {interface}, but got none")
+            from bevhil.errors import ConfigError
+
+            raise ConfigError(f"channel: expected a channel (e.g. vcan0) with interface "
+                              f"{interface}, but got none")
         cmd = [sys.executable, "-m", "bevhil", "run", "--interface", interface, "--channel",
                channel, "--scenario", scenario, "--record", str(run_dir),
                "--duration", f"{sc.duration_s + 15.0:g}"]
         if config:
             cmd += ["--config", str(config)]
-        plant_proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL)
         from bevhil.canio.bus import open_bus, resolve_bus_settings
         from bevhil.node.mapping import mapping_for
 
         settings = resolve_bus_settings({"interface": interface, "channel": channel},
                                         cfg.bus)
         mapping = mapping_for(cfg)
+        # the ECU's bus first: if it cannot open, no plant process is left behind
         ecu_bus = open_bus(settings, filters=EcuNode.rx_filters(mapping),
                            fd=EcuNode.bus_fd(mapping))
+        plant_proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL)
         start_timeout = 120.0  # the plant process compiles or loads its kernels first
     else:
         harness = PlantHarness(cfg, interface="virtual", channel=channel or "bevhil-demo",

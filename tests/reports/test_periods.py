@@ -239,3 +239,16 @@ def test_chunking_does_not_change_results(cuts, known):
     for lo, hi in zip(np.r_[0, edges], np.r_[edges, n]):
         parts.add_chunk(ids[lo:hi], ts[lo:hi])
     assert parts.result() == whole.result()
+
+
+def test_histogram_bins_in_the_result():
+    from bevhil.reports.periods import bin_width_us
+
+    k = np.arange(100)
+    off_us = np.where(k % 10 == 5, 1500, 0)
+    off_us[50] = 3001
+    a = PeriodAnalyzer({0x20: T})
+    a.add_chunk(np.full(100, 0x20), k * T + off_us * 1e-6)
+    h = one(a)["lateness_us"]["histogram"]
+    assert h == {"us": [0, 1500, 3000], "count": [88, 10, 1]}
+    assert [bin_width_us(u) for u in (0, 1023, 1024, 1500, 2047, 2048, 3000)] == [1, 1, 2, 2, 2, 4, 4]

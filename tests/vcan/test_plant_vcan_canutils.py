@@ -112,7 +112,7 @@ def test_cansend_drives_the_plant_and_candump_capture_feeds_bevhil_jitter(
     lines = capture.read_text().splitlines()
     assert sum(" 100#" in ln for ln in lines) == N_CANSEND
     result = _jitter(capture, tmp_path)
-    assert result["schema"] == "bevhil.jitter/1"
+    assert result["schema"] == "bevhil.jitter/2"
     by_name = {m["name"]: m for m in result["messages"]}
     assert set(PLANT_MESSAGES) | {"MotorCommand"} <= set(by_name)
     assert by_name["MotorCommand"]["count"] == N_CANSEND

@@ -26,6 +26,8 @@ raw socket is unbound for good when its interface is deleted).
 
 from __future__ import annotations
 
+import errno
+
 import functools
 import logging
 import os
@@ -145,8 +147,13 @@ def open_bus(settings: BusSettings, rx_ids: Iterable[int] = (), *, filters=None,
         bus = can.Bus(**kw)
     except Exception as exc:  # CanError, OSError, ImportError, ValueError by backend
         detail = " ".join(str(exc).split()) or type(exc).__name__
+        code = getattr(exc, "errno", None) or getattr(exc.__cause__, "errno", None)
+        hint = ""
+        if code == errno.EAFNOSUPPORT or "Errno 97" in detail:
+            hint = ("; this kernel has no CAN: run it under `bevhil vcan-run -- ...` "
+                    "(docs/vcan.md), or use --interface virtual")
         raise BusError(f"bus {settings.interface}:{settings.channel}: expected to open the "
-                       f"interface, but got {type(exc).__name__}: {detail}") from exc
+                       f"interface, but got {type(exc).__name__}: {detail}{hint}") from exc
     log.info("bus %s:%s open (%s)%s", settings.interface, settings.channel,
              bus.channel_info, " with kernel filters" if "can_filters" in kw else "")
     try:

@@ -19,30 +19,95 @@ def add_parser(sub) -> argparse.ArgumentParser:
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default=None, help="configuration TOML (default: the paper's car)")
     p.add_argument("--scenario", default="hill-up",
-                   choices=[n for n in SCENARIO_NAMES if n != "pulse-discharge"])
+                   choices=[n for n in SCENARIO_NAMES if n != "pulse-discharge"],
+                   help="drive cycle and road the ECU follows (default hill-up)")
     p.add_argument("--out", default=None, help="run directory (default runs/demo-<time>)")
     p.add_argument("--duration", type=float, default=None,
                    help="cut the scenario short after this many seconds")
-    p.add_argument("--interface", default="virtual", help="python-can interface")
-    p.add_argument("--channel", default=None, help="channel (needed for socketcan)")
+    p.add_argument("-i", "--interface", default="virtual",
+                   help="python-can interface (default virtual: both nodes in this process)")
+    p.add_argument("-c", "--channel", default=None,
+                   help="channel (needed for every interface but virtual; default $CAN_CHANNEL)")
     return p
 
 
+def check_socketcan(channel: str) -> None:
+    """The kernel has SocketCAN and ``channel`` is a CAN interface; else what to do."""
+    import errno
+    import socket
+    from pathlib import Path
+
+    from bevhil.errors import ConfigError
+
+    advice = ("run it under `bevhil vcan-run -- bevhil demo --interface socketcan --channel "
+              "vcan0`, or use --interface virtual")
+    try:
+        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
+    except (AttributeError, OSError) as exc:
+        why = "no AF_CAN in this Python" if isinstance(exc, AttributeError) else (
+            "no CAN in this kernel" if exc.errno in (errno.EAFNOSUPPORT, errno.EPROTONOSUPPORT)
+            else exc.strerror or str(exc))
+        raise ConfigError(f"--interface socketcan: expected a kernel with SocketCAN, but got "
+                          f"{why}; {advice}") from None
+    net = Path("/sys/class/net") / channel
+    if Path("/sys/class/net").is_dir() and not net.exists():
+        raise ConfigError(f"--channel {channel}: expected an existing CAN interface, but got no "
+                          f"such interface; create it (ip link add dev {channel} type vcan; "
+                          f"ip link set up {channel}) or {advice}")
+
+
+def check_args(args) -> str | None:
+    """Argument checks before anything starts; returns the channel to use."""
+    import os
+
+    import can
+
+    from bevhil.cli import check_positive
+    from bevhil.errors import ConfigError
+
+    check_positive("--duration", args.duration)
+    if args.interface not in can.VALID_INTERFACES:
+        raise ConfigError(f"--interface: expected a python-can interface "
+                          f"({', '.join(sorted(can.VALID_INTERFACES))}), but got "
+                          f"{args.interface!r}")
+    channel = args.channel or os.environ.get("CAN_CHANNEL") or None
+    if args.interface != "virtual" and not channel:
+        example = {"socketcan": "e.g. vcan0 or can0; ", "pcan": "e.g. PCAN_USBBUS1; "}.get(
+            args.interface, "")
+        raise ConfigError(f"--channel: expected a channel for --interface {args.interface} "
+                          f"({example}or $CAN_CHANNEL), but got none")
+    if args.interface == "socketcan":
+        check_socketcan(channel)
+    if args.out is not None and os.path.exists(args.out) and not os.path.isdir(args.out):
+        raise ConfigError(f"--out {args.out}: expected a run directory, but got a file")
+    # the config, its DBC and mapping, before a plant or an ECU starts (errors name the file)
+    from bevhil.cli import naming_config
+    from bevhil.config import as_config
+    from bevhil.node.mapping import mapping_for
+
+    cfg = as_config(args.config)
+    with naming_config(cfg):
+        mapping_for(cfg)
+    return channel
+
+
 def run(args) -> int:
+    from bevhil.cli import state_name
     from bevhil.demo import run_demo
 
+    channel = check_args(args)
     tty = sys.stdout.isatty()
 
     def status(s):
         if tty:
-            sys.stdout.write(f"\r{s['state']:<10} SOC {s['soc'] * 100:6.2f} %  "
+            sys.stdout.write(f"\r{state_name(s['state']):<10} SOC {s['soc'] * 100:6.2f} %  "
                              f"{s['pack_v']:7.2f} V {s['pack_i']:8.2f} A  "
                              f"{s['speed_kmh']:6.2f} km/h  late max "
                              f"{s['late_max_s'] * 1e6:7.1f} us\x1b[K")
             sys.stdout.flush()
 
     res = run_demo(args.config, args.scenario, out=args.out, duration_s=args.duration,
-                   interface=args.interface, channel=args.channel, status=status)
+                   interface=args.interface, channel=channel, status=status)
     if tty:
         sys.stdout.write("\n")
     if res.ecu_summary is not None:

@@ -53,6 +53,34 @@ _NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*\Z")
 _IFACE_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,14}\Z")  # IFNAMSIZ - 1
 
 
+_CAN_NAME_RE = re.compile(r"(v|vx|sl)?can\d+\Z")  # can0, vcan0, vxcan0, slcan0
+ARPHRD_CAN = 280  # /sys/class/net/IF/type of a CAN interface (linux/if_arp.h)
+_ARPHRD_NAMES = {1: "an Ethernet interface", 772: "the loopback interface",
+                 776: "an IPv6-in-IPv4 tunnel", 65534: "a tunnel (no link layer)"}
+
+
+SYS_NET = Path("/sys/class/net")
+
+
+def check_can_interface(interface: str, sys_net: Path | None = None) -> None:
+    """``interface`` is a CAN interface: an existing one of type CAN, or, not there (yet:
+    an adapter not plugged in, a vcan networkd creates), one named like can0 or vcan0."""
+    dev = (SYS_NET if sys_net is None else sys_net) / interface
+    try:
+        kind = int((dev / "type").read_text().strip())
+    except (OSError, ValueError):
+        kind = None
+    if kind == ARPHRD_CAN:
+        return
+    if kind is not None:
+        what = _ARPHRD_NAMES.get(kind, f"an interface of link type {kind}")
+        raise ConfigError(f"--interface: expected a CAN interface such as can0 or vcan0, "
+                          f"but got {interface!r}, {what}")
+    if not _CAN_NAME_RE.match(interface):
+        raise ConfigError(f"--interface: expected a CAN interface such as can0 or vcan0 (or "
+                          f"an existing interface of type CAN), but got {interface!r}")
+
+
 def _package_root() -> Path:
     return Path(bevhil.__file__).resolve().parent
 
@@ -138,6 +166,8 @@ def plan_install(
         raise ConfigError(
             f"--interface: expected a network interface name such as can0 or vcan0, but got {interface!r}"
         )
+    if interface is not None:
+        check_can_interface(interface)
     venv_bin = venv / "bin" / "bevhil"
     if not venv_bin.exists():
         raise ConfigError(

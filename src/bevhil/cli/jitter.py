@@ -19,11 +19,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         help="per-message period, gap and lateness statistics of a CAN capture",
         description=(
             "Period statistics per CAN message of a capture python-can reads "
-            "(candump -L .log, .asc, .blf, .csv, .trc, ...). Nominal periods come from "
-            "the DBC's GenMsgCycleTime, else the median of a message's first periods."
+            "(candump -L .log, .asc, .blf, .csv, .trc, ...) or of an ASAM MDF4 bus log "
+            "(.mf4, e.g. a bevhil run's can.mf4; read by columns with asammdf). Nominal "
+            "periods come from the DBC's GenMsgCycleTime, else the median of a message's "
+            "first periods."
         ),
     )
-    p.add_argument("capture", metavar="CAPTURE", help="CAN log file")
+    p.add_argument("capture", metavar="CAPTURE", help="CAN log file (.mf4 included)")
     p.add_argument("--dbc", metavar="DBC", default=None, help="DBC for names and cycle times")
     p.add_argument(
         "--id",
@@ -33,14 +35,22 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         default=None,
         help="only this message: DBC name, 0x123 or decimal (repeatable)",
     )
-    p.add_argument("--json", metavar="PATH", default=None, help="also write the result as JSON")
+    p.add_argument("--json", metavar="PATH", default=None,
+                   help="also write the result as JSON to PATH; '-': only the JSON, on stdout")
     return p
 
 
 def run(args: argparse.Namespace) -> int:
+    from bevhil.cli import check_input_file, check_output_path
     from bevhil.reports.capture import analyze_capture, format_table
 
+    check_input_file("--dbc", args.dbc, "DBC file")
+    if args.json and args.json != "-":  # before reading a capture of a million frames
+        check_output_path("--json", args.json)
     result = analyze_capture(args.capture, dbc_path=args.dbc, ids=args.ids)
+    if args.json == "-":  # the JSON alone on stdout, for a pipe
+        sys.stdout.write(json.dumps(result, indent=2) + "\n")
+        return 0
     if args.json:
         out = Path(args.json)
         try:

@@ -30,9 +30,15 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 
 def run(args) -> int:
+    from bevhil.errors import ConfigError
     from bevhil.sweep.runner import Progress, run_local
     from bevhil.sweep.spec import load_spec
 
+    if args.workers is not None and args.workers < 1:
+        raise ConfigError(f"--workers: expected a number of worker processes >= 1, but got "
+                          f"{args.workers}")
+    if Path(args.out).exists() and not Path(args.out).is_dir():
+        raise ConfigError(f"--out {args.out}: expected an output folder, but got a file")
     spec = load_spec(args.spec)
     n = spec.size
     opt = spec.options()

@@ -48,7 +48,13 @@ def load_config(path: str | os.PathLike) -> Config:
         hit = _LOADED.get(key)
         if hit is not None and hit[0] == stamp:
             return hit[1]
-    cfg = config_from_dict(read_toml(path), source)
+    data = read_toml(path)
+    if not data:  # a file that sets nothing is a mistake, not "all defaults"
+        blank = not Path(path).read_bytes().strip()
+        raise ConfigError(f"{source}: expected a configuration with at least one section "
+                          f"({', '.join(SECTIONS)}), but got "
+                          f"{'an empty file' if blank else 'no section (only comments)'}")
+    cfg = config_from_dict(data, source)
     if key is not None:
         if len(_LOADED) > 64:
             _LOADED.clear()

@@ -81,7 +81,8 @@ RESULT_SCHEMA: dict = _obj(
             {
                 "path": {"type": "string"},
                 "format": {"type": "string"},
-                "reader": {"type": "string", "enum": ["bevhil-candump", "python-can"]},
+                "reader": {"type": "string",
+                           "enum": ["bevhil-candump", "bevhil-mf4", "python-can"]},
                 "dbc": {"type": ["string", "null"]},
                 "start_timestamp": _NUM_OR_NULL,
                 "error_frames": _INT,
@@ -482,6 +483,81 @@ def _logreader_chunks(path: Path, state: _ReadState, chunk: int) -> Iterator[_Fr
         yield flush()
 
 
+def _mf4_chunks(path: Path, state: _ReadState, chunk: int) -> Iterator[_Frames]:
+    """An MF4 bus log through bevhil's column reader (asammdf), not frame by frame."""
+    try:
+        from bevhil.rundir.mf4 import chunks_from_mf4
+
+        source = chunks_from_mf4(path, chunk)
+        yield from _frames_of_chunks(source, state)
+    except BevhilError:
+        raise
+    except ImportError as exc:
+        raise CaptureError(
+            f"{path}: expected asammdf to be installed to read .mf4 files, but got "
+            f"{_one_line(exc)}"
+        ) from exc
+    except Exception as exc:  # asammdf raises many kinds on a broken file
+        raise CaptureError(
+            f"{path}: expected a valid .mf4 CAN log, but got {_one_line(exc)}"
+        ) from exc
+
+
+def _frames_of_chunks(chunks, state: _ReadState) -> Iterator[_Frames]:
+    """bevhil.rundir FrameChunks -> the analysis's data-frame chunks (error and remote
+    frames counted, not analysed; times relative to the first frame)."""
+    from bevhil.rundir import records as rc
+
+    for fr in chunks:
+        n = len(fr)
+        if not n:
+            continue
+        if state.start_timestamp is None:
+            state.start_timestamp = float(fr.ts[0])
+        t0 = state.start_timestamp
+        state.frames += n
+        state.last_ts = float(fr.ts[-1]) - t0
+        err = (fr.flags & rc.F_ERROR) != 0
+        rtr = ((fr.flags & rc.F_REMOTE) != 0) & ~err
+        state.error_frames += int(err.sum())
+        state.remote_frames += int(rtr.sum())
+        keep = ~(err | rtr)
+        yield _Frames(fr.ids[keep].astype(np.int64), fr.ts[keep] - t0,
+                      (fr.flags[keep] & rc.F_EXTENDED) != 0, (fr.flags[keep] & rc.F_RX) == 0)
+
+
+class ChunkAnalysis:
+    """The period analysis of :func:`analyze_capture` fed with bevhil.rundir FrameChunks
+    (``bevhil report`` reads a run's CAN log once and feeds it here and elsewhere)."""
+
+    def __init__(self, dbc_path: str | os.PathLike | None = None):
+        self.dbc = load_dbc_timing(dbc_path) if dbc_path is not None else None
+        self.analyzer = PeriodAnalyzer(self.dbc.periods if self.dbc else None, origin=0.0)
+        self.state = _ReadState()
+
+    def add(self, chunk) -> None:
+        for fr in _frames_of_chunks([chunk], self.state):
+            self.analyzer.add_chunk(fr.ids, fr.ts, extended=fr.extended, tx=fr.tx)
+
+    def messages(self) -> list[dict]:
+        return _message_rows(self.analyzer, self.dbc)
+
+
+def _message_rows(analyzer: PeriodAnalyzer, dbc: DbcTiming | None) -> list[dict]:
+    messages = []
+    for row in analyzer.result():
+        key = (row["id"], row["extended"])
+        out = {
+            "id": row["id"],
+            "id_hex": _id_hex(*key),
+            "extended": row["extended"],
+            "name": dbc.names.get(key) if dbc else None,
+        }
+        out.update((k, v) for k, v in row.items() if k not in out)
+        messages.append(out)
+    return messages
+
+
 def _format_of(path: Path) -> str:
     suffixes = [s.lower() for s in path.suffixes]
     if len(suffixes) >= 2 and suffixes[-1] == ".gz":
@@ -528,7 +604,8 @@ def analyze_capture(
     :param ids: analyse only these messages: DBC message names, or numbers
         (``"0x123"`` hex, ``"291"`` decimal, or ints; a number matches standard
         and extended frames).
-    :param reader: ``"auto"`` (own parser for ``.log``, python-can otherwise) or
+    :param reader: ``"auto"`` (own parser for ``.log``, bevhil's column reader through
+        asammdf for ``.mf4``, python-can otherwise) or
         ``"python-can"`` (always :func:`can.LogReader`).
     :returns: a dict following :data:`RESULT_SCHEMA`; times are seconds since the
         capture's first frame, lateness is in microseconds.
@@ -549,7 +626,9 @@ def analyze_capture(
     analyzer = PeriodAnalyzer(dbc.periods if dbc else None, origin=0.0)
     state = _ReadState()
     fast = reader == "auto" and fmt == ".log"
-    chunks = (_candump_chunks if fast else _logreader_chunks)(path, state, int(chunk_frames))
+    columns = reader == "auto" and fmt == ".mf4"
+    read = _candump_chunks if fast else _mf4_chunks if columns else _logreader_chunks
+    chunks = read(path, state, int(chunk_frames))
     for fr in chunks:
         if filtering:
             mask = np.isin(fr.ids, any_ids) | np.isin(
@@ -582,7 +661,7 @@ def analyze_capture(
         "capture": {
             "path": str(path),
             "format": fmt,
-            "reader": "bevhil-candump" if fast else "python-can",
+            "reader": "bevhil-candump" if fast else "bevhil-mf4" if columns else "python-can",
             "dbc": str(dbc_path) if dbc_path is not None else None,
             "start_timestamp": state.start_timestamp,
             "error_frames": state.error_frames,

@@ -56,6 +56,26 @@ def _missed_section(messages: list[dict]) -> str:
     return "\n".join(out)
 
 
+def _recording_html(rec: dict) -> str:
+    """The recording's state and losses: a red box at the top when anything was lost."""
+    if not rec:
+        return ""
+    losses = rec.get("losses") or []
+    rows = "".join(
+        f"<tr><td>{_fmt(e.get('file') or 'run')}</td><td>{_fmt(e.get('stream'))}</td>"
+        f"<td>{_fmt(e.get('count') if e.get('count') is not None else 'unknown')}</td>"
+        f"<td style=\"text-align:left\">{_fmt(e.get('reason'))}</td></tr>" for e in losses)
+    table = ("<table><tr><th>file</th><th>stream</th><th>lost</th><th>why</th></tr>"
+             f"{rows}</table>") if losses else ""
+    if rec.get("loss"):
+        return ('<div class="loss" id="recording-loss"><h2>Recording incomplete</h2>'
+                f"<p>State: <b>{_fmt(rec.get('state'))}</b>. This run's files do not hold "
+                f"everything the loop recorded:</p>{table}</div>")
+    if losses:
+        return f"<p>Recording: {_fmt(rec.get('state'))}.</p>{table}"
+    return f"<p>Recording: {_fmt(rec.get('state'))}, nothing lost.</p>"
+
+
 def render_html(rep: dict, png: Path) -> str:
     loop = rep["loop"]
     img = base64.b64encode(Path(png).read_bytes()).decode("ascii")
@@ -86,8 +106,11 @@ table {{ border-collapse: collapse; margin: 1em 0; }}
 td, th {{ border: 1px solid #bbb; padding: 3px 8px; text-align: right; }}
 th {{ background: #eee; }} pre {{ background: #f6f6f6; padding: 1em; overflow-x: auto; }}
 img {{ max-width: 100%; }}
+.loss {{ border: 3px solid #c00; background: #fee; padding: 0 1em; }}
+.loss h2 {{ color: #c00; }}
 </style></head><body>
 <h1>bevhil run report</h1>
+{_recording_html(rep.get("recording") or {})}
 <p>Run directory: <code>{html.escape(rep["run_dir"])}</code>. Loop period
 {loop["period_s"] * 1e3:.3g} ms, {loop["cycles"]} cycles, {loop["duration_s"]:.3f} s.</p>
 <h2>Loop timing</h2>

@@ -29,12 +29,22 @@ def plot_traces(traces: Sequence, path: str | os.PathLike) -> Path:
     vehicle = [tr for tr in traces if tr.scenario.name != "pulse-discharge"]
     if cell_only and not vehicle:
         fig, ax = plt.subplots(figsize=(8, 4.5))
+        lo, hi = 3.0, 4.2  # the paper's axis, widened so that no curve runs along the frame
         for tr in cell_only:
-            ax.plot(tr["t_s"], tr["cell_voltage_v"], label="modelled cell")
-        ax.set(xlabel="Time (s)", ylabel="Voltage (V)", ylim=(3.0, 4.2),
+            v = np.asarray(tr["cell_voltage_v"])
+            ax.plot(tr["t_s"], v, label="modelled cell")
+            if v.size:
+                lo, hi = min(lo, float(np.nanmin(v))), max(hi, float(np.nanmax(v)))
+        cut = getattr(getattr(cell_only[0], "config", None), "battery", None)
+        if cut is not None:
+            ax.axhline(cut.cell_voltage_min_v, color="0.4", ls="--", lw=0.8,
+                       label=f"cut-off {cut.cell_voltage_min_v:g} V")
+            lo = min(lo, cut.cell_voltage_min_v)
+        pad = 0.04 * (hi - lo)
+        ax.set(xlabel="Time (s)", ylabel="Voltage (V)", ylim=(lo - pad, hi + pad),
                title="Pulsed constant-current discharge of one cell (cf. paper Fig. 4)")
         ax.grid(True, alpha=0.3)
-        ax.legend()
+        ax.legend(loc="lower left")
         fig.tight_layout()
         fig.savefig(path, dpi=110)
         plt.close(fig)
@@ -60,8 +70,18 @@ def plot_traces(traces: Sequence, path: str | os.PathLike) -> Path:
     ax_i.set(ylabel="Pack current (A), + = discharge", xlabel="Time (s)", title="Pack current")
     for ax in axes.ravel():
         ax.grid(True, alpha=0.3)
-        ax.legend(fontsize=7)
-    fig.tight_layout()
+    # one legend for the figure, above the panels: per-panel legends covered the curves
+    from matplotlib.lines import Line2D
+
+    handles = [Line2D([], [], color=line.get_color(), label=line.get_label())
+               for line in ax_soc.get_lines()]
+    if any(tr["desired_speed_m_s"].size for tr in vehicle):
+        handles += [Line2D([], [], color="0.3", label="speed: actual"),
+                    Line2D([], [], color="0.3", ls="--", alpha=0.6, label="speed: desired")]
+    fig.legend(handles=handles, loc="upper center", ncol=min(len(handles), 6), fontsize=9,
+               frameon=False, bbox_to_anchor=(0.5, 1.0))
+    nrows_legend = (len(handles) + 5) // 6
+    fig.tight_layout(rect=(0.0, 0.0, 1.0, 1.0 - 0.03 * nrows_legend))
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path

@@ -1,7 +1,9 @@
 """``bevhil report RUN_DIR``: the timing-jitter report of a recorded HIL run.
 
-Inputs (written by :mod:`bevhil.rt.recorder`): ``timing.bin`` (one row per loop cycle),
-the CAN log (any python-can format), ``meta.json``. Outputs ``report.json`` (schema
+Inputs (read through :mod:`bevhil.rundir`): ``timing.bin`` (one row per loop cycle), the
+CAN log (any python-can format, MF4, or the spool of an unfinished MF4; read once),
+``meta.json`` and the recording's losses (``recording`` in the report: state, and every
+loss with its file, count and reason). Outputs ``report.json`` (schema
 :data:`REPORT_SCHEMA`, id ``bevhil.report/2``), ``report.png`` and a self-contained
 ``report.html``.
 
@@ -22,11 +24,9 @@ import os
 from pathlib import Path
 from typing import Any
 
-import can
 import numpy as np
 
 from bevhil.errors import BevhilError
-from bevhil.reports.capture import analyze_capture
 
 SCHEMA_ID = "bevhil.report/2"
 MAX_EVENTS = 1000  # times listed per event kind (the counts are complete)
@@ -51,6 +51,9 @@ REPORT_SCHEMA: dict[str, Any] = _obj({
     "schema": {"type": "string", "const": SCHEMA_ID},
     "run_dir": {"type": "string"},
     "run": {"type": "object"},
+    "recording": _obj({"state": {"type": "string"}, "complete": {"type": "boolean"},
+                       "loss": {"type": "boolean"}, "losses": {"type": "array"},
+                       "files": {"type": "object"}}),
     "loop": _obj({
         "period_s": _num(), "cycles": _num(), "duration_s": _num(),
         "lateness_us": _DIST, "compute_us": _DIST,
@@ -83,32 +86,30 @@ def _dist(values: np.ndarray) -> dict:
 
 def load_run(run_dir: Path) -> tuple[dict, dict, np.ndarray, Path | None]:
     """(meta, timing header, timing rows, CAN log path or None) of a run directory."""
-    from bevhil.rt.timing import read_timing
+    run = _open(run_dir)
+    header, rows = _timing(run)
+    return run.meta, header, rows, run.can_log_path()
 
-    if not run_dir.is_dir():
-        raise ReportError(f"{run_dir}: expected a run directory, but it does not exist")
-    meta_path = run_dir / "meta.json"
-    meta = {}
-    if meta_path.exists():
-        try:
-            meta = json.loads(meta_path.read_text())
-        except (OSError, ValueError) as exc:
-            raise ReportError(f"{meta_path}: expected JSON, but got {exc}") from None
-    tpath = run_dir / "timing.bin"
-    if not tpath.exists():
-        raise ReportError(f"{run_dir}: expected timing.bin in the run directory, "
-                          f"but it is missing")
+
+def _open(run_dir: Path):
+    from bevhil.rundir import RunDirError, open_run
+
     try:
-        header, rows = read_timing(tpath)
-    except (OSError, ValueError) as exc:
-        raise ReportError(f"{tpath}: {exc}") from None
-    log_name = (meta.get("recording") or {}).get("can_log")
-    log_path = run_dir / log_name if log_name else None
-    if log_path is None or not log_path.exists():
-        cands = [p for p in sorted(run_dir.iterdir())
-                 if p.stem == "can" and p.suffix in (".asc", ".blf", ".log", ".csv", ".trc")]
-        log_path = cands[0] if cands else None
-    return meta, header, rows, log_path
+        run = open_run(run_dir)
+    except RunDirError as exc:
+        raise ReportError(str(exc)) from None
+    if run.meta_error:
+        raise ReportError(run.meta_error)
+    return run
+
+
+def _timing(run) -> tuple[dict, np.ndarray]:
+    from bevhil.rundir import RunDirError
+
+    try:
+        return run.timing()
+    except RunDirError as exc:
+        raise ReportError(str(exc)) from None
 
 
 def _loop_section(header: dict, rows: np.ndarray) -> dict:
@@ -143,54 +144,78 @@ def _loop_section(header: dict, rows: np.ndarray) -> dict:
     }
 
 
-def _command_latency(log_path: Path | None, dbc_path: str | None, period_s: float) -> dict:
-    """AliveCounter of each received MotorCommand to its first CommandCounterEcho."""
-    empty = {"commands": 0, "echoed": 0, "bound_s": None, "latency_ms": _dist(np.zeros(0)),
-             "within_bound": None}
-    if log_path is None or dbc_path is None:
-        return empty
-    from bevhil.canio.codec import Codec
+class _Latency:
+    """AliveCounter of each received MotorCommand to its first CommandCounterEcho, fed
+    with the run's frame chunks."""
 
-    codec = Codec.from_file(dbc_path)
-    cmd = codec.encoder("MotorCommand")
-    st = codec.encoder("MotorStatus")
-    dec_cmd = codec.decoder("MotorCommand")
-    dec_st = codec.decoder("MotorStatus")
-    i_counter = list(dec_cmd.signal_names).index("AliveCounter")
-    i_echo = list(dec_st.signal_names).index("CommandCounterEcho")
-    st_period = codec.cycle_times_ms.get("MotorStatus", 10) / 1000.0
-    pending: dict[int, float] = {}
-    lat = []
-    commands = 0
-    with can.LogReader(str(log_path)) as reader:
-        for msg in reader:
-            if msg.is_error_frame or msg.is_remote_frame:
-                continue
-            if msg.arbitration_id == cmd.frame_id and len(msg.data) == 8:
+    def __init__(self, dbc_path: str | None):
+        self.ok = dbc_path is not None
+        self.pending: dict[int, float] = {}
+        self.lat: list[float] = []
+        self.commands = 0
+        if not self.ok:
+            return
+        from bevhil.canio.codec import Codec
+
+        codec = Codec.from_file(dbc_path)
+        self.cmd_id = codec.encoder("MotorCommand").frame_id
+        self.st_id = codec.encoder("MotorStatus").frame_id
+        self.dec_cmd = codec.decoder("MotorCommand")
+        self.dec_st = codec.decoder("MotorStatus")
+        self.i_counter = list(self.dec_cmd.signal_names).index("AliveCounter")
+        self.i_echo = list(self.dec_st.signal_names).index("CommandCounterEcho")
+        self.st_period = codec.cycle_times_ms.get("MotorStatus", 10) / 1000.0
+
+    def add(self, fr) -> None:
+        if not self.ok or not len(fr):
+            return
+        from bevhil.rundir import records as rc
+
+        plain = (fr.flags & (rc.F_ERROR | rc.F_REMOTE)) == 0
+        sel = np.nonzero(plain & (fr.length == 8) & ((fr.ids == self.cmd_id)
+                                                     | (fr.ids == self.st_id)))[0]
+        for i in sel.tolist():
+            data = fr.data[i, :8].tobytes()
+            t = float(fr.ts[i])
+            if fr.ids[i] == self.cmd_id:
                 try:
-                    counter = int(dec_cmd.decode(bytes(msg.data))[i_counter])
+                    counter = int(self.dec_cmd.decode(data)[self.i_counter])
                 except Exception:  # malformed frames are the plant's to count, not ours
                     continue
-                commands += 1
-                pending.setdefault(counter, msg.timestamp)
-            elif msg.arbitration_id == st.frame_id and len(msg.data) == 8:
-                echo = int(dec_st.decode(bytes(msg.data))[i_echo])
-                t0 = pending.pop(echo, None)
+                self.commands += 1
+                self.pending.setdefault(counter, t)
+            else:
+                echo = int(self.dec_st.decode(data)[self.i_echo])
+                t0 = self.pending.pop(echo, None)
                 if t0 is not None:
-                    lat.append(msg.timestamp - t0)
+                    self.lat.append(t - t0)
                     # older commands with other counters can no longer be echoed first
-                    pending = {c: t for c, t in pending.items() if t > t0}
-    lat_ms = np.floor(np.asarray(lat) * 1e6 + 1e-9) / 1000.0
-    bound = 2 * period_s + st_period
-    d = _dist(lat_ms)
-    return {"commands": commands, "echoed": len(lat), "bound_s": bound, "latency_ms": d,
-            "within_bound": None if d["p99"] is None else bool(d["p99"] <= bound * 1e3)}
+                    self.pending = {c: tc for c, tc in self.pending.items() if tc > t0}
+
+    def result(self, period_s: float) -> dict:
+        if not self.ok:
+            return {"commands": 0, "echoed": 0, "bound_s": None,
+                    "latency_ms": _dist(np.zeros(0)), "within_bound": None}
+        lat_ms = np.floor(np.asarray(self.lat) * 1e6 + 1e-9) / 1000.0
+        bound = 2 * period_s + self.st_period
+        d = _dist(lat_ms)
+        return {"commands": self.commands, "echoed": len(self.lat), "bound_s": bound,
+                "latency_ms": d,
+                "within_bound": None if d["p99"] is None else bool(d["p99"] <= bound * 1e3)}
 
 
 def build_report(run_dir: str | os.PathLike, dbc_path: str | None = None) -> dict:
     """The report of ``run_dir`` as a JSON-ready dict (:data:`REPORT_SCHEMA`)."""
-    run_dir = Path(run_dir)
-    meta, header, rows, log_path = load_run(run_dir)
+    return _build(Path(run_dir), dbc_path)[0]
+
+
+def _build(run_dir: Path, dbc_path: str | None) -> tuple[dict, np.ndarray]:
+    """(report, timing rows): the CAN log is read once."""
+    from bevhil.reports.capture import CaptureError, ChunkAnalysis
+
+    run = _open(run_dir)
+    meta = run.meta
+    header, rows = _timing(run)
     dbc = dbc_path or meta.get("dbc")
     if not dbc or not Path(dbc).exists():
         from bevhil.canio.dbcpath import resolve_dbc_path
@@ -201,18 +226,36 @@ def build_report(run_dir: str | os.PathLike, dbc_path: str | None = None) -> dic
         except Exception:  # a report without message names is still a report
             dbc = None
     loop = _loop_section(header, rows)
-    messages = []
+    log_path = run.can_log_path()
+    analysis = ChunkAnalysis(dbc)
+    latency = _Latency(dbc)
+    errors: list = []
+    n = 0
     if log_path is not None:
-        messages = analyze_capture(log_path, dbc_path=dbc)["messages"]
-    return {
+        try:
+            for fr in run.frame_chunks(errors=errors):
+                n += len(fr)
+                analysis.add(fr)
+                latency.add(fr)
+        except ImportError as exc:
+            raise ReportError(f"{log_path}: expected the reader for it to be installed, "
+                              f"but got {exc}") from None
+        except CaptureError:
+            raise
+        except Exception as exc:  # asammdf on a broken MF4, a broken spool
+            errors.append(f"{type(exc).__name__}: {exc}")
+    messages = analysis.messages() if log_path is not None else []
+    rep = {
         "schema": SCHEMA_ID,
         "run_dir": str(run_dir),
         "run": meta,
+        "recording": run.summary(n if log_path is not None else None, errors),
         "loop": loop,
         "can_log": str(log_path) if log_path else None,
         "messages": messages,
-        "command_latency": _command_latency(log_path, dbc, loop["period_s"]),
+        "command_latency": latency.result(loop["period_s"]),
     }
+    return rep, rows
 
 
 def validate(report: dict, schema: dict = REPORT_SCHEMA, path: str = "report") -> None:
@@ -238,17 +281,28 @@ def validate(report: dict, schema: dict = REPORT_SCHEMA, path: str = "report") -
 
 
 def write_report(run_dir: str | os.PathLike, dbc_path: str | None = None) -> dict[str, Path]:
-    """Write report.json, report.png and report.html into ``run_dir``; returns the paths."""
+    """Write report.json, report.png and report.html into ``run_dir`` (each atomically:
+    temporary file, fsync, rename); returns the paths."""
     from bevhil.reports.html import render_html
     from bevhil.reports.runfigures import plot_report
+    from bevhil.rundir import fsync_dir, write_atomic
+    from bevhil.rundir.atomic import tmp_name
 
     run_dir = Path(run_dir)
-    rep = build_report(run_dir, dbc_path)
+    rep, rows = _build(run_dir, dbc_path)
     validate(rep)
     out = {"json": run_dir / "report.json", "png": run_dir / "report.png",
            "html": run_dir / "report.html"}
-    out["json"].write_text(json.dumps(rep, indent=2, default=float) + "\n")
-    _, header, rows, log_path = load_run(run_dir)
-    plot_report(rep, rows, log_path, out["png"])
-    out["html"].write_text(render_html(rep, out["png"]))
+    write_atomic(out["json"], json.dumps(rep, indent=2, default=float) + "\n")
+    tmp = tmp_name(out["png"])
+    try:
+        plot_report(rep, rows, None, tmp)
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, out["png"])
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    fsync_dir(run_dir)
+    write_atomic(out["html"], render_html(rep, out["png"]))
     return out

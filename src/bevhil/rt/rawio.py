@@ -165,7 +165,7 @@ def _cpu(ts):
 
 
 @njit(inline="always")
-def _errno():
+def _last_errno():
     return np.int64(_load_i32(c_errno_location()))
 
 
@@ -245,7 +245,7 @@ def raw_cycles(node_args, fds, nfds, hdr_addr, rxbuf, ctl_buf, txbuf, t0, period
                 _store_u64(np.uint64(hdr_addr[b] + _CONTROLLEN), np.uint64(_CTLBUF))
                 got = c_recvmsg(fds[b], np.uint64(hdr_addr[b]), MSG_DONTWAIT)
                 if got < 0:
-                    e = _errno()
+                    e = _last_errno()
                     if e != EAGAIN:
                         ctl[C_ERRNO] = e
                         ctl[C_ERRBUS] = b
@@ -339,7 +339,7 @@ def raw_cycles(node_args, fds, nfds, hdr_addr, rxbuf, ctl_buf, txbuf, t0, period
             frames[fi, FR_LEN] = ln
             frames[fi, FR_ERRNO] = 0
             if rc < 0:
-                e = _errno()
+                e = _last_errno()
                 frames[fi, FR_ERRNO] = e if e > 0 else 1
                 kn.tx_failed(s, msg, tx_meta[j, 4])
                 ctl[C_TXERR] += 1
@@ -380,6 +380,9 @@ def raw_cycles(node_args, fds, nfds, hdr_addr, rxbuf, ctl_buf, txbuf, t0, period
 
 
 # ---------------------------------------------------------------- the sockets (Python)
+
+#: What to do where the kernel has no CAN (errno 97, EAFNOSUPPORT).
+_NO_CAN_HINT = ("; this kernel has no CAN: run it under `bevhil vcan-run -- bevhil run ...` (docs/vcan.md), or use --interface virtual")
 
 SOL_CAN_RAW = 101
 CAN_RAW_FILTER = 1
@@ -434,8 +437,9 @@ class RawSocket:
         try:
             sock = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
         except OSError as exc:
+            hint = _NO_CAN_HINT if exc.errno == _errno.EAFNOSUPPORT else ""
             raise BusError(f"bus socketcan:{channel}: expected to open the interface, but got a raw "
-                           f"CAN socket refused: {exc.strerror or exc}") from exc
+                           f"CAN socket refused: {exc.strerror or exc}{hint}") from exc
         try:
             if filters:
                 packed = b"".join(

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from bevhil.config import Config, as_config, with_overrides
-from bevhil.errors import ScenarioError
+from bevhil.errors import ConfigError
 from bevhil.plant import indices as ix
 from bevhil.plant.params import build_params, initial_state, substeps_for
 from bevhil.sim.driver import NS, driver_gains
@@ -124,6 +124,75 @@ def prepare(config: Config | str | os.PathLike | None, scenario: str | Scenario,
     return cfg, sc
 
 
+#: The longest RK4 step (s): the range of the config's ``simulation.step_s``.
+MAX_STEP_S = 0.1
+#: How :func:`step_plan` names its arguments in errors: (label, scale, unit).
+API_NAMES = {"step_s": ("step_s", 1.0, "s"), "record_every_s": ("record_every_s", 1.0, "s"),
+             "driver_period_s": ("driver_period_s", 1.0, "s")}
+
+
+def _whole(ratio: float) -> int | None:
+    """``ratio`` as an integer >= 1 when it is one (to 1e-6), else None."""
+    n = round(ratio)
+    return n if n >= 1 and abs(ratio - n) <= 1e-6 * max(1.0, ratio) else None
+
+
+def step_plan(cfg: Config, sc: Scenario, step_s: float | None = None,
+              record_every_s: float | None = None, driver_period_s: float | None = None,
+              names: dict[str, tuple[str, float, str]] = API_NAMES) -> tuple[float, int, int]:
+    """(step, record every N steps, driver every N steps), checked; ConfigError otherwise.
+
+    Every period given must be a finite number > 0; the step at most :data:`MAX_STEP_S`;
+    the record period and (for vehicle scenarios) the driver period whole numbers of
+    steps, so no period is silently rounded to another. ``names`` maps each argument
+    to the label, scale and unit its errors use (the CLI gives its flags in ms).
+    """
+    def shown(key: str, v: float) -> str:
+        _, scale, unit = names[key]
+        return f"{v * scale:g} {unit}"
+
+    for key, v in (("step_s", step_s), ("record_every_s", record_every_s),
+                   ("driver_period_s", driver_period_s)):
+        if v is None:
+            continue
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+        if not (ok and v > 0):
+            flag, scale, unit = names[key]
+            got = f"{v * scale:g}" if ok else repr(v)
+            raise ConfigError(f"{flag}: expected a number > 0 ({unit}), but got {got}")
+    label = names["step_s"][0]
+    if step_s is not None:
+        h, where = float(step_s), ""
+    elif sc.default_step_s:
+        h, where = sc.default_step_s, f" (the {sc.name} default)"
+    else:
+        h, where = cfg.simulation.step_s, f" (simulation.step_s of {cfg.source})"
+    if h > MAX_STEP_S:
+        raise ConfigError(f"{label}: expected a step <= {shown('step_s', MAX_STEP_S)}, but got "
+                          f"{shown('step_s', h)}{where}")
+    def whole_steps(key: str, given: float | None, default: float, default_where: str,
+                    what: str) -> int | None:
+        period = float(given) if given is not None else default
+        n = _whole(period / h)
+        if n is not None or (key == "driver_period_s" and sc.kind == KIND_PACK_CURRENT):
+            return n or max(1, int(round(period / h)))  # a current cycle has no driver
+        ratio = f"{period / h:.3g} steps"
+        if given is not None:  # the period the caller gave is the odd one
+            raise ConfigError(f"{names[key][0]}: expected a whole number of steps of "
+                              f"{shown('step_s', h)}{where}, but got {shown(key, period)} "
+                              f"({ratio})")
+        raise ConfigError(f"{label}: expected a step that divides the {what} "
+                          f"({shown(key, period)}, {default_where}) into whole steps, but got "
+                          f"{shown('step_s', h)} ({ratio})")
+
+    rec_every = whole_steps("record_every_s", record_every_s,
+                            1.0 if sc.kind == KIND_PACK_CURRENT else h,
+                            f"the {sc.name} default", "record period")
+    drv_every = whole_steps("driver_period_s", driver_period_s, cfg.driver.period_s,
+                            f"driver.period_s of {cfg.source}", "driver period")
+    return h, rec_every, drv_every
+
+
 def simulate(config: Config | str | os.PathLike | None = None, scenario: str | Scenario = "hill-up",
              *, step_s: float | None = None, record_every_s: float | None = None,
              driver_period_s: float | None = None, grade_index: str | None = None,
@@ -132,17 +201,12 @@ def simulate(config: Config | str | os.PathLike | None = None, scenario: str | S
 
     ``step_s`` defaults to the scenario's (pulse-discharge: 0.1 s) or the config's
     ``simulation.step_s``; ``record_every_s`` to one row per step (pulse-discharge: 1 s);
-    ``driver_period_s`` to ``driver.period_s`` (rounded to a whole number of steps).
+    ``driver_period_s`` to ``driver.period_s``. The record and driver periods must be
+    whole numbers of steps, the step at most 0.1 s (:func:`step_plan`; ConfigError else).
     """
     cfg, sc = prepare(config, scenario, grade_index)
-    h = step_s or sc.default_step_s or cfg.simulation.step_s
-    if not (h > 0 and math.isfinite(h)):
-        raise ScenarioError(f"step_s: expected a number > 0, but got {h}")
+    h, rec_every, drv_every = step_plan(cfg, sc, step_s, record_every_s, driver_period_s)
     nsteps = int(round(sc.duration_s / h))
-    rec_s = record_every_s or (1.0 if sc.kind == KIND_PACK_CURRENT else h)
-    rec_every = max(1, int(round(rec_s / h)))
-    drv_s = driver_period_s or cfg.driver.period_s
-    drv_every = max(1, int(round(drv_s / h)))
     g = driver_gains(cfg)
     g[5] = drv_every * h  # the PID's own dt is the real sample period
     nsub = substeps_for(h, cfg, motor_active=sc.kind != KIND_PACK_CURRENT)
