@@ -51,6 +51,7 @@ def test_check_config_errors_one_line(tmp_path, text, expect):
     r = bevhil("check-config", str(cfg))
     assert r.returncode == 2
     assert r.stderr.startswith(expect) and r.stderr.count("\n") == 1, r.stderr
+    assert str(cfg) in r.stderr  # issue 22: an error met through the config names it
     assert r.stdout == ""
 
 
@@ -64,6 +65,7 @@ def test_check_config_bad_dbc(tmp_path):
     assert r.returncode == 2
     assert 'signal "AliveCounter" in message "MotorCommand": expected 4 bits, but got 3' \
         in r.stderr
+    assert r.stderr.endswith(f" (bus.dbc of {cfg})\n")  # issue 22: names the config
 
 
 @pytest.mark.parametrize("log", ["can.asc", "can.blf", "can.log"])

@@ -147,8 +147,9 @@ def test_unit_key_settings():
     assert svc("Type") == ["notify"]
     assert svc("NotifyAccess") == ["main"]
     assert svc("ExecStartPre") == [f"{BINARY} check-config /etc/bevhil/%i.toml"]
+    # a new run folder per start under the state directory: a restart never overwrites
     assert svc("ExecStart") == [
-        f"{BINARY} run --config /etc/bevhil/%i.toml --record %S/bevhil/%i $BEVHIL_RUN_ARGS"
+        f"{BINARY} run --config /etc/bevhil/%i.toml --record-in %S/bevhil/%i $BEVHIL_RUN_ARGS"
     ]
     assert svc("StateDirectory") == ["bevhil/%i"]
     assert svc("Restart") == ["on-failure"]
@@ -165,6 +166,22 @@ def test_unit_key_settings():
     # settings that would break a real-time, JIT-compiling CAN service must stay out
     keys = {k for s, k, _ in e}
     assert not keys & {"RestrictRealtime", "MemoryDenyWriteExecute", "PrivateNetwork", "DynamicUser"}
+
+
+def test_kill_mode_lets_the_writer_finish_its_files():
+    """Issue 15: with KillMode=mixed systemd SIGKILLed the recorder's writer as soon as the
+    main process was gone. control-group sends SIGTERM to every process (the writer ignores
+    it and drains) and SIGKILL only after TimeoutStopSec, which is above the recorder's own
+    drain deadline."""
+    from bevhil.rt.recorder import Recorder
+
+    e = parse_unit(UNIT.read_text())
+    svc = lambda key: values(e, "Service", key)  # noqa: E731
+    assert svc("KillMode") == ["control-group"]
+    assert svc("KillSignal") == ["SIGTERM"]
+    assert not svc("SendSIGKILL") or svc("SendSIGKILL") == ["yes"]
+    stop_s = int(svc("TimeoutStopSec")[0])
+    assert stop_s >= Recorder(Path("/nonexistent")).stop_timeout_s + 5
 
 
 def test_each_realtime_setting_has_a_comment():

@@ -115,7 +115,8 @@ for i in range(500):
     rec.trace.cur[rec.trace.n, :] = i
     rec.trace.commit()
 rec.trace.hand_over()
-rec._push(blocking=True)  # everything is in the pipe: then die without stop()
+assert rec._push_until(time.monotonic() + 30)  # everything is in the pipe: then die
+
 print(rec.native_id, flush=True)
 os.kill(os.getpid(), signal.SIGKILL)
 """
@@ -170,13 +171,20 @@ def test_a_killed_writer_stops_recording_and_is_reported(tmp_path):
         time.sleep(0.001)
     rec.stop()
     meta = json.loads((tmp_path / "w" / "meta.json").read_text())["recording"]
-    assert meta["writer_error"]
+    assert meta["writer_error"].startswith("the writer process is gone")
     # the first frame after the kill went into the buffer and was lost with the pipe; the
-    # other 49 were refused at once
-    assert rec.frames_queued == 2 and meta["dropped_frames"] == 50
+    # other 49 were refused at once; none had been flushed to can.log before the kill
+    assert rec.frames_queued == 2 and rec.dropped_frames == 49
+    assert meta["streams"]["frames"]["dropped_in_loop"] == 49
+    log = meta["files"]["can.log"]
+    assert log["written"] == 0 and log["counted_on_disk"] and meta["dropped_frames"] == 51
+    assert meta["loss"] is True and meta["writer"]["reported_end"] is False
 
 
-def test_writer_start_failure_is_raised_with_its_reason(tmp_path):
-    rec = Recorder(tmp_path / "s", can_log="can.nosuchformat")
-    with pytest.raises(OSError, match="writer process could not open .*nosuchformat"):
-        rec.start({})
+def test_a_can_log_name_is_checked_at_once(tmp_path):
+    from bevhil.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"recording.can_log: expected a file name ending in "
+                                          r"\.asc, \.blf, \.csv, \.log, \.mf4 or \.trc, "
+                                          r"but got 'can.nosuchformat'"):
+        Recorder(tmp_path / "s", can_log="can.nosuchformat")

@@ -1,4 +1,9 @@
-"""``bevhil report RUN_DIR``: timing-jitter report (JSON, PNG, HTML) of a recorded run."""
+"""``bevhil report RUN_DIR``: timing-jitter report (JSON, PNG, HTML) of a recorded run.
+
+The run is read through :mod:`bevhil.rundir` (any CAN log format, MF4 included, read once).
+A recording that lost anything is said first, one ``LOSS`` line per loss (file, count,
+why), and at the top of report.html.
+"""
 
 from __future__ import annotations
 
@@ -7,19 +12,39 @@ import argparse
 
 def add_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("report", help="timing-jitter report of a recorded run",
-                       description=__doc__)
-    p.add_argument("run_dir", metavar="RUN_DIR")
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("run_dir", metavar="RUN_DIR", help="a run folder (or its parent's latest)")
     p.add_argument("--dbc", default=None, help="DBC for message names (default: the run's)")
     return p
 
 
-def run(args) -> int:
-    from bevhil.reports.runreport import write_report
+def loss_lines(rec: dict) -> list[str]:
+    """The ``LOSS`` lines of a report's ``recording`` part (none if nothing was lost)."""
+    if not rec.get("loss"):
+        return []
+    out = [f"LOSS: the recording is incomplete (state {rec.get('state')}); "
+           f"see report.html"]
+    for e in rec.get("losses") or []:
+        if e.get("kind") != "loss":
+            continue
+        unit = {"frames": "frames", "trace": "rows", "timing": "rows",
+                "events": "lines"}.get(e.get("stream"), "records")
+        count = f"{e['count']} {unit}" if e.get("count") is not None else f"{unit}: unknown"
+        out.append(f"LOSS: {e.get('file') or 'run'}: {count}: {e.get('reason')}")
+    return out
 
-    out = write_report(args.run_dir, args.dbc)
+
+def run(args) -> int:
     import json
 
+    from bevhil.cli import check_input_file
+    from bevhil.reports.runreport import write_report
+
+    check_input_file("--dbc", args.dbc, "DBC file")  # not silently the run's own DBC
+    out = write_report(args.run_dir, args.dbc)
     rep = json.loads(out["json"].read_text())
+    for line in loss_lines(rep.get("recording") or {}):
+        print(line)
     lat = rep["loop"]["lateness_us"]
     print(f"{rep['loop']['cycles']} cycles; lateness p50 {lat['p50']} us, p99 {lat['p99']} us, "
           f"max {lat['max']} us; misses {rep['loop']['deadline_misses']['count']}")

@@ -3,8 +3,12 @@
 Bus settings: --interface/--channel/--bitrate over $CAN_INTERFACE/$CAN_CHANNEL/$CAN_BITRATE
 over the config's [bus] over python-can's config files. A live one-line status (state,
 SOC, pack V and I, speed, lateness) is shown ~5 times a second when stdout is a terminal,
-nothing otherwise. SIGTERM or Ctrl-C stops cleanly: files flushed, exit 0. The run
-directory is printed at the end.
+nothing otherwise. SIGTERM, SIGHUP (a closed terminal or SSH session) or Ctrl-C stops
+cleanly: files flushed, exit 0. The run directory is printed at the end.
+
+Recording: ``--record-in DIR`` makes a new folder ``DIR/<UTC yyyymmdd-hhmmss>`` per start
+(never reused) and points ``DIR/latest`` at it; ``--record DIR`` records into DIR itself,
+which must be new or empty (a run is never overwritten); neither: ``--record-in runs``.
 """
 
 from __future__ import annotations
@@ -13,7 +17,6 @@ import argparse
 import signal
 import sys
 import threading
-import time
 from pathlib import Path
 
 
@@ -29,7 +32,10 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=None,
                    help="seconds to run (default: until SIGTERM/Ctrl-C)")
     p.add_argument("--record", default=None, metavar="DIR",
-                   help="run directory (default: runs/<UTC date-time>)")
+                   help="record into DIR, which must be new or empty")
+    p.add_argument("--record-in", default=None, metavar="DIR",
+                   help="record into a new folder DIR/<UTC date-time> per start, DIR/latest "
+                        "pointing at it (default: runs)")
     p.add_argument("--no-record", action="store_true", help="do not record")
     p.add_argument("--rate-hz", type=float, default=None, help="loop rate, 100..10000 Hz")
     p.add_argument("--fifo", type=int, default=None, metavar="PRIO",
@@ -48,8 +54,10 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--python-can", action="store_true",
                    help="with --interface socketcan: go through python-can instead of the raw "
                         "AF_CAN fast path (docs/hil-loop.md)")
-    p.add_argument("--can-log", default=None, help="CAN log file name in the run directory "
-                   "(suffix picks the format: .asc .blf .log .csv; default: config)")
+    p.add_argument("--can-log", default=None, action="append", metavar="NAME",
+                   help="CAN log file name in the run directory (suffix picks the format: "
+                        ".asc .blf .csv .log .trc, .mf4 for ASAM MDF4 with the trace; "
+                        "repeat for several; default: config)")
     return p
 
 
@@ -57,6 +65,35 @@ def _status_line(snap: dict) -> str:
     return (f"{snap['state']:<10} SOC {snap['soc'] * 100:6.2f} %  {snap['pack_v']:7.2f} V "
             f"{snap['pack_i']:8.2f} A  {snap['speed_kmh']:7.2f} km/h  "
             f"late max {snap['late_max_s'] * 1e6:7.1f} us  overruns {snap['overruns']}")
+
+
+def _check_args(args) -> None:
+    """--duration, --rate-hz and the record flags, before anything starts."""
+    import math
+
+    from bevhil.errors import ConfigError
+
+    d = args.duration
+    if d is not None and not (math.isfinite(d) and d > 0):
+        what = "a number > 0 (s)" if math.isfinite(d) else "a finite number > 0 (s)"
+        raise ConfigError(f"--duration: expected {what}, but got {d:g}")
+    r = args.rate_hz
+    if r is not None and not (math.isfinite(r) and 100.0 <= r <= 10000.0):
+        raise ConfigError(f"--rate-hz: expected a loop rate from 100 to 10000 Hz, but got {r:g}")
+    given = [f for f, v in (("--record", args.record), ("--record-in", args.record_in),
+                            ("--no-record", args.no_record or None)) if v is not None]
+    if len(given) > 1:
+        raise ConfigError(f"{' and '.join(given)}: expected at most one of --record, "
+                          f"--record-in and --no-record, but got {len(given)}")
+
+
+def _run_folder(args) -> tuple[Path, bool]:
+    """(the run folder, whether ``latest`` points at it): made or checked now."""
+    from bevhil.rundir import claim_run_dir, new_run_dir
+
+    if args.record is not None:
+        return claim_run_dir(args.record, what="--record"), False
+    return new_run_dir(args.record_in or "runs", what="--record-in"), True
 
 
 def run(args) -> int:
@@ -67,6 +104,7 @@ def run(args) -> int:
     from bevhil.rt.recorder import Recorder
     from bevhil.rt.sdnotify import Notifier
 
+    _check_args(args)
     cfg = load_config(args.config) if args.config else Config()
     if args.mapping:
         from bevhil.config.load import with_overrides
@@ -77,17 +115,23 @@ def run(args) -> int:
                                      "bitrate": args.bitrate}, cfg.bus)
     lp = cfg.loop
     rate = args.rate_hz if args.rate_hz is not None else lp.rate_hz
+    if args.rate_hz is not None and lp.spin_s >= 0.5 / rate:
+        # the config's busy-wait was meant for its own rate: at most half of this period
+        from bevhil.config.load import with_overrides
+
+        cfg = with_overrides(cfg, loop={"spin_s": 0.5 / rate})
+        lp = cfg.loop
     req = RealtimeRequest(
         fifo_priority=lp.sched_fifo_priority if args.fifo is None else args.fifo,
         cpus=tuple(args.cpu) if args.cpu else tuple(lp.cpu_affinity),
         lock_memory=lp.lock_memory, freeze_gc=lp.freeze_gc)
     recorder = None
     run_dir = None
+    can_logs = None
     if not args.no_record:
-        run_dir = Path(args.record or Path("runs") / time.strftime("%Y%m%d-%H%M%S", time.gmtime()))
-        recorder = Recorder(run_dir, can_log=args.can_log or cfg.recording.can_log,
-                            period_s=1.0 / rate,
-                            flush_interval_s=cfg.recording.flush_interval_s)
+        from bevhil.rundir import check_recording
+
+        can_logs = check_recording(cfg, args.can_log)
     stop_evt = threading.Event()
     loop_box: list = []
 
@@ -96,7 +140,9 @@ def run(args) -> int:
         if loop_box:
             loop_box[0].request_stop(signal.Signals(signum).name)
 
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    # SIGHUP: the terminal or SSH session went away; stop as cleanly as on SIGTERM
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT,
+                                                    signal.SIGHUP)}
     bus = None
     extra: dict = {}
     try:
@@ -117,6 +163,11 @@ def run(args) -> int:
             road = get_scenario(args.scenario, args.grade_index or cfg.terrain.grade_index)
             plant = Plant(cfg, 1.0 / rate, terrain=road)
         names = tables.bus_names
+        if can_logs is not None:  # the folder is taken before the bus is opened
+            run_dir, latest = _run_folder(args)
+            recorder = Recorder(run_dir, can_log=can_logs, period_s=1.0 / rate,
+                                flush_interval_s=cfg.recording.flush_interval_s,
+                                link_latest=latest)
 
         def open_one(s, name):
             fd = bool(mapping.buses[name].get("fd", tables.bus_has_fd(name)))
@@ -150,7 +201,10 @@ def run(args) -> int:
             stop_evt.set()
             if display is not None:
                 display.join(1.0)
-                sys.stdout.write("\n")
+                try:
+                    sys.stdout.write("\n")
+                except OSError:  # the terminal hung up
+                    pass
     finally:
         for s, h in old.items():
             signal.signal(s, h)
@@ -159,12 +213,24 @@ def run(args) -> int:
         for b in extra.values():
             b.shutdown()
         notifier.close()
-    print(f"{res.cycles} cycles, {res.overruns} overruns, {res.skipped} skipped, "
-          f"rx {res.rx_frames}, tx {res.tx_frames}; stopped: {res.stop_reason}; "
-          f"final state {res.final_state}")
+        if run_dir is not None and (recorder is None or not recorder.started):
+            from bevhil.rundir import release_if_unused
+
+            release_if_unused(run_dir)  # a start that failed before recording
+    _say(f"{res.cycles} cycles, {res.overruns} overruns, {res.skipped} skipped, "
+         f"rx {res.rx_frames}, tx {res.tx_frames}; stopped: {res.stop_reason}; "
+         f"final state {res.final_state}")
     if run_dir is not None:
-        print(f"run directory: {run_dir}")
+        _say(f"run directory: {run_dir}")
     return 0
+
+
+def _say(line: str) -> None:
+    """A line on stdout; a terminal that hung up (SIGHUP) is no error: the run is saved."""
+    try:
+        print(line, flush=True)
+    except OSError:
+        pass
 
 
 def _display(loop, stop_evt: threading.Event) -> None:
@@ -172,5 +238,8 @@ def _display(loop, stop_evt: threading.Event) -> None:
     while not stop_evt.wait(0.2):
         if loop.state.name == "INIT":
             continue
-        out.write("\r" + _status_line(loop.snapshot()) + "\x1b[K")
-        out.flush()
+        try:
+            out.write("\r" + _status_line(loop.snapshot()) + "\x1b[K")
+            out.flush()
+        except (OSError, ValueError):  # the terminal hung up: SIGHUP stops the run
+            return

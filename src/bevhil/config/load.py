@@ -131,3 +131,6 @@ def validate(cfg: Config) -> None:
     v = cfg.vehicle
     require(not v.friction_brake or v.max_brake_force_n > 0, s, "vehicle.max_brake_force_n",
             "a number > 0 when vehicle.friction_brake = true", v.max_brake_force_n)
+    from bevhil.rundir.layout import check_recording
+
+    check_recording(cfg)

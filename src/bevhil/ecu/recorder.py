@@ -11,7 +11,6 @@ mapping does not carry them.
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 
@@ -48,20 +47,43 @@ _INT_COLS = frozenset(ECU_COL[n] for n in ("enable", "alive_counter", "plant_sta
 
 
 class EcuRecorder:
-    """Writes ``<dir>/ecu.csv`` and, at :meth:`close`, ``<dir>/ecu-summary.json``."""
+    """Writes ``<dir>/ecu.csv`` and, at :meth:`close`, ``<dir>/ecu-summary.json``.
+
+    Through :mod:`bevhil.rundir`: an earlier ECU record is never overwritten (a folder that
+    holds one is refused at once, one line); the folder and ``ecu.csv`` (``O_EXCL``) are
+    made with the first rows, so an ECU started next to a plant that is still starting
+    never makes the plant's new run folder non-empty; the CSV is fsynced at close and the
+    summary written atomically (temporary file, fsync, rename).
+    """
+
+    FILES = ("ecu.csv", "ecu-summary.json")
 
     def __init__(self, run_dir: str | os.PathLike):
+        from bevhil.rundir import RunDirError
+
         self.dir = Path(run_dir)
-        self.dir.mkdir(parents=True, exist_ok=True)
         self.csv_path = self.dir / "ecu.csv"
         self.summary_path = self.dir / "ecu-summary.json"
-        self._fh = open(self.csv_path, "w", newline="", buffering=1 << 16)
-        self._fh.write(",".join(ECU_COLUMNS) + "\n")
+        if self.dir.exists() and not self.dir.is_dir():
+            raise RunDirError(f"ECU record {self.dir}: expected a folder, but got a file")
+        there = [n for n in self.FILES if (self.dir / n).exists()]
+        if there:
+            raise RunDirError(f"ECU record {self.dir}: expected a folder without an earlier "
+                              f"ECU record, but got one holding {', '.join(there)} (records "
+                              f"are never overwritten)")
+        self._fh = None
         self.rows = 0
+
+    def _open(self):
+        if self._fh is None:
+            self.dir.mkdir(parents=True, exist_ok=True)
+            self._fh = open(self.csv_path, "x", newline="", buffering=1 << 16)
+            self._fh.write(",".join(ECU_COLUMNS) + "\n")
+        return self._fh
 
     def write_rows(self, block: np.ndarray) -> None:
         """Append rows (``n x len(ECU_COLUMNS)``) and flush them to the OS."""
-        fh = self._fh
+        fh = self._open()
         for row in block.tolist():
             fh.write(",".join(
                 (str(int(v)) if i in _INT_COLS and v == v else f"{v:.9g}")
@@ -70,7 +92,12 @@ class EcuRecorder:
         self.rows += len(block)
 
     def close(self, summary: dict | None = None) -> None:
-        if not self._fh.closed:
-            self._fh.close()
+        from bevhil.rundir import write_json_atomic
+
+        fh = self._open()
+        if not fh.closed:
+            fh.flush()
+            os.fsync(fh.fileno())
+            fh.close()
         if summary is not None:
-            self.summary_path.write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
+            write_json_atomic(self.summary_path, summary)

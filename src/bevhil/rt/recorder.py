@@ -1,95 +1,214 @@
-"""One run directory: CAN log, plant trace, per-cycle timing and meta.json.
+"""One run directory: CAN log(s), plant trace, per-cycle timing, events and meta.json.
 
-Layout of ``RUN_DIR``::
-
-    can.blf       every received and sent frame (name from recording.can_log; the suffix
-                  picks python-can's writer: .asc, .blf, .log, .csv, .trc, ...)
-    trace.csv     plant trace at recording.trace_rate_hz, columns bevhil.sim.trace.TRACE_COLUMNS
-    timing.bin    one row per executed loop cycle (format in bevhil.rt.timing)
-    meta.json     config, bus settings, machine facts, scheduling obtained; counters at stop
+Layout and names: :mod:`bevhil.rundir` (docs/hil-loop.md, "Run directory and formats").
 
 Processes. The files are written by a separate writer process
 (:mod:`bevhil.rt.logwriter`, started before the loop raises its priority, so it runs with
 normal scheduling): python-can's log writers and CSV formatting are Python, and in the
-loop's process they held the GIL the loop needs (a status frame's send waited ~50 us for
-it). The loop thread only packs each frame into a byte buffer (:meth:`Recorder.frame`)
-and fills preallocated row chunks (:attr:`Recorder.trace`, :attr:`Recorder.timing`);
-:meth:`Recorder.tick` writes the buffer to the writer's pipe (non-blocking) every
-``push_interval_s`` or when it holds ``push_bytes``. The writer flushes every file at least
-every ``recording.flush_interval_s``, so a SIGKILL of the writer leaves every file readable
-up to its last flush; a SIGKILL of the loop's process closes the writer's pipe, and the
-writer then writes everything it got and closes the files properly. If the buffer is full
-(``queue_size`` frames waiting: the writer is behind) the frame is dropped and counted
-(``dropped_frames`` in meta.json): disk I/O never blocks the loop. :meth:`Recorder.stop`
-sends everything, waits for the writer to close the files and writes the final meta.json.
+loop's process they held the GIL the loop needs. The loop thread only packs each frame into
+a fixed byte buffer (:meth:`Recorder.frame`) and fills preallocated row chunks
+(:attr:`Recorder.trace`, :attr:`Recorder.timing`); :meth:`Recorder.tick` writes the buffer
+to the writer's pipe (non-blocking) every ``push_interval_s`` or when it holds
+``push_bytes``.
+
+Bounded and honest. The buffer has a fixed size (``max_buffer_bytes``) and frames waiting
+are capped (``queue_size``): when the writer is behind (a hung disk) or gone, what does not
+fit is dropped and counted per stream (frames, trace rows, timing rows, events), and disk
+I/O never blocks the loop. :meth:`Recorder.stop` drains with a deadline
+(``stop_timeout_s``): it never waits longer for a stuck writer, which is then killed. The
+final meta.json (written atomically) gives, per file, what the loop offered, what it
+dropped, what never reached the writer, what the writer wrote and the first real error
+(errno and file); one failing file never stops the others (:mod:`bevhil.rundir.writer`).
+
+A run folder is never reused: :meth:`Recorder.start` takes a new or empty folder only
+(:func:`bevhil.rundir.claim_run_dir`), creating meta.json with ``O_EXCL``.
 """
 
 from __future__ import annotations
 
+import collections
 import fcntl
 import json
 import logging
 import math
 import os
+import select
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
 import can
 
+from bevhil.errors import BevhilError
 from bevhil.rt import logwriter as lw
-from bevhil.rt.timing import TIMING_COLUMNS, RowBuffer, timing_header
+from bevhil.rt.timing import TIMING_COLUMNS, RowBuffer
+from bevhil.rundir.atomic import write_json_atomic
+from bevhil.rundir.create import claim_run_dir, point_latest
+from bevhil.rundir.layout import EVENTS_FILE, META_FILE, TIMING_FILE, TRACE_FILE, can_log_names
+from bevhil.rundir.writer import recording_section
 from bevhil.sim.trace import NCOL, TRACE_COLUMNS
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Recorder", "TRACE_FILE", "TIMING_FILE", "META_FILE"]
-
-TRACE_FILE = "trace.csv"
-TIMING_FILE = "timing.bin"
-META_FILE = "meta.json"
+__all__ = ["Recorder", "RecorderError", "TRACE_FILE", "TIMING_FILE", "META_FILE", "EVENTS_FILE"]
 
 _PIPE_SIZE = 1 << 20  # bytes; Linux's default maximum for an unprivileged pipe
 _F_SETPIPE_SZ = 1031
+_RESERVE = 64  # bytes of the buffer kept for the STOP record
+_LITTLE = sys.byteorder == "little"
+
+
+class RecorderError(BevhilError, OSError):
+    """The recorder could not start (its writer process could not open the files)."""
+
+
+class _ByteQueue:
+    """A fixed-size byte FIFO (no allocation after construction): ``put`` copies in or
+    refuses, ``view``/``consume`` hand the front to ``os.write``."""
+
+    __slots__ = ("buf", "mv", "cap", "head", "tail", "peak")
+
+    def __init__(self, cap: int):
+        self.buf = bytearray(cap)
+        self.mv = memoryview(self.buf)
+        self.cap = cap
+        self.head = 0
+        self.tail = 0
+        self.peak = 0
+
+    def __len__(self) -> int:
+        return self.tail - self.head
+
+    def _room(self, n: int, limit: int) -> bool:
+        live = self.tail - self.head
+        if live + n > limit:
+            return False
+        if self.tail + n > self.cap:  # move the live bytes to the front (memmove)
+            self.mv[0:live] = self.mv[self.head:self.tail]
+            self.head, self.tail = 0, live
+        return True
+
+    def put(self, data, reserve: int = _RESERVE) -> bool:
+        n = len(data)
+        if not self._room(n, self.cap - reserve):
+            return False
+        self.mv[self.tail:self.tail + n] = data
+        self.tail += n
+        if self.tail - self.head > self.peak:
+            self.peak = self.tail - self.head
+        return True
+
+    def put2(self, a, b) -> bool:
+        """Both or neither."""
+        na, nb = len(a), len(b)
+        if not self._room(na + nb, self.cap - _RESERVE):
+            return False
+        t = self.tail
+        self.mv[t:t + na] = a
+        self.mv[t + na:t + na + nb] = b
+        self.tail = t + na + nb
+        if self.tail - self.head > self.peak:
+            self.peak = self.tail - self.head
+        return True
+
+    def view(self) -> memoryview:
+        return self.mv[self.head:self.tail]
+
+    def consume(self, n: int) -> None:
+        self.head += n
+        if self.head >= self.tail:
+            self.head = self.tail = 0
+
+    def clear(self) -> None:
+        self.head = self.tail = 0
+
+
+class _Stream:
+    __slots__ = ("offered", "dropped", "first_drop_logged")
+
+    def __init__(self):
+        self.offered = 0
+        self.dropped = 0
+        self.first_drop_logged = False
+
+
+class _EventHandler(logging.Handler):
+    """Log records of the loop's thread (and the recorder's own, from any thread) into a
+    bounded queue; the loop moves them to the writer at its flush interval."""
+
+    def __init__(self, rec: Recorder, thread_id: int):
+        super().__init__(logging.INFO)
+        self.rec = rec
+        self.thread_id = thread_id
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if record.thread != self.thread_id and record.name != __name__:
+            return
+        try:
+            self.rec._add_event(record.levelname, record.name, record.getMessage(),
+                                record.created)
+        except Exception:  # pragma: no cover - logging must never raise into the loop
+            pass
 
 
 class Recorder:
-    """Writes one run directory through a writer process fed by a pipe."""
+    """Writes one run directory through a writer process fed by a pipe.
 
-    def __init__(self, run_dir: str | os.PathLike, *, can_log: str = "can.blf",
+    ``can_log``: the CAN log's file name, or several (e.g. ``("can.blf", "can.mf4")``);
+    the suffix picks the format (``.mf4``: ASAM MDF4 with the trace as a channel group).
+    ``link_latest``: point ``<parent>/latest`` at this run once it records.
+    """
+
+    def __init__(self, run_dir: str | os.PathLike, *, can_log="can.blf",
                  period_s: float = 0.001, flush_interval_s: float = 0.5,
                  queue_size: int = 100_000, timing_chunk: int = 1000,
                  trace_chunk: int = 100, n_chunks: int = 16,
                  push_interval_s: float = 0.02, push_bytes: int = 16384,
-                 start_timeout_s: float = 30.0):
+                 start_timeout_s: float = 30.0, max_buffer_bytes: int = 8 << 20,
+                 stop_timeout_s: float = 20.0, max_events: int = 1000,
+                 link_latest: bool = False):
         self.dir = Path(run_dir)
-        self.can_log_name = can_log
-        if Path(can_log).name != can_log or not Path(can_log).suffix:
-            raise ValueError(f"recording.can_log: expected a file name with a suffix, "
-                             f"but got {can_log!r}")
+        self.can_logs = can_log_names(can_log, "recording.can_log")
+        self.can_log_name = self.can_logs[0]
         self.period_s = period_s
         self.flush_interval_s = float(flush_interval_s)
         self.queue_size = int(queue_size)
         self.push_interval_s = float(push_interval_s)
         self.push_bytes = int(push_bytes)
         self.start_timeout_s = float(start_timeout_s)
-        self._buf = bytearray()
+        self.stop_timeout_s = float(stop_timeout_s)
+        self.max_buffer_bytes = int(max_buffer_bytes)
+        self.max_events = int(max_events)
+        self.link_latest = link_latest
+        self._q = _ByteQueue(self.max_buffer_bytes)
         self._pending_frames = 0
-        self.dropped_frames = 0
-        self.frames_queued = 0
-        self.frames_logged = 0
+        self._frames = _Stream()
+        self._events_st = _Stream()
+        self._errors: list[dict] = []
         self.trace = RowBuffer(NCOL, trace_chunk, n_chunks, self._submit)
         self.timing = RowBuffer(len(TIMING_COLUMNS), timing_chunk, n_chunks, self._submit)
         self._next_push = 0.0
         self._next_flush = math.inf
         self._proc: subprocess.Popen | None = None
         self._wfd = -1
+        self._sfd = -1
+        self._status = bytearray()
+        self._status_line: bytes | None = None
+        self._writer_done = False
+        self._dead = False
         self.error: str | None = None
         self.meta: dict = {}
         self._started = False
+        self._stopped = False
         self._channels: dict = {}
         self._pack_frame = lw.pack_frame
+        self._events: collections.deque = collections.deque()
+        self._rows_logged: set = set()
+        self._handler: _EventHandler | None = None
+        self.drain: dict = {}
+        self.frames_logged = 0
 
     # ---- paths ----
     @property
@@ -108,109 +227,264 @@ class Recorder:
     def meta_path(self) -> Path:
         return self.dir / META_FILE
 
+    @property
+    def events_path(self) -> Path:
+        return self.dir / EVENTS_FILE
+
+    @property
+    def started(self) -> bool:
+        """The writer has opened the files (and ``stop`` has not been called yet)."""
+        return self._started and not self._stopped
+
+    # ---- counters (loop side) ----
+    @property
+    def dropped_frames(self) -> int:
+        """Frames the loop's side could not take (buffer full, writer behind or gone)."""
+        return self._frames.dropped
+
+    @property
+    def frames_queued(self) -> int:
+        return self._frames.offered - self._frames.dropped
+
+    @property
+    def buffered_bytes(self) -> int:
+        """Bytes waiting in the loop's buffer (at most ``max_buffer_bytes``)."""
+        return len(self._q)
+
+    @property
+    def peak_buffered_bytes(self) -> int:
+        return self._q.peak
+
     # ---- lifecycle ----
     def start(self, meta: dict | None = None) -> None:
-        """Create the directory, write meta.json, start the writer process and wait until it
-        has opened the files (its error, e.g. an unknown log suffix, is raised here)."""
-        self.dir.mkdir(parents=True, exist_ok=True)
+        """Take the run folder (new or empty, else :class:`bevhil.rundir.RunDirError`),
+        write meta.json, start the writer process and wait until it has opened the files
+        (its error is raised here as OSError)."""
+        claim_run_dir(self.dir, what="run directory")
+        try:  # O_EXCL: two recorders never share a folder
+            os.close(os.open(self.meta_path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+        except FileExistsError:
+            claim_run_dir(self.dir, what="run directory")  # raises: it is not empty
+            raise
         self.meta = dict(meta or {})
+        self.meta["recording"] = {"state": "running", "can_log": self.can_log_name,
+                                  "can_logs": list(self.can_logs),
+                                  "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ",
+                                                               time.gmtime())}
         self.write_meta()
-        with open(self.trace_path, "w", newline="") as fh:
-            fh.write(",".join(TRACE_COLUMNS) + "\n")
-        with open(self.timing_path, "wb") as fh:
-            fh.write(timing_header(self.period_s))
         rfd, wfd = os.pipe()
         try:
             fcntl.fcntl(wfd, _F_SETPIPE_SZ, _PIPE_SIZE)
         except OSError:  # a lower pipe-max-size: the default 64 KiB still works
             pass
-        cmd = [sys.executable, "-m", "bevhil.rt.logwriter", str(rfd), str(self.dir),
-               self.can_log_name, repr(self.flush_interval_s)]
+        cfg = {"dir": str(self.dir), "can_logs": list(self.can_logs),
+               "period_s": self.period_s, "flush_interval_s": self.flush_interval_s,
+               "trace_columns": list(TRACE_COLUMNS), "timing_columns": list(TIMING_COLUMNS)}
+        cmd = [sys.executable, "-m", "bevhil.rt.logwriter", str(rfd), json.dumps(cfg)]
         self._proc = subprocess.Popen(cmd, pass_fds=(rfd,), stdin=subprocess.DEVNULL,
-                                      stdout=subprocess.PIPE, text=True,
+                                      stdout=subprocess.PIPE, bufsize=0,
                                       start_new_session=False)
         os.close(rfd)
-        line = _read_line(self._proc, self.start_timeout_s)
+        self._sfd = self._proc.stdout.fileno()
+        line = self._read_first_line(self.start_timeout_s)
         if line != "ok":
             os.close(wfd)
             self._proc.kill()
             self._proc.wait()
-            raise OSError(f"recorder: the writer process could not open {self.dir}: "
-                          f"{line or 'no answer'}")
+            why = (line[len("error: "):] if line.startswith("error: ") else line) or \
+                "no answer"
+            self.meta["recording"].update(state="not-started", error=why)
+            try:
+                self.write_meta()
+            except OSError:
+                pass
+            raise RecorderError(f"run directory {self.dir}: expected the writer process to "
+                                f"open its files, but got {why}")
         os.set_blocking(wfd, False)
+        os.set_blocking(self._sfd, False)
         self._wfd = wfd
         self._started = True
+        self._handler = _EventHandler(self, threading.get_ident())
+        logging.getLogger("bevhil").addHandler(self._handler)
+        if self.link_latest:
+            point_latest(self.dir)
 
     def write_meta(self, extra: dict | None = None) -> None:
+        """Update meta.json (atomically: temporary file, fsync, rename)."""
         if extra:
             self.meta.update(extra)
-        tmp = self.meta_path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(self.meta, indent=2, sort_keys=True, default=str) + "\n")
-        os.replace(tmp, self.meta_path)
+        write_json_atomic(self.meta_path, self.meta)
 
-    def stop(self, meta: dict | None = None, timeout_s: float = 60.0) -> None:
-        """Hand over partial chunks, send everything, wait for the writer to close every
-        file, write the final meta.json."""
-        if not self._started:
+    def stop(self, meta: dict | None = None, timeout_s: float | None = None) -> None:
+        """Hand over partial chunks, send everything (until the deadline), wait for the
+        writer to close every file (until the deadline, then kill it), write the final
+        meta.json."""
+        if not self._started or self._stopped:
             return
-        self._started = False
+        self._stopped = True
+        t0 = time.monotonic()
+        limit = self.stop_timeout_s if timeout_s is None else float(timeout_s)
+        deadline = t0 + limit
         self.trace.hand_over()
         self.timing.hand_over()
-        self._buf += lw.pack_simple(lw.STOP)
-        self._push(blocking=True)
+        self._move_events()
+        self._q.put(lw.pack_simple(lw.STOP), reserve=0)
+        delivered = self._push_until(deadline)
+        left = len(self._q)
         if self._wfd >= 0:
             os.close(self._wfd)  # end of file for the writer
             self._wfd = -1
-        proc = self._proc
+        finished = self._wait_writer(deadline)
+        self.drain = {"seconds": round(time.monotonic() - t0, 3), "deadline_s": limit,
+                      "delivered": delivered, "bytes_not_sent": left,
+                      "writer_finished": finished}
+        if not delivered and not self._dead:
+            self._error(f"the writer did not take everything within {limit:g} s: "
+                        f"{left} bytes not sent")
+        if not finished:
+            self._error(f"the writer process did not finish within {limit:g} s: killed")
+        code = self._proc.returncode
+        if finished and code not in (0, None):
+            self._error(f"the writer process exited with status {code}")
+        self._remove_handler()
+        self._remove_stale_tmp()
+        rec = self.stats()
+        if rec.get("writer_error"):
+            log.error("recorder: %s: %s", self.dir, rec["writer_error"])
         try:
-            out, _ = proc.communicate(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            out, _ = proc.communicate()
-            self.error = self.error or f"the writer process did not finish in {timeout_s} s"
-        for line in (out or "").splitlines():
-            if line.startswith("done frames="):
-                self.frames_logged = int(line.split("=", 1)[1])
-        if proc.returncode != 0 and self.error is None:
-            self.error = f"the writer process exited with status {proc.returncode}"
-        if self.error:
-            log.error("recorder: %s: %s", self.dir, self.error)
-        self.write_meta({"recording": self.stats(), **(meta or {})})
+            self.write_meta({"recording": rec, **(meta or {})})
+        except OSError as exc:
+            log.error("recorder: %s: the final meta.json could not be written: %s", self.dir,
+                      exc)
+
+    def _remove_stale_tmp(self) -> None:
+        """A writer killed while it replaced a file leaves its hidden temporary file."""
+        pid = self.native_id
+        if pid is None:
+            return
+        for p in self.dir.glob(f".*.tmp-{pid}*"):
+            try:
+                p.unlink()
+            except OSError:
+                pass
+
+    def _error(self, message: str) -> None:
+        if self.error is None:
+            self.error = message
+        self._errors.append({"message": message, "source": "recorder"})
 
     def stats(self) -> dict:
-        return {"frames_logged": self.frames_logged, "dropped_frames": self.dropped_frames,
-                "trace_rows": self.trace.rows_total, "trace_dropped_rows": self.trace.dropped_rows,
-                "timing_rows": self.timing.rows_total,
-                "timing_dropped_rows": self.timing.dropped_rows,
-                "can_log": self.can_log_name, "writer_error": self.error}
+        """meta.json ``recording``: per stream and per file (docs/hil-loop.md)."""
+        streams = {}
+        for name, st in (("frames", self._frames), ("events", self._events_st)):
+            streams[name] = {"offered": st.offered, "dropped": st.dropped,
+                             "queued": st.offered - st.dropped}
+        for name, rb in (("trace", self.trace), ("timing", self.timing)):
+            streams[name] = {"offered": rb.rows_total, "dropped": rb.dropped_rows,
+                             "queued": rb.rows_total - rb.dropped_rows - rb.n}
+        loop = dict(streams, errors=list(self._errors))
+        w = self._last_status
+        note = None
+        if not self._writer_done and self._proc is not None:
+            note = ("the writer did not report its end (killed, or stuck past the deadline): "
+                    "what each file holds was counted on disk")
+            w = self._counted_on_disk(w)
+        start = {k: v for k, v in (self.meta.get("recording") or {}).items()
+                 if k in ("can_log", "can_logs", "started_utc")}
+        start.setdefault("can_log", self.can_log_name)
+        start.setdefault("can_logs", list(self.can_logs))
+        rec = recording_section(start, loop, w, state="stopped", note=note, extra={
+            "drain": self.drain,
+            "buffer": {"max_bytes": self.max_buffer_bytes,
+                       "peak_bytes": self._q.peak, "queue_frames": self.queue_size},
+            "writer": {"pid": self.native_id,
+                       "exit_status": None if self._proc is None else self._proc.returncode,
+                       "reported_end": self._writer_done}})
+        if self.error and not rec.get("writer_error"):
+            rec["writer_error"] = self.error
+        self.frames_logged = rec.get("frames_logged") or 0
+        return rec
+
+    def _counted_on_disk(self, w: dict | None) -> dict:
+        """The writer's last report with ``written`` replaced by what the files hold."""
+        from bevhil.rundir.frames import iter_frame_chunks
+        from bevhil.rundir.layout import part_name
+        from bevhil.rundir.reader import Run
+
+        w = json.loads(json.dumps(w)) if w else {}
+        files = w.setdefault("files", {})
+        disk = Run(self.dir).on_disk()
+        for name in self.can_logs:
+            p = self.dir / name
+            if not p.exists() and (self.dir / part_name(name)).exists():
+                disk[name] = 0  # an MF4 is written at close: none, its spool has them
+                continue
+            n = 0
+            try:
+                for fr in iter_frame_chunks(p, errors=[]):
+                    n += len(fr)
+            except Exception:  # an unreadable log: what was read so far
+                pass
+            disk[name] = n
+        streams = {TIMING_FILE: "timing", TRACE_FILE: "trace", EVENTS_FILE: "events"}
+        for name, n in disk.items():
+            f = files.setdefault(name, {"stream": streams.get(name, "frames"), "received": 0,
+                                        "written": 0, "lost": 0, "pending": 0,
+                                        "error": None})
+            f["written"] = n
+            f["received"] = max(f.get("received") or 0, n)
+            f["lost"] = f["received"] - n
+            f["pending"] = 0
+            f["counted_on_disk"] = True
+        for key, name in (("timing_rows", TIMING_FILE), ("trace_rows", TRACE_FILE)):
+            w[key] = max(w.get(key) or 0, disk.get(name, 0))
+        if self.can_logs:
+            w["frames"] = max([w.get("frames") or 0] + [disk.get(n, 0) for n in self.can_logs])
+        w.setdefault("events", disk.get(EVENTS_FILE, 0))
+        return w
 
     # ---- hot path (loop thread) ----
     def frame(self, msg: can.Message) -> None:
         """Queue one frame for the CAN log (never blocks; counted if dropped)."""
-        if self._pending_frames >= self.queue_size or (self._started and self._wfd < 0):
-            self.dropped_frames += 1
+        st = self._frames
+        st.offered += 1
+        if self._pending_frames >= self.queue_size or self._dead:
+            self._drop(st, 1, "frames")
             return
         ch = msg.channel
         idx = self._channels.get(ch)
         if idx is None:
             idx = self._channel_index(ch)
-        self._buf += self._pack_frame(msg, idx)
-        self._pending_frames += 1
-        self.frames_queued += 1
+        if self._q.put(self._pack_frame(msg, idx)):
+            self._pending_frames += 1
+        else:
+            self._drop(st, 1, "frames")
 
     def frame_records(self, records: bytes | memoryview, count: int, channels) -> None:
         """Queue *count* frames already packed as the writer's FRAME records (the raw
         path packs them in compiled code, :func:`bevhil.rt.rawio.pack_frames`); their
         channel indexes are those of *channels* (names, in bus order), registered here."""
-        if self._pending_frames + count > self.queue_size or (self._started and self._wfd < 0):
-            self.dropped_frames += count
+        st = self._frames
+        st.offered += count
+        if self._pending_frames + count > self.queue_size or self._dead:
+            self._drop(st, count, "frames")
             return
         for ch in channels:
             if ch not in self._channels:
                 self._channel_index(ch)
-        self._buf += records
-        self._pending_frames += count
-        self.frames_queued += count
+        if self._q.put(records):
+            self._pending_frames += count
+        else:
+            self._drop(st, count, "frames")
+
+    def _drop(self, st: _Stream, n: int, what: str) -> None:
+        st.dropped += n
+        if not st.first_drop_logged:
+            st.first_drop_logged = True
+            log.warning("recorder: %s dropped (%s): the writer is behind or gone; "
+                        "counting further drops", what,
+                        "writer gone" if self._dead else
+                        f"buffer {len(self._q)} of {self.max_buffer_bytes} bytes")
 
     def channel_index(self, ch) -> int:
         """The writer's index of channel *ch* (registered on first use)."""
@@ -220,76 +494,221 @@ class Recorder:
     def _channel_index(self, ch) -> int:
         idx = 255 if ch is None or len(self._channels) >= 254 else len(self._channels)
         if idx != 255:
-            self._buf += lw.pack_channel(idx, str(ch))
+            self._q.put(lw.pack_channel(idx, str(ch)), reserve=_RESERVE // 2)
         self._channels[ch] = idx
         return idx
 
     def _submit(self, item) -> bool:
         buf, arr, n = item
+        if self._dead:
+            return False
         table = lw.T_TRACE if buf is self.trace else lw.T_TIMING
-        self._buf += lw.pack_rows(table, arr[:n])
-        buf.give_back(arr)
-        return True
+        rows = arr[:n]
+        if not _LITTLE:  # pragma: no cover - big-endian hosts
+            rows = rows.astype("<f8")
+        ok = self._q.put2(lw.rows_head(table, n, rows.shape[1]), memoryview(rows).cast("B"))
+        if ok:
+            buf.give_back(arr)
+        elif table not in self._rows_logged:
+            self._rows_logged.add(table)
+            log.warning("recorder: %s rows dropped (buffer %d of %d bytes): the writer is "
+                        "behind; counting further drops",
+                        "trace" if buf is self.trace else "timing", len(self._q),
+                        self.max_buffer_bytes)
+        return ok
+
+    def _add_event(self, level: str, source: str, message: str, t: float) -> None:
+        st = self._events_st
+        st.offered += 1
+        if len(self._events) >= self.max_events:
+            st.dropped += 1
+            return
+        self._events.append({"t": t, "level": level, "source": source, "message": message})
+
+    def _move_events(self) -> None:
+        ev = self._events
+        st = self._events_st
+        while ev:
+            e = ev.popleft()
+            if self._dead or not self._q.put(lw.pack_event(e)):
+                st.dropped += 1
 
     def arm_flush(self, now: float) -> None:
         self._next_flush = now + self.flush_interval_s
         self._next_push = now + self.push_interval_s
+        # the wall-clock time of the loop's first deadline (the MF4's time base)
+        self._q.put(lw.pack_clock(time.time(), now))
 
     def tick(self, now: float) -> None:
         """Once per cycle: send the buffer every push interval (or when it is large); at
-        each flush interval hand over the partial chunks and ask the writer to flush."""
+        each flush interval hand over the partial chunks, events and a FLUSH, and read the
+        writer's last status line."""
         if now >= self._next_flush:
             self._next_flush += self.flush_interval_s
             if self._next_flush <= now:
                 self._next_flush = now + self.flush_interval_s
             self.trace.hand_over()
             self.timing.hand_over()
-            self._buf += lw.pack_simple(lw.FLUSH)
+            if self._events:
+                self._move_events()
+            self._q.put(lw.pack_simple(lw.FLUSH), reserve=_RESERVE // 2)
             self._push()
-        elif self._buf and (now >= self._next_push or len(self._buf) >= self.push_bytes):
+            self._poll_status()
+        elif len(self._q) and (now >= self._next_push or len(self._q) >= self.push_bytes):
             self._push()
         if now >= self._next_push:
             self._next_push = now + self.push_interval_s
 
-    def _push(self, blocking: bool = False) -> None:
-        """Write what the pipe takes now (all of it when ``blocking``)."""
-        buf = self._buf
-        while buf and self._wfd >= 0:
+    def _push(self) -> bool:
+        """Write what the pipe takes now; True when the buffer is empty."""
+        q = self._q
+        while len(q) and self._wfd >= 0:
             try:
-                n = os.write(self._wfd, buf)
+                n = os.write(self._wfd, q.view())
             except BlockingIOError:
-                if not blocking:
-                    break
-                time.sleep(0.001)
-                continue
+                return False
             except OSError as exc:  # the writer died: stop recording, keep the loop
-                self.error = f"the writer process is gone ({exc})"
-                log.error("recorder: %s; recording stopped", self.error)
-                os.close(self._wfd)
-                self._wfd = -1
-                self.dropped_frames += self._pending_frames
-                buf.clear()
-                break
-            del buf[:n]
-        if not buf:
+                self._writer_gone(exc)
+                return False
+            q.consume(n)
+        if not len(q):
             self._pending_frames = 0
+            return True
+        return False
+
+    def _writer_gone(self, exc: OSError) -> None:
+        self._error(f"the writer process is gone ({exc})")
+        log.error("recorder: %s; recording stopped", self.error)
+        try:
+            os.close(self._wfd)
+        except OSError:
+            pass
+        self._wfd = -1
+        self._dead = True
+        self._q.clear()
+        self._pending_frames = 0
+
+    def _push_until(self, deadline: float) -> bool:
+        while True:
+            if self._push():
+                return True
+            if self._wfd < 0:
+                return False
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return False
+            select.select([self._sfd] if self._sfd >= 0 else [], [self._wfd], [],
+                          min(left, 0.05))
+            self._poll_status()
+
+    # ---- the writer's status lines ----
+    def _read_first_line(self, timeout_s: float) -> str:
+        deadline = time.monotonic() + timeout_s
+        fd = self._sfd
+        buf = b""
+        while time.monotonic() < deadline:
+            ready, _, _ = select.select([fd], [], [], 0.1)
+            if ready:
+                chunk = os.read(fd, 4096)
+                if not chunk:
+                    break
+                buf += chunk
+                if b"\n" in buf:
+                    line, rest = buf.split(b"\n", 1)
+                    self._status += rest
+                    return line.decode("utf-8", "replace").strip()
+            elif self._proc.poll() is not None:
+                break
+        return buf.decode("utf-8", "replace").strip()
+
+    def _poll_status(self) -> bool:
+        """Read what the writer said (non-blocking); False at end of file."""
+        fd = self._sfd
+        if fd < 0:
+            return False
+        eof = False
+        while True:
+            try:
+                chunk = os.read(fd, 1 << 16)
+            except BlockingIOError:
+                break
+            except OSError:
+                eof = True
+                break
+            if not chunk:
+                eof = True
+                break
+            self._status += chunk
+        st = self._status
+        end = st.rfind(b"\n")
+        if end >= 0:
+            start = st.rfind(b"\n", 0, end) + 1
+            line = bytes(st[start:end])
+            # an earlier "done" is never replaced by a later (impossible) "stats"
+            if line.startswith(b"done ") or not self._writer_done:
+                self._take_status(line)
+            del st[:end + 1]
+        return not eof
+
+    def _take_status(self, line: bytes) -> None:
+        """Keep the line; it is parsed only when the counts are needed (never in a cycle)."""
+        kind, _, body = line.partition(b" ")
+        if kind not in (b"stats", b"done"):
+            return
+        self._status_line = body
+        if kind == b"done":
+            self._writer_done = True
+
+    @property
+    def _last_status(self) -> dict | None:
+        if self._status_line is None:
+            return None
+        try:
+            return json.loads(self._status_line)
+        except ValueError:
+            return None
+
+    def _wait_writer(self, deadline: float) -> bool:
+        """Read status until the writer ends or the deadline; True if it ended by itself."""
+        proc = self._proc
+        fd = self._sfd
+        open_ = True
+        while open_:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            ready, _, _ = select.select([fd], [], [], min(left, 0.1))
+            if ready:
+                open_ = self._poll_status()
+            if proc.poll() is not None and not ready:
+                self._poll_status()
+                break
+        if not open_:
+            try:
+                proc.wait(max(0.0, deadline - time.monotonic()) + 0.5)
+            except subprocess.TimeoutExpired:
+                pass
+        finished = proc.poll() is not None
+        if not finished:
+            proc.kill()
+            try:
+                proc.wait(2.0)
+            except subprocess.TimeoutExpired:  # pragma: no cover - stuck in the kernel
+                pass
+            self._poll_status()
+        try:
+            proc.stdout.close()
+        except OSError:
+            pass
+        self._sfd = -1
+        return finished
+
+    def _remove_handler(self) -> None:
+        if self._handler is not None:
+            logging.getLogger("bevhil").removeHandler(self._handler)
+            self._handler = None
 
     @property
     def native_id(self) -> int | None:
         """Process id of the writer (to set its scheduling)."""
         return None if self._proc is None else self._proc.pid
-
-
-def _read_line(proc: subprocess.Popen, timeout_s: float) -> str:
-    """The writer's first status line, or '' if it exits or stays silent."""
-    import select
-
-    deadline = time.monotonic() + timeout_s
-    fh = proc.stdout
-    while time.monotonic() < deadline:
-        ready, _, _ = select.select([fh], [], [], 0.1)
-        if ready:
-            return fh.readline().strip()
-        if proc.poll() is not None:
-            return fh.readline().strip()
-    return ""

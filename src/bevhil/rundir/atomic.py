@@ -10,8 +10,9 @@ __all__ = ["write_atomic", "write_json_atomic", "fsync_dir", "tmp_name"]
 
 
 def tmp_name(path: Path) -> Path:
-    """The hidden temporary name ``path`` is written under before its rename."""
-    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    """The hidden temporary name ``path`` is written under before its rename (its suffix
+    kept last: writers that pick the format by suffix still pick the right one)."""
+    return path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
 
 
 def fsync_dir(folder: str | os.PathLike) -> None:

@@ -65,9 +65,16 @@ def check_can_log(name, what: str = "recording.can_log") -> str:
     if suffix not in CAN_FORMATS or Path(name).stem == "":
         raise ConfigError(f"{what}: expected a file name ending in {_suffixes()}, "
                           f"but got {name!r}")
-    if name in RESERVED or name.lower() in RESERVED:
-        raise ConfigError(f"{what}: expected a name other than bevhil's own files "
-                          f"({', '.join(sorted(RESERVED))}), but got {name!r}")
+    if suffix == ".mf4":
+        import importlib.util
+
+        if importlib.util.find_spec("asammdf") is None:
+            raise ConfigError(f"{what}: expected asammdf to be installed for an .mf4 CAN log "
+                              f"(pip install 'bevhil[mf4]'), but got {name!r} without it")
+    if name in RESERVED:  # of bevhil's own names only trace.csv has a CAN log suffix
+        own = ", ".join(sorted(n for n in RESERVED if Path(n).suffix in CAN_FORMATS))
+        raise ConfigError(f"{what}: expected a name other than bevhil's own {own}, "
+                          f"but got {name!r}")
     return name
 
 

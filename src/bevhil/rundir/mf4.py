@@ -123,11 +123,12 @@ def _extend(mdf, fr: FrameChunk, start: float) -> None:
 
 
 def write_mf4(out: str | os.PathLike, frames: Iterable[FrameChunk],
-              trace: np.ndarray | None = None, trace_columns: Iterable[str] = (),
+              trace: np.ndarray | list | None = None, trace_columns: Iterable[str] = (),
               start: float | None = None, trace_t0: float | None = None,
               compression: int = 2) -> dict:
     """Write an MF4 at ``out`` (temporary file, fsync, rename): the frames as bus events,
-    the trace rows (``rows x columns``, plant time first) as a channel group. ``start``:
+    the trace rows (``rows x columns``, plant time first; or a list of such arrays, read
+    once the frames are written) as a channel group. ``start``:
     the header's start time (wall clock, s; default the first frame's); ``trace_t0``: the
     wall time of plant time 0 (default ``start``). Returns ``{"frames": n, "trace_rows": m}``.
     """
@@ -151,6 +152,8 @@ def write_mf4(out: str | os.PathLike, frames: Iterable[FrameChunk],
             n += len(fr)
         rows = 0
         cols = list(trace_columns)
+        if isinstance(trace, list):  # arrays filled while the frames were read
+            trace = np.concatenate(trace) if trace else None
         if trace is not None and len(trace) and cols:
             from asammdf import Signal
 
@@ -161,8 +164,8 @@ def write_mf4(out: str | os.PathLike, frames: Iterable[FrameChunk],
                     for i, c in enumerate(cols[:trace.shape[1]])]
             mdf.append(sigs, acq_name=TRACE_GROUP, comment="bevhil plant trace (SI units)")
             rows = int(trace.shape[0])
-        tmp = tmp_name(out)
-        mdf.save(tmp, overwrite=True, compression=compression)
+        # (asammdf gives a name not ending in .mf4 that suffix: tmp_name keeps it last)
+        tmp = Path(mdf.save(tmp_name(out), overwrite=True, compression=compression))
     finally:
         mdf.close()
     fd = os.open(tmp, os.O_RDONLY)
@@ -183,12 +186,11 @@ def mf4_from_spool(spool: str | os.PathLike, out: str | os.PathLike | None = Non
 
     spool = Path(spool)
     out = Path(out) if out is not None else spool.with_name(spool.name[:-len(".part")])
-    trace_rows: list = []
-    frames = list(chunks_from_spool(spool, trace_out=trace_rows))
+    trace_rows: list = []  # filled as the frames stream through (bounded memory)
+    frames = chunks_from_spool(spool, trace_out=trace_rows)
     clock = _spool_clock(spool)
     t0 = clock[0] if clock else None
-    trace = np.concatenate(trace_rows) if trace_rows else None
-    res = write_mf4(out, frames, trace, trace_columns or TRACE_COLUMNS,
+    res = write_mf4(out, frames, trace_rows, trace_columns or TRACE_COLUMNS,
                     start=start if start is not None else t0, trace_t0=t0,
                     compression=compression)
     if remove:

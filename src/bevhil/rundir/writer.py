@@ -29,7 +29,7 @@ from pathlib import Path
 
 from bevhil.rundir import records as rc
 from bevhil.rundir.atomic import fsync_dir, write_json_atomic
-from bevhil.rundir.layout import (EVENTS_FILE, META_FILE, TIMING_FILE, TRACE_FILE, part_name)
+from bevhil.rundir.layout import EVENTS_FILE, META_FILE, TIMING_FILE, TRACE_FILE, part_name
 
 __all__ = ["RunFiles", "error_info", "recording_section"]
 
@@ -296,7 +296,6 @@ class _Mf4Sink(_Sink):
         except OSError as exc:
             self._buf.clear()
             self._buf_frames = 0
-            self.spooled_error = True
             self.fail(exc, "spooling")
             return
         self._buf.clear()
@@ -309,11 +308,8 @@ class _Mf4Sink(_Sink):
             os.close(self.fd)
         except OSError:
             pass
-        if self.error is not None:
-            self.lost = self.received - self.written
-            return
         t0 = time.monotonic()
-        try:
+        try:  # also after a spool error: what the spool holds still goes into the MF4
             from bevhil.rundir.mf4 import mf4_from_spool
 
             res = mf4_from_spool(self.part, self.path, trace_columns=self.trace_columns)
@@ -362,6 +358,7 @@ class RunFiles:
         self.timing_rows = 0
         self.clock: tuple[float, float] | None = None
         self.errors: list[dict] = []
+        self.own_events = 0
         self.flush()
 
     # ---- records ----
@@ -429,15 +426,19 @@ class RunFiles:
 
     # ---- events and errors ----
     def event(self, level: str, message: str, **extra) -> None:
+        """An event of the writer's own (counted apart from the loop's)."""
         ev = {"t": time.time(), "level": level, "source": "writer", "message": message}
         ev.update(extra)
+        self.own_events += 1
         self.events.add_event(ev)
 
     def _file_failed(self, sink: _Sink) -> None:
         err = sink.error
         self.errors.append(err)
+        unit = {"frames": "frames", "trace": "rows", "timing": "rows"}.get(sink.stream,
+                                                                             "lines")
         text = (f"{error_text(err)} while {err.get('while', 'writing')}: this file stops "
-                f"after {sink.written} {sink.stream} records; the other files go on")
+                f"after {sink.written} {unit}; the other files go on")
         self._say_error(text)
         if sink is not self.events:
             self.event("ERROR", text, errno=err["errno"], code=err["code"], file=err["file"])
@@ -460,7 +461,9 @@ class RunFiles:
 
     def stats(self) -> dict:
         return {"frames": self.frames, "trace_rows": self.trace_rows,
-                "timing_rows": self.timing_rows, "events": self.events.received,
+                "timing_rows": self.timing_rows,
+                "events": self.events.received - self.own_events,
+                "own_events": self.own_events,
                 "clock": self.clock,
                 "files": {s.name: s.stats() for s in self.sinks()},
                 "errors": list(self.errors)}
@@ -507,12 +510,16 @@ def recording_section(start: dict, loop: dict | None, writer: dict | None, *, st
         s = streams[st]
         written = None if w is None else w["written"]
         offered = s["offered"] if s["offered"] is not None else s["received"]
+        if st == "events" and offered is not None:
+            offered += writer.get("own_events") or 0  # the writer's own events
         entry = {"stream": st, "offered": offered, "dropped_in_loop": s["dropped_in_loop"],
                  "not_delivered": s["not_delivered"],
                  "received": None if w is None else w["received"], "written": written,
                  "lost_in_file": None if w is None else w["lost"] + w["pending"],
                  "missing": None if written is None or offered is None else offered - written,
                  "error": None if w is None else w["error"]}
+        if w is not None and w.get("counted_on_disk"):
+            entry["counted_on_disk"] = True
         if w is not None and "spooled" in w:
             entry.update(spooled=w["spooled"], spool=w["spool"],
                          trace_rows=w["trace_rows"], trace_written=w["trace_written"],
@@ -534,9 +541,9 @@ def recording_section(start: dict, loop: dict | None, writer: dict | None, *, st
         "can_logs": can_logs,
         "frames_logged": first["written"] if first else None,
         "dropped_frames": missing(can_logs[0]) if can_logs else None,
-        "trace_rows": streams["trace"]["offered"],
+        "trace_rows": _known(streams["trace"]),
         "trace_dropped_rows": missing(TRACE_FILE),
-        "timing_rows": streams["timing"]["offered"],
+        "timing_rows": _known(streams["timing"]),
         "timing_dropped_rows": missing(TIMING_FILE),
         "dropped_rows": (missing(TRACE_FILE) or 0) + (missing(TIMING_FILE) or 0),
         "streams": streams,
@@ -550,6 +557,11 @@ def recording_section(start: dict, loop: dict | None, writer: dict | None, *, st
     if extra:
         out.update(extra)
     return out
+
+
+def _known(stream: dict):
+    """Rows offered by the loop, or (its counts unknown) received by the writer."""
+    return stream["offered"] if stream["offered"] is not None else stream["received"]
 
 
 def say(line: str, stream=None) -> None:  # pragma: no cover - helper for the process
