@@ -295,14 +295,12 @@ _pending = pytest.mark.xfail(reason="issue 22: needs the fix in src/bevhil/cli/r
                              strict=False)
 
 
-@_pending
 def test_run_fifo_out_of_range(capsys):
     assert one_line(capsys, *RUN, "--duration", "0.1", "--fifo", "120") == (
         "error: --fifo: expected a SCHED_FIFO priority from 1 to 99 (0: normal scheduling), "
         "but got 120")
 
 
-@_pending
 def test_run_cpu_not_available(capsys):
     cpus = sorted(os.sched_getaffinity(0))
     bad = max(cpus) + 5

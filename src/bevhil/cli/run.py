@@ -80,6 +80,16 @@ def _check_args(args) -> None:
     r = args.rate_hz
     if r is not None and not (math.isfinite(r) and 100.0 <= r <= 10000.0):
         raise ConfigError(f"--rate-hz: expected a loop rate from 100 to 10000 Hz, but got {r:g}")
+    if args.fifo is not None and not 0 <= args.fifo <= 99:
+        raise ConfigError(f"--fifo: expected a SCHED_FIFO priority from 1 to 99 (0: normal "
+                          f"scheduling), but got {args.fifo}")
+    import os
+
+    avail = sorted(os.sched_getaffinity(0))
+    for c in args.cpu or ():
+        if c not in avail:
+            raise ConfigError(f"--cpu {c}: expected a CPU this process may run on "
+                              f"({', '.join(map(str, avail))}), but got {c}")
     given = [f for f, v in (("--record", args.record), ("--record-in", args.record_in),
                             ("--no-record", args.no_record or None)) if v is not None]
     if len(given) > 1:
@@ -217,9 +227,17 @@ def run(args) -> int:
             from bevhil.rundir import release_if_unused
 
             release_if_unused(run_dir)  # a start that failed before recording
+    from bevhil.cli import state_name
+
     _say(f"{res.cycles} cycles, {res.overruns} overruns, {res.skipped} skipped, "
          f"rx {res.rx_frames}, tx {res.tx_frames}; stopped: {res.stop_reason}; "
-         f"final state {res.final_state}")
+         f"final state {state_name(res.final_state)}")
+    if res.final_state == "SAFE_STATE":
+        if res.command_reasons.get("OK", 0) == 0:
+            _say("ended in SafeState: no valid command was received")
+        else:
+            _say(f"ended in SafeState: no valid command within the command timeout "
+                 f"({cfg.loop.command_timeout_s:g} s) before the end")
     if run_dir is not None:
         _say(f"run directory: {run_dir}")
     return 0
