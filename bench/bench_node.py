@@ -17,6 +17,9 @@ In one run, one phase after the other, with the same scheduling (``--fifo``, ``-
    on bus ``bms``, two socket pairs);
 3. the **python-can path** at 1 kHz on python-can's ``virtual`` bus, the ECU a thread of
    this process (SCHED_FIFO ``--fifo`` - 10), quiet and under the same flood (a thread);
+   then the same two phases on the code of ``--old-rev`` (default 05140e8, the loop before
+   the plant node, extracted with ``git archive``; a child process with ``PYTHONPATH`` on
+   it; that code has no per-cycle CPU hook, so only its wall compute time; ``--skip-old``);
 4. hilspy's Rust periodic sender (``Channel.every``, PyPI ``hilspy``) sending BatteryStatus
    every 10 ms over UDP on 127.0.0.1 from its own process (SCHED_FIFO ``--fifo``,
    inherited by its sender thread), received here with ``SO_TIMESTAMPNS``: the period
@@ -25,25 +28,33 @@ In one run, one phase after the other, with the same scheduling (``--fifo``, ``-
 5. cyclictest at 10 kHz (``-i 100``) and the raw path at 10 kHz (``loop.rate_hz`` 10000,
    ``loop.spin_s`` ``--spin-10k``, default 50 us): quiet, flood, two-bus;
 6. ``bevhil demo`` once (30 s, python-can virtual bus, normal scheduling, as ``make demo``):
-   its overruns from meta.json and its BatteryStatus count and period std from report.json
-   (``--skip-demo``);
+   its overruns from meta.json and its BatteryStatus count and period std from report.json,
+   then the same with the ``--old-rev`` code (``--skip-demo``);
 7. instructions per cycle under valgrind's callgrind (``--skip-callgrind``): the driver
    bench/node_callgrind_driver.py builds a ``HilLoop`` on an in-memory bus under a manual
    clock and runs ``--callgrind-cycles`` cycles with a MotorCommand every 10 cycles, once
-   with this tree's code and once with the code of ``--old-rev`` (default 05140e8, the loop
-   before the plant node; extracted with ``git archive`` into the temporary folder), each
-   also with 0 cycles: instructions per cycle = (total(N) - total(0)) / N. Both code
-   snapshots are warmed (numba cache) outside valgrind first.
+   with this tree's code (a copy of src/, so that edits meanwhile cannot change it) and once
+   with the code of ``--old-rev``, each
+   also with 0 and 2N cycles: instructions per cycle = (I(N) - I(0)) / N, and the marginal
+   (I(2N) - I(N)) / N, which also leaves out ``run()``'s one-off set-up. Both snapshots are
+   compiled for ``NUMBA_CPU_NAME=generic`` (valgrind's CPU has no AVX-512, and numba's
+   cache is keyed by CPU name and features) and warmed outside valgrind first;
+   ``PYTHONHASHSEED=0``, ``OPENBLAS_NUM_THREADS=1`` (callgrind counts every thread). The
+   same driver with ``--raw`` (this tree only: the old code has no raw path) counts the
+   raw path's instructions per cycle, on the wall clock under the catch-up policy.
 
 Per phase: **cycle CPU** (the loop thread's CPU time per cycle, CLOCK_THREAD_CPUTIME_ID,
 from the wake-up to the end of the cycle's work: ``HilLoop.cycle_cpu``) p50/p99/p99.9/max,
 the wall-clock compute time of timing.bin beside it, wake lateness p99, overruns against
 cyclictest's floor of the same rate, the host's steal time (/proc/stat) during the phase;
 on the raw path also the Python shell's work between 10 ms chunks (not part of any cycle);
-per status message at the peer: received / expected, period mean/std/min/max.
+per status message at the peer: received / expected, period mean/std/min/max, the std
+after the first second, and a robust std (1.4826 x the median absolute deviation: the
+typical jitter, without the machine's rare multi-millisecond stalls).
 
 Usage: ``.venv/bin/python bench/bench_node.py [--seconds 20] [--fifo 80] [--cpu 1]
-[--flood 5000] [--skip-callgrind] [--skip-demo]`` (``--fifo 0`` for normal scheduling;
+[--flood 5000] [--spin-1k S] [--spin-10k S] [--skip-callgrind] [--skip-demo] [--skip-10k]
+[--skip-old]`` (``--fifo 0`` for normal scheduling;
 the default is 80 as root, else 0). Numbers go into docs/performance.md by hand.
 """
 
@@ -73,20 +84,17 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 sys.path.insert(0, str(HERE))
 
-from bench_loop import Flood, _gil_sharer_priority, cyclictest, pct, steal_s  # noqa: E402
-from node_two_bus import write_two_bus_mapping  # noqa: E402
+from bench_loop import Flood, _gil_sharer_priority, cyclictest, pct, steal_s
+from node_two_bus import write_two_bus_mapping
 
-from bevhil.canio.codec import Codec  # noqa: E402
-from bevhil.canio.dbcpath import resolve_dbc_path  # noqa: E402
-from bevhil.config import Config  # noqa: E402
-from bevhil.config.load import with_overrides  # noqa: E402
-from bevhil.node.mapping import load_mapping  # noqa: E402
-from bevhil.node.tables import M_BUS  # noqa: E402
-from bevhil.rt import rawio  # noqa: E402
-from bevhil.rt.loop import HilLoop  # noqa: E402
-from bevhil.rt.realtime import RealtimeRequest, set_thread_fifo  # noqa: E402
-from bevhil.rt.recorder import Recorder  # noqa: E402
-from bevhil.rt.timing import TC, read_timing  # noqa: E402
+from bevhil.canio.codec import Codec
+from bevhil.canio.dbcpath import resolve_dbc_path
+from bevhil.config import Config
+from bevhil.config.load import with_overrides
+from bevhil.rt.loop import HilLoop
+from bevhil.rt.realtime import RealtimeRequest
+from bevhil.rt.recorder import Recorder
+from bevhil.rt.timing import TC, read_timing
 
 SO_TIMESTAMPNS = 35
 SCM_TIMESTAMPNS = 35
@@ -116,6 +124,8 @@ def run_raw_peer(spec: dict) -> None:
     SO_TIMESTAMPNS stamp of each record (AF_UNIX stamps a record when the sender queues it,
     so these are the plant's send instants, not this process's wake-ups). Writes
     {"rx": {"bus:id": [stamps]}, "commands": n, "flood": n} to ``out``."""
+    from bevhil.rt import rawio
+
     socks = [socket.socket(fileno=fd) for fd in spec["fds"]]
     for s in socks:
         s.setblocking(False)
@@ -250,17 +260,33 @@ def _realtime(prio: int, cpu: int | None) -> RealtimeRequest:
 
 
 def _status_table(loop: HilLoop, rx: dict, deadlines: int) -> list[dict]:
-    """Per tx message: received at the peer vs expected from the schedule, period stats."""
-    t = loop.tables
+    """Per tx message: received at the peer vs expected from the schedule, period stats.
+
+    Code before the plant node has no ``loop.tables``: its statuses (bus 0) are taken from
+    the DBC's cycle times, the phase unknown (expected = deadlines / period, rounded)."""
     rows = []
-    for name, fid, every, phase in t.schedule():
-        m = t.index(name)
-        bus = int(t.msg[m, M_BUS])
-        expected = max(0, (deadlines - phase + every - 1) // every)
+    if hasattr(loop, "tables"):
+        from bevhil.node.tables import M_BUS
+
+        t = loop.tables
+        sched = [(name, fid, every, phase, int(t.msg[t.index(name), M_BUS]), t.bus_names)
+                 for name, fid, every, phase in t.schedule()]
+    else:
+        import cantools
+
+        db = cantools.database.load_file(str(bevhil_dbc()))
+        sched = [(m.name, m.frame_id, round(m.cycle_time * 1e-3 * loop.rate_hz), None, 0,
+                  ("main",)) for m in db.messages if m.senders == ["PLANT"] and m.cycle_time]
+    for name, fid, every, phase, bus, bus_names in sched:
+        expected = (round(deadlines / every) if phase is None else
+                    max(0, (deadlines - phase + every - 1) // every))
         stamps = np.array([s for s in rx.get(f"{bus}:{fid}", []) if math.isfinite(s)])
         d = np.diff(stamps) * 1e3 if stamps.size > 1 else np.zeros(0)
-        rows.append({"name": name, "bus": t.bus_names[bus], "every_ms": every * t.period_s * 1e3,
-                     "got": int(len(rx.get(f"{bus}:{fid}", []))), "expected": expected,
+        steady = np.diff(stamps[stamps >= stamps[0] + 1.0]) * 1e3 if stamps.size > 1 else d
+        mad = (1.4826 * float(np.median(np.abs(d - np.median(d)))) if d.size else math.nan)
+        rows.append({"std_steady": float(steady.std()) if steady.size else math.nan, "mad": mad,
+                     "name": name, "bus": bus_names[bus], "every_ms": every * 1e3 / loop.rate_hz,
+                     "got": len(rx.get(f"{bus}:{fid}", [])), "expected": expected,
                      "mean": float(d.mean()) if d.size else math.nan,
                      "std": float(d.std()) if d.size else math.nan,
                      "min": float(d.min()) if d.size else math.nan,
@@ -271,8 +297,13 @@ def _status_table(loop: HilLoop, rx: dict, deadlines: int) -> list[dict]:
 def _finish_phase(tag, loop, res, run_dir, steal, rx, extra) -> dict:
     _, d = read_timing(run_dir / "timing.bin")
     deadlines = res.last_cycle + 1
-    out = {"tag": tag, "rate": loop.rate_hz, "res": res,
-           "cpu": np.array(loop.cycle_cpu) * 1e6,
+    cpu = np.array(loop.cycle_cpu or [], dtype=float) * 1e6
+    nrx = d[:, TC["rx"]][:cpu.size]
+    fit = (np.polyfit(nrx, cpu[:nrx.size], 1) if nrx.size > 10 and np.ptp(nrx) > 0
+           else [math.nan, math.nan])
+    out = {"tag": tag, "rate": loop.rate_hz, "res": res, "cpu": cpu,
+           "per_rx_us": float(fit[0]), "first_late_ms": float(d[0, TC["late_s"]] * 1e3),
+           "first_gap": int(d[1, TC["cycle"]] - d[0, TC["cycle"]]) if len(d) > 1 else 0,
            "comp": d[:, TC["compute_s"]] * 1e6, "late": d[:, TC["late_s"]] * 1e6,
            "deadlines": deadlines, "miss_pct": 100.0 * res.overruns / max(1, deadlines),
            "steal_s": steal, "status": _status_table(loop, rx, deadlines),
@@ -283,6 +314,9 @@ def _finish_phase(tag, loop, res, run_dir, steal, rx, extra) -> dict:
 
 def run_raw(tag, rate, seconds, prio, cpu, flood, two_bus, workdir: Path, spin_s) -> dict:
     """One raw-path phase (see the module docstring)."""
+    from bevhil.node.mapping import load_mapping
+    from bevhil.rt import rawio
+
     cfg = with_overrides(Config(), loop={"rate_hz": rate, "spin_s": spin_s})
     run_dir = workdir / tag.replace(" ", "-")
     pairs = [socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)]
@@ -364,6 +398,50 @@ def run_pycan(tag, rate, seconds, prio, cpu, flood, workdir: Path) -> dict:
                           "spin_s": cfg.loop.spin_s})
 
 
+def run_pycan_child(spec: dict) -> None:
+    """``--role pycan``: :func:`run_pycan` in this process (``PYTHONPATH`` picks the code),
+    the phase's figures as JSON to ``spec["out"]``."""
+    import bevhil
+
+    p = run_pycan(spec["tag"], spec["rate"], spec["seconds"], spec["prio"], spec["cpu"],
+                  spec["flood"], Path(spec["workdir"]))
+    res = p.pop("res")
+    keys = ("cycles", "overruns", "skipped", "rx_frames", "rx_other", "tx_frames", "tx_errors",
+            "command_reasons", "final_state", "realtime")
+    p["res"] = {k: getattr(res, k) for k in keys}
+    for k in ("cpu", "comp", "late"):
+        p[k] = p[k].tolist()
+    p["bevhil"] = bevhil.__file__
+    Path(spec["out"]).write_text(json.dumps(p))
+
+
+def run_pycan_code(tag, src: Path, rate, seconds, prio, cpu, flood, workdir: Path) -> dict:
+    """:func:`run_pycan` on the code at *src* (another bevhil), in a child process."""
+    from types import SimpleNamespace
+
+    out = workdir / f"{tag.replace(' ', '-')}.json"
+    spec = {"tag": tag, "rate": rate, "seconds": seconds, "prio": prio, "cpu": cpu,
+            "flood": flood, "workdir": str(workdir), "out": str(out)}
+    env = dict(os.environ, PYTHONPATH=str(src))
+    subprocess.run([sys.executable, __file__, "--role", "pycan", "--spec", json.dumps(spec)],
+                   env=env, check=True, timeout=seconds * 5 + 600)
+    p = json.loads(out.read_text())
+    p["res"] = SimpleNamespace(**p["res"])
+    for k in ("cpu", "comp", "late"):
+        p[k] = np.array(p[k], dtype=float)
+    return p
+
+
+def extract_rev(rev: str, folder: Path) -> Path:
+    """The ``src`` folder of commit *rev*, extracted with ``git archive`` (read-only on the
+    repository; files keep the commit's time, so numba's cache stays valid across runs)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    arch = subprocess.run(["git", "-C", str(ROOT), "archive", "--format=tar", rev, "src"],
+                          capture_output=True, check=True).stdout
+    subprocess.run(["tar", "-x", "-C", str(folder)], input=arch, check=True)
+    return folder / "src"
+
+
 def run_hilspy_sender(port: int, seconds: float, prio: int, dbc: str) -> None:
     """``--role hilspy``: BatteryStatus every 10 ms from hilspy's Rust thread, to UDP port."""
     os.environ.pop("OTEL_EXPORTER_OTLP_ENDPOINT", None)  # no telemetry export, ever
@@ -409,7 +487,7 @@ def run_hilspy(seconds: float, prio: int, cpu: int | None) -> dict:
         if not checked and stamps:
             for tid in os.listdir(f"/proc/{proc.pid}/task"):
                 try:
-                    comm = open(f"/proc/{proc.pid}/task/{tid}/comm").read().strip()
+                    comm = Path(f"/proc/{proc.pid}/task/{tid}/comm").read_text().strip()
                     pol = os.sched_getscheduler(int(tid))
                     policies[comm] = policies.get(comm, set()) | {
                         "FIFO" if pol == os.SCHED_FIFO else "OTHER" if pol == os.SCHED_OTHER else str(pol)}
@@ -418,7 +496,7 @@ def run_hilspy(seconds: float, prio: int, cpu: int | None) -> dict:
             checked = True
         try:
             _, anc, _, _ = rsock.recvmsg(256, socket.CMSG_SPACE(16))
-        except (TimeoutError, socket.timeout):
+        except TimeoutError:
             continue
         for lvl, typ, data in anc:
             if lvl == socket.SOL_SOCKET and typ == SCM_TIMESTAMPNS:
@@ -428,8 +506,12 @@ def run_hilspy(seconds: float, prio: int, cpu: int | None) -> dict:
     out = proc.stdout.read().strip().splitlines()
     info = json.loads(out[-1]) if out else {}
     rsock.close()
-    d = np.diff(np.array(stamps)) * 1e3
-    return {"got": len(stamps), "sent": info.get("sent"), "version": info.get("version"),
+    st = np.array(stamps)
+    d = np.diff(st) * 1e3
+    steady = np.diff(st[st >= st[0] + 1.0]) * 1e3 if st.size > 1 else d
+    mad = 1.4826 * float(np.median(np.abs(d - np.median(d)))) if d.size else math.nan
+    return {"got": len(stamps), "std_steady": float(steady.std()) if steady.size else math.nan,
+            "mad": mad, "sent": info.get("sent"), "version": info.get("version"),
             "mean": float(d.mean()) if d.size else math.nan,
             "std": float(d.std()) if d.size else math.nan,
             "min": float(d.min()) if d.size else math.nan,
@@ -437,14 +519,16 @@ def run_hilspy(seconds: float, prio: int, cpu: int | None) -> dict:
             "threads": {k: sorted(v) for k, v in policies.items()}}
 
 
-def run_demo(workdir: Path) -> dict:
+def run_demo(workdir: Path, src: Path | None = None, name: str = "demo") -> dict:
+    """``bevhil demo`` once (``src``: another bevhil's code through ``PYTHONPATH``)."""
     exe = ROOT / ".venv" / "bin" / "bevhil"
-    out_dir = workdir / "demo"
+    out_dir = workdir / name
+    env = dict(os.environ, PYTHONPATH=str(src)) if src is not None else None
     st0 = steal_s()
     r = subprocess.run([str(exe), "demo", "--out", str(out_dir)], capture_output=True,
-                       text=True, timeout=600, cwd=workdir)
+                       text=True, timeout=900, cwd=workdir, env=env, check=False)
     steal = steal_s() - st0
-    m = re.search(r"^run directory: (.+)$", r.stdout, re.M)
+    m = re.search(r"^run directory: (.+)$", r.stdout, re.MULTILINE)
     if m is None:
         return {"error": f"bevhil demo exited {r.returncode}: {(r.stderr or r.stdout)[-300:]}"}
     run_dir = Path(m.group(1))
@@ -455,6 +539,10 @@ def run_demo(workdir: Path) -> dict:
            "scheduler": meta.get("realtime", {}).get("scheduler")}
     try:
         rep = json.loads((run_dir / "report.json").read_text())
+        sched = {e["message"]: e for e in meta.get("loop_settings", {}).get("tx_schedule", [])}
+        e = sched.get("BatteryStatus", {"every_cycles": 10, "phase": 0})
+        out["battery_expected"] = max(0, (out["deadlines"] - e["phase"] + e["every_cycles"] - 1)
+                                      // e["every_cycles"])
         for msg in rep["messages"]:
             if msg["name"] == "BatteryStatus":
                 out["battery"] = {"count": msg["count"], "std_ms": msg["period"]["std_s"] * 1e3,
@@ -470,7 +558,7 @@ def run_demo(workdir: Path) -> dict:
 
 def _callgrind_total(path: Path) -> int:
     for line in path.read_text(errors="replace").splitlines():
-        if line.startswith("summary:") or line.startswith("totals:"):
+        if line.startswith(("summary:", "totals:")):
             return int(line.split()[1])
     raise RuntimeError(f"{path}: no summary line")
 
@@ -484,31 +572,32 @@ def run_callgrind(workdir: Path, cycles: int, old_rev: str) -> dict:
     new = workdir / "cg-new"
     shutil.copytree(ROOT / "src", new / "src", ignore=shutil.ignore_patterns("__pycache__", "*.egg-info"))
     snaps["new"] = new / "src"
-    old = workdir / "cg-old"
-    old.mkdir()
-    arch = subprocess.run(["git", "-C", str(ROOT), "archive", "--format=tar", old_rev, "src"],
-                          capture_output=True, check=True).stdout
-    subprocess.run(["tar", "-x", "-C", str(old)], input=arch, check=True)
-    snaps["old"] = old / "src"
+    snaps["old"] = extract_rev(old_rev, workdir / "cg-old")
     driver = HERE / "node_callgrind_driver.py"
     dbc = ROOT / "dbc" / "bevhil.dbc"
     out = {"cycles": cycles, "old_rev": old_rev}
-    for name, src in snaps.items():
-        env = dict(os.environ, PYTHONPATH=str(src), PYTHONHASHSEED="0")
-        base = [sys.executable, str(driver), "--dbc", str(dbc)]
+    variants = [("old", snaps["old"], []), ("new", snaps["new"], []),
+                ("new-raw", snaps["new"], ["--raw"])]
+    for name, src, flags in variants:
+        # numba's cache is keyed by CPU name and features, and valgrind's CPU has no AVX-512:
+        # both snapshots are compiled for the generic x86-64 CPU, outside valgrind first
+        env = dict(os.environ, PYTHONPATH=str(src), PYTHONHASHSEED="0", NUMBA_CPU_NAME="generic",
+                   OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
+        base = [sys.executable, str(driver), "--dbc", str(dbc), *flags]
         w = subprocess.run(base + ["--cycles", "50"], env=env, capture_output=True, text=True,
-                           timeout=1800)  # warms (or fills) the numba cache of that code
+                           timeout=1800, check=False)  # warms (or fills) numba's cache
         if w.returncode != 0:
             out[name] = {"error": f"driver failed: {w.stderr[-400:]}"}
             continue
         totals = {}
         info = {}
-        for n in (0, cycles):
+        for n in (0, cycles, 2 * cycles):
             f = workdir / f"callgrind.{name}.{n}.out"
             t0 = time.monotonic()
             r = subprocess.run([vg, "--tool=callgrind", f"--callgrind-out-file={f}",
                                 "--dump-instr=no", *base, "--cycles", str(n)],
-                               env=env, capture_output=True, text=True, timeout=3600)
+                               env=env, capture_output=True, text=True, timeout=3600,
+                               check=False)
             if r.returncode != 0:
                 out[name] = {"error": f"valgrind exited {r.returncode}: {r.stderr[-400:]}"}
                 break
@@ -516,9 +605,9 @@ def run_callgrind(workdir: Path, cycles: int, old_rev: str) -> dict:
             info[n] = {"wall_s": time.monotonic() - t0,
                        "driver": json.loads(r.stdout.strip().splitlines()[-1])}
         else:
-            out[name] = {"total0": totals[0], "totalN": totals[cycles],
-                         "per_cycle": (totals[cycles] - totals[0]) / cycles, "info": info,
-                         "bevhil": info[cycles]["driver"].get("bevhil")}
+            out[name] = {"totals": totals, "info": info,
+                         "per_cycle": (totals[cycles] - totals[0]) / cycles,
+                         "marginal": (totals[2 * cycles] - totals[cycles]) / cycles}
     return out
 
 
@@ -530,7 +619,7 @@ def _fmt(v, spec="9.1f"):
 
 
 def print_phases(phases: list[dict], floors: dict) -> None:
-    print(f"{'phase':<26}{'cycle CPU us: p50':>18}{'p99':>8}{'p99.9':>8}{'max':>8}"
+    print(f"{'phase':<30}{'cycle CPU us: p50':>18}{'p99':>8}{'p99.9':>8}{'max':>8}"
           f"{'| wall p50':>11}{'p99':>8}{'max':>8}{'| late p99':>11}"
           f"{'| overruns':>11}{'%':>8}{'floor %':>9}{'steal s':>9}{'  target p99':>13}")
     for p in phases:
@@ -541,7 +630,8 @@ def print_phases(phases: list[dict], floors: dict) -> None:
         fpct = 100.0 * fl["n_late"] / fl["n"] if fl.get("n") else math.nan
         tgt = p.get("target")
         verdict = "" if tgt is None else (f"<= {tgt:g}: " + ("met" if c99 <= tgt else "MISSED"))
-        print(f"{p['tag']:<26}{c50:18.1f}{c99:8.1f}{c999:8.1f}{p['cpu'].max():8.1f}"
+        cmax = p["cpu"].max() if p["cpu"].size else math.nan
+        print(f"{p['tag']:<30}{c50:18.1f}{c99:8.1f}{c999:8.1f}{cmax:8.1f}"
               f"{w50:11.1f}{w99:8.1f}{p['comp'].max():8.0f}{l99:11.1f}"
               f"{p['res'].overruns:11d}{p['miss_pct']:8.3f}{fpct:9.3f}{p['steal_s']:9.2f}"
               f"  {verdict}")
@@ -560,6 +650,10 @@ def print_phases(phases: list[dict], floors: dict) -> None:
             w99 = pct(p["shell_wall"], (99,))[0]
             extra = (f"; shell between {p['chunk']}-cycle chunks: CPU p50 {s50:.0f} us, p99 "
                      f"{s99:.0f} us, wall p99 {w99:.0f} us, max {p['shell_wall'].max():.0f} us")
+        if math.isfinite(p["per_rx_us"]):
+            extra += f"; cycle CPU per received frame {p['per_rx_us']:.2f} us (linear fit)"
+        extra += (f"; first cycle woke {p['first_late_ms']:.2f} ms late, next row is "
+                  f"{p['first_gap']} deadlines later")
         print(f"{p['tag']}: {res.cycles} cycles of {p['deadlines']} deadlines, skipped "
               f"{res.skipped}; rx {res.rx_frames} (other ids {res.rx_other}); tx {res.tx_frames}, "
               f"tx errors {res.tx_errors}; commands OK {res.command_reasons.get('OK', 0)} of "
@@ -572,25 +666,28 @@ def print_phases(phases: list[dict], floors: dict) -> None:
 
 def print_status(phases: list[dict], hil: dict) -> None:
     print("status frames at the peer (received / expected; period ms from the peer's stamps)")
-    print(f"{'phase':<26}{'message':<16}{'bus':<6}{'got':>7}{'/ exp':>8}{'mean':>9}{'std':>9}"
-          f"{'min':>9}{'max':>9}")
+    print(f"{'phase':<30}{'message':<16}{'bus':<6}{'got':>7}{'/ exp':>8}{'mean':>9}{'std':>9}"
+          f"{'min':>9}{'max':>9}{'std >1 s':>10}{'MAD std':>9}")
     for p in phases:
         for r in p["status"]:
-            print(f"{p['tag']:<26}{r['name']:<16}{r['bus']:<6}{r['got']:7d}{r['expected']:8d}"
+            print(f"{p['tag']:<30}{r['name']:<16}{r['bus']:<6}{r['got']:7d}{r['expected']:8d}"
                   f"{_fmt(r['mean'], '9.3f')}{_fmt(r['std'], '9.3f')}{_fmt(r['min'], '9.3f')}"
-                  f"{_fmt(r['max'], '9.3f')}")
+                  f"{_fmt(r['max'], '9.3f')}{_fmt(r['std_steady'], '10.3f')}{_fmt(r['mad'], '9.3f')}")
     print()
     print("10 ms period std at the receiver, same run:")
     for p in phases:
         bs = [r for r in p["status"] if r["name"] in ("BatteryStatus", "MotorStatus")]
-        print(f"  bevhil {p['tag']:<24}" + ", ".join(
-            f"{r['name']} {r['std'] * 1e3:.1f} us (max {r['max']:.3f} ms)" for r in bs))
+        print(f"  bevhil {p['tag']:<30}" + ", ".join(
+            f"{r['name']} {r['std'] * 1e3:.1f} us (after the first second {r['std_steady'] * 1e3:.1f}"
+            f" us, 1.4826 MAD {r['mad'] * 1e3:.1f} us; max {r['max']:.3f} ms)" for r in bs))
     if "error" in hil:
         print(f"  hilspy: skipped: {hil['error']}")
     else:
         print(f"  hilspy {hil['version']} Channel.every(0.01) over UDP 127.0.0.1 "
               f"(SO_TIMESTAMPNS): {hil['got']} of {hil['sent']} sent, period mean "
-              f"{hil['mean']:.4f} ms, std {hil['std'] * 1e3:.1f} us, min {hil['min']:.3f}, max "
+              f"{hil['mean']:.4f} ms, std {hil['std'] * 1e3:.1f} us (after the first second "
+              f"{hil['std_steady'] * 1e3:.1f} us, 1.4826 MAD {hil['mad'] * 1e3:.1f} us), min "
+              f"{hil['min']:.3f}, max "
               f"{hil['max']:.3f} ms; threads {hil['threads']}; steal {hil['steal_s']:.2f} s")
     print()
 
@@ -602,23 +699,31 @@ def main() -> None:
                     help="SCHED_FIFO priority of the loop (0: normal); peers run 10 below")
     ap.add_argument("--cpu", type=int, default=None, help="pin the loop (and cyclictest)")
     ap.add_argument("--flood", type=float, default=5000.0, help="frames/s of other ids")
+    ap.add_argument("--spin-1k", type=float, default=None,
+                    help="loop.spin_s of the raw phases at 1 kHz (default: the config's)")
     ap.add_argument("--spin-10k", type=float, default=5e-5, help="loop.spin_s at 10 kHz")
     ap.add_argument("--callgrind-cycles", type=int, default=2000)
     ap.add_argument("--old-rev", default="05140e8", help="the code before the plant node")
     ap.add_argument("--skip-callgrind", action="store_true")
     ap.add_argument("--skip-demo", action="store_true")
     ap.add_argument("--skip-10k", action="store_true")
-    ap.add_argument("--role", choices=("raw-peer", "hilspy"), help=argparse.SUPPRESS)
+    ap.add_argument("--skip-old", action="store_true",
+                    help="no python-can phases and demo on the --old-rev code")
+    ap.add_argument("--role", choices=("raw-peer", "hilspy", "pycan"), help=argparse.SUPPRESS)
     ap.add_argument("--spec", help=argparse.SUPPRESS)
     ap.add_argument("--port", type=int, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.role == "raw-peer":
         run_raw_peer(json.loads(args.spec))
         return
+    if args.role == "pycan":
+        run_pycan_child(json.loads(args.spec))
+        return
     if args.role == "hilspy":
         run_hilspy_sender(args.port, args.seconds, args.fifo, str(bevhil_dbc()))
         return
-    cpu_model = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo")
+    cpu_model = next((ln.split(":", 1)[1].strip()
+                      for ln in Path("/proc/cpuinfo").read_text().splitlines()
                       if ln.startswith("model name")), "?")
     print(f"machine: {os.uname().release}, {os.cpu_count()} CPUs ({cpu_model}), load "
           f"{os.getloadavg()[0]:.2f}; {args.seconds:g} s per phase; SCHED_FIFO "
@@ -635,7 +740,7 @@ def main() -> None:
 
         def floor(rate):
             st0 = steal_s()
-            ct = cyclictest(s, int(round(1e6 / rate)), prio, cpu)
+            ct = cyclictest(s, round(1e6 / rate), prio, cpu)
             ct["steal_s"] = steal_s() - st0
             floors[rate] = ct
             print(f"[{time.monotonic() - t_start:6.0f} s] cyclictest {rate:g} Hz done", flush=True)
@@ -647,7 +752,7 @@ def main() -> None:
             print(f"[{time.monotonic() - t_start:6.0f} s] {p['tag']} done", flush=True)
 
         floor(1000.0)
-        spin = Config().loop.spin_s
+        spin = Config().loop.spin_s if args.spin_1k is None else args.spin_1k
         phase(run_raw, "raw 1k", 1000.0, s, prio, cpu, 0.0, False, wd, spin, target=20.0)
         phase(run_raw, "raw 1k flood", 1000.0, s, prio, cpu, args.flood, False, wd, spin,
               target=30.0)
@@ -655,6 +760,12 @@ def main() -> None:
               target=40.0)
         phase(run_pycan, "python-can 1k", 1000.0, s, prio, cpu, 0.0, wd, target=100.0)
         phase(run_pycan, "python-can 1k flood", 1000.0, s, prio, cpu, args.flood, wd)
+        old_src = None
+        if not args.skip_old:
+            old_src = extract_rev(args.old_rev, wd / "old")
+            tag = f"python-can 1k {args.old_rev}"
+            phase(run_pycan_code, tag, old_src, 1000.0, s, prio, cpu, 0.0, wd)
+            phase(run_pycan_code, f"{tag} flood", old_src, 1000.0, s, prio, cpu, args.flood, wd)
         hil = run_hilspy(s, prio, cpu)
         print(f"[{time.monotonic() - t_start:6.0f} s] hilspy done", flush=True)
         if not args.skip_10k:
@@ -666,9 +777,14 @@ def main() -> None:
             phase(run_raw, "raw 10k two-bus (20 msg)", 10000.0, s, prio, cpu, 0.0, True, wd, sp,
                   target=40.0)
         demo = {"error": "skipped (--skip-demo)"}
+        demo_old = {"error": "skipped (--skip-demo or --skip-old)"}
         if not args.skip_demo:
             demo = run_demo(wd)
             print(f"[{time.monotonic() - t_start:6.0f} s] demo done", flush=True)
+            if old_src is not None:
+                demo_old = run_demo(wd, old_src, "demo-old")
+                print(f"[{time.monotonic() - t_start:6.0f} s] demo ({args.old_rev}) done",
+                      flush=True)
         cg = {"error": "skipped (--skip-callgrind)"}
         if not args.skip_callgrind:
             cg = run_callgrind(wd, args.callgrind_cycles, args.old_rev)
@@ -686,32 +802,38 @@ def main() -> None:
     print()
     print_phases(phases, floors)
     print_status(phases, hil)
-    if "error" in demo:
-        print(f"bevhil demo: {demo['error']}")
-    else:
-        b = demo.get("battery", {})
-        print(f"bevhil demo (30 s, python-can virtual, {demo['scheduler']}): overruns "
-              f"{demo['overruns']} of {demo['deadlines']} deadlines "
-              f"({100.0 * demo['overruns'] / max(1, demo['deadlines']):.3f} %), skipped "
-              f"{demo['skipped']}; compute p99 {demo.get('compute_p99_us', math.nan):.0f} us; "
-              f"BatteryStatus {b.get('count')} of {demo['deadlines'] // 10} expected, period "
+    for label, dm in (("this tree", demo), (args.old_rev, demo_old)):
+        if "error" in dm:
+            print(f"bevhil demo ({label}): {dm['error']}")
+            continue
+        b = dm.get("battery", {})
+        print(f"bevhil demo ({label}; 30 s, python-can virtual, {dm['scheduler']}): overruns "
+              f"{dm['overruns']} of {dm['deadlines']} deadlines "
+              f"({100.0 * dm['overruns'] / max(1, dm['deadlines']):.3f} %), skipped "
+              f"{dm['skipped']}; compute p99 {dm.get('compute_p99_us', math.nan):.0f} us; "
+              f"BatteryStatus {b.get('count')} of {dm.get('battery_expected')} expected, period "
               f"std {b.get('std_ms', math.nan):.3f} ms, max {b.get('max_ms', math.nan):.3f} ms; "
-              f"steal {demo['steal_s']:.2f} s")
+              f"steal {dm['steal_s']:.2f} s")
     if "error" in cg:
         print(f"callgrind: {cg['error']}")
     else:
-        for name in ("old", "new"):
+        for name in ("old", "new", "new-raw"):
             r = cg.get(name, {})
             if "error" in r:
                 print(f"callgrind {name}: {r['error']}")
                 continue
-            label = f"{cg['old_rev']} (before the node)" if name == "old" else "this tree"
-            i0, iN = r["info"][0], r["info"][cg["cycles"]]
+            label = {"old": f"{cg['old_rev']} (before the node), python-can shell",
+                     "new": "this tree, python-can shell",
+                     "new-raw": "this tree, raw path (AF_UNIX pair, catch-up, no spin)"}[name]
+            t, n = r["totals"], cg["cycles"]
+            walls = " + ".join(f"{r['info'][k]['wall_s']:.0f}" for k in sorted(t))
             print(f"callgrind {label}: {r['per_cycle']:,.0f} instructions per cycle = "
-                  f"({r['totalN']:,} - {r['total0']:,}) / {cg['cycles']}; driver "
-                  f"{iN['driver']}; valgrind wall {i0['wall_s']:.0f} s + {iN['wall_s']:.0f} s")
+                  f"(I({n}) {t[n]:,} - I(0) {t[0]:,}) / {n}; marginal (I({2 * n}) - I({n})) / {n} = "
+                  f"{r['marginal']:,.0f}; driver {r['info'][2 * n]['driver']}; valgrind wall "
+                  f"{walls} s")
         if "per_cycle" in cg.get("old", {}) and "per_cycle" in cg.get("new", {}):
-            print(f"callgrind: new / old = {cg['new']['per_cycle'] / cg['old']['per_cycle']:.3f}")
+            print(f"callgrind: new / old = {cg['new']['per_cycle'] / cg['old']['per_cycle']:.3f} "
+                  f"(marginal {cg['new']['marginal'] / cg['old']['marginal']:.3f})")
     print()
     print(f"total {time.monotonic() - t_start:.0f} s; host steal over the whole run "
           f"{steal_s() - steal_start:.2f} s; load {os.getloadavg()[0]:.2f}")

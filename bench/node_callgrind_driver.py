@@ -9,6 +9,13 @@ against any bevhil with that API (``PYTHONPATH`` picks the code: this tree, or t
 before the plant node). With ``--cycles 0`` it stops after ``HilLoop.prepare()``: the
 start-up that bench_node.py subtracts. Prints one JSON line.
 
+``--raw`` (code with the raw fast path only): the same on ``bevhil.rt.rawio`` over an
+``AF_UNIX`` seqpacket pair, on the wall clock, with ``loop.overrun_policy = "catch-up"``
+and ``loop.spin_s = 0`` (under valgrind the loop runs behind its deadlines: cycles run
+back to back, none is dropped, nothing spins, so every cycle does the same work as on a
+bench); ``on_cycle`` (called between the compiled 10-cycle chunks) drains what the plant
+sent and queues one MotorCommand per chunk: again one command every 10 cycles.
+
 Usage: ``PYTHONPATH=<src> valgrind --tool=callgrind .venv/bin/python
 bench/node_callgrind_driver.py --cycles 2000 --dbc dbc/bevhil.dbc``.
 """
@@ -54,7 +61,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cycles", type=int, default=2000)
     ap.add_argument("--dbc", required=True)
+    ap.add_argument("--raw", action="store_true", help="the raw fast path (AF_UNIX pair)")
     args = ap.parse_args()
+    if args.raw:
+        return main_raw(args)
     codec = Codec.from_file(args.dbc)
     enc = codec.encoder("MotorCommand")
     cmds = [can.Message(arbitration_id=enc.frame_id, is_extended_id=False,
@@ -79,6 +89,46 @@ def main() -> None:
         out.update(cycles=res.cycles, ok=res.command_reasons.get("OK", 0), queued=queued[0],
                    sent=bus.sent, state=res.final_state)
     bus.shutdown()
+    print(json.dumps(out))
+
+
+def main_raw(args) -> None:
+    import socket
+
+    from bevhil.config.load import with_overrides
+    from bevhil.rt import rawio
+
+    codec = Codec.from_file(args.dbc)
+    enc = codec.encoder("MotorCommand")
+    cmds = [rawio.pack_frame(enc.frame_id, enc.encode([20.0, 0.0, 1, 1, c])) for c in range(16)]
+    a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    b.setblocking(False)
+    got = [0, 0]
+
+    def on_cycle(loop):  # between chunks
+        while True:
+            try:
+                b.recv(72)
+                got[0] += 1
+            except BlockingIOError:
+                break
+        b.send(cmds[got[1] % 16])
+        got[1] += 1
+
+    cfg = with_overrides(Config(), loop={"overrun_policy": "catch-up", "spin_s": 0.0,
+                                         "command_timeout_s": 1.0})
+    loop = HilLoop(cfg, rawio.RawSocket.from_socket(a, "pair0"),
+                   duration_s=max(args.cycles, 1) / 1000.0, on_cycle=on_cycle,
+                   realtime=RealtimeRequest(freeze_gc=False, switch_interval_s=None))
+    loop.prepare()
+    out = {"bevhil": bevhil.__file__, "raw": loop.raw, "cycles": 0, "chunk": loop.raw_chunk}
+    if args.cycles > 0:
+        res = loop.run()
+        out.update(cycles=res.cycles, ok=res.command_reasons.get("OK", 0), queued=got[1],
+                   sent=res.tx_frames, read=got[0], state=res.final_state,
+                   overruns=res.overruns, skipped=res.skipped)
+    a.close()
+    b.close()
     print(json.dumps(out))
 
 

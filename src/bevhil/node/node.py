@@ -99,6 +99,10 @@ class PlantNode:
         for a, b in zip((self.s, self.n, self.ms, self.ring, self.plant.buf), saved):
             a[...] = b
         self.plant.t = t
+        # the calls the loop makes once at its start or rarely: loaded now, not on a deadline
+        scratch = self.s.copy()
+        kn.monitor_reset(scratch, self.par, 0.0)
+        kn.tx_failed(scratch, self.tables.msg, 0)
 
     def take_events(self) -> int:
         ev = int(self.s[kn.S_EVENTS])
