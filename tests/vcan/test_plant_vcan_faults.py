@@ -131,7 +131,11 @@ def test_interface_down_and_deleted_while_the_plant_runs(
     assert loop["bus_faults"] >= 2, loop
     assert len(re.findall(r"bus lost at", err)) == loop["bus_faults"], err[-3000:]
     assert len(re.findall(r"working again after", err)) == loop["bus_faults"], err[-3000:]
-    assert loop["bus_errors"].get("ENETDOWN", 0) >= 1  # the receive after `down`
+    # `down` sets ENETDOWN on the socket once: the next receive reports it, unless a send
+    # came first in that cycle (the kernel's sock_error is taken by whichever call checks
+    # it first); either way the loss is seen and the sends fail with ENETDOWN meanwhile
+    tx_down = loop["tx_errors_by_errno"].get("ENETDOWN", 0)
+    assert loop["bus_errors"].get("ENETDOWN", 0) >= 1 or tx_down >= 1
     assert loop["bus_errors"].get("ENODEV", 0) >= 1  # the receive after `del`
     tx = loop["tx_errors_by_errno"]
     assert tx.get("ENETDOWN", 0) > 0  # sends while down
