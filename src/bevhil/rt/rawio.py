@@ -112,27 +112,22 @@ EXIT_CHUNK, EXIT_STOP, EXIT_END, EXIT_RXERR, EXIT_TXERR, EXIT_EVENT, EXIT_RING =
 TRACE_RING = 256
 
 
-@intrinsic
-def _load_i32(typingctx, addr):
-    """The int32 at an address (errno)."""
-    sig = types.int32(types.uint64)
+def _loader(t):
+    """An intrinsic that loads the value of numba type *t* at an address (uint64)."""
 
-    def codegen(context, builder, signature, args):
-        ptr = builder.inttoptr(args[0], context.get_value_type(types.CPointer(types.int32)))
-        return builder.load(ptr)
+    @intrinsic
+    def load(typingctx, addr):
+        def codegen(context, builder, signature, args):
+            ptr = builder.inttoptr(args[0], context.get_value_type(types.CPointer(t)))
+            return builder.load(ptr)
 
-    return sig, codegen
+        return t(types.uint64), codegen
+
+    return load
 
 
-@intrinsic
-def _load_u64(typingctx, addr):
-    sig = types.uint64(types.uint64)
-
-    def codegen(context, builder, signature, args):
-        ptr = builder.inttoptr(args[0], context.get_value_type(types.CPointer(types.uint64)))
-        return builder.load(ptr)
-
-    return sig, codegen
+_load_i32 = _loader(types.int32)  # errno
+_load_u64 = _loader(types.uint64)
 
 
 @intrinsic
