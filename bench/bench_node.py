@@ -47,7 +47,7 @@ Per phase: **cycle CPU** (the loop thread's CPU time per cycle, CLOCK_THREAD_CPU
 from the wake-up to the end of the cycle's work: ``HilLoop.cycle_cpu``) p50/p99/p99.9/max,
 the wall-clock compute time of timing.bin beside it, wake lateness p99, overruns against
 cyclictest's floor of the same rate, the host's steal time (/proc/stat) during the phase;
-on the raw path also the Python shell's work between 10 ms chunks (not part of any cycle);
+on the raw path also the shell thread's CPU time per drained 10 ms ring set (not the loop's);
 per status message at the peer: received / expected, period mean/std/min/max, the std
 after the first second, and a robust std (1.4826 x the median absolute deviation: the
 typical jitter, without the machine's rare multi-millisecond stalls).
@@ -335,17 +335,7 @@ def run_raw(tag, rate, seconds, prio, cpu, flood, two_bus, workdir: Path, spin_s
     if not loop.raw:
         raise RuntimeError("expected HilLoop on the raw fast path")
     loop.cycle_cpu = []
-    shell_cpu: list[float] = []
-    shell_wall: list[float] = []
-    orig_after = loop._raw_after
-
-    def timed_after(code):  # the Python shell between two compiled chunks
-        c0, w0 = time.thread_time_ns(), time.perf_counter_ns()
-        orig_after(code)
-        shell_cpu.append((time.thread_time_ns() - c0) * 1e-3)
-        shell_wall.append((time.perf_counter_ns() - w0) * 1e-3)
-
-    loop._raw_after = timed_after
+    loop.shell_cpu = []  # the shell thread's CPU time per drained ring set (s)
     loop.prepare()  # compile / load the kernels before the peer starts sending
     peer = RawPeer([p[1] for p in pairs], flood, max(0, prio - 10) if prio > 10 else 0,
                    workdir / f"{tag.replace(' ', '-')}-peer.json", dbc)
@@ -360,7 +350,7 @@ def run_raw(tag, rate, seconds, prio, cpu, flood, two_bus, workdir: Path, spin_s
         for p in pairs:
             p[0].close()
     return _finish_phase(tag, loop, res, run_dir, steal, peer_res["rx"],
-                         {"shell_cpu": np.array(shell_cpu), "shell_wall": np.array(shell_wall),
+                         {"shell_cpu": np.array(loop.shell_cpu) * 1e6,
                           "chunk": loop.raw_chunk, "flood_sent": peer_res["flood"],
                           "commands": peer_res["commands"], "spin_s": spin_s})
 
@@ -647,9 +637,8 @@ def print_phases(phases: list[dict], floors: dict) -> None:
         extra = ""
         if "shell_cpu" in p and p["shell_cpu"].size:
             s50, s99 = pct(p["shell_cpu"], (50, 99))
-            w99 = pct(p["shell_wall"], (99,))[0]
-            extra = (f"; shell between {p['chunk']}-cycle chunks: CPU p50 {s50:.0f} us, p99 "
-                     f"{s99:.0f} us, wall p99 {w99:.0f} us, max {p['shell_wall'].max():.0f} us")
+            extra = (f"; shell thread per {p['chunk']}-cycle ring set: CPU p50 {s50:.0f} us, "
+                     f"p99 {s99:.0f} us, max {p['shell_cpu'].max():.0f} us")
         if math.isfinite(p["per_rx_us"]):
             extra += f"; cycle CPU per received frame {p['per_rx_us']:.2f} us (linear fit)"
         extra += (f"; first cycle woke {p['first_late_ms']:.2f} ms late, next row is "

@@ -182,15 +182,7 @@ def run_raw(logs, seconds: float, workdir: Path, tag: str) -> dict:
     rec = Recorder(workdir / f"raw-{tag}", can_log=logs, period_s=1e-3) if logs else None
     loop = HilLoop(Config(), rawio.RawSocket.from_socket(a, "pair0"), recorder=rec,
                    duration_s=seconds, realtime=RealtimeRequest(freeze_gc=True))
-    shell = []
-    orig = loop._raw_after
-
-    def timed(code):
-        c0 = time.thread_time_ns()
-        orig(code)
-        shell.append(time.thread_time_ns() - c0)
-
-    loop._raw_after = timed
+    loop.shell_cpu = []  # the shell thread's CPU time per drained ring set (s)
     loop.cycle_cpu = []
     loop.prepare()
     box: dict = {}
@@ -204,6 +196,7 @@ def run_raw(logs, seconds: float, workdir: Path, tag: str) -> dict:
     peer.wait(30)
     a.close()
     cyc = np.asarray(loop.cycle_cpu) * 1e6
+    shell = np.asarray(loop.shell_cpu) * 1e9  # ns
     per_cycle = (cyc.sum() + np.sum(shell) * 1e-3) / res.cycles
     return {"setup": tag, "cycles": res.cycles, "frames": res.rx_frames + res.tx_frames,
             "compiled_cycle_us": _stats(cyc), "shell_us_per_cycle": np.sum(shell) * 1e-3

@@ -1,8 +1,10 @@
 """``bevhil demo``: the whole product working, the README's first command.
 
-The plant (the HIL loop) and the reference ECU run in real time on the embedded default
-bus, python-can's ``virtual`` (one process, the ECU on its own thread), or, given a
-SocketCAN channel, as two processes (``bevhil run`` and the ECU here). The ECU drives the
+The plant (the HIL loop) and the reference ECU run in real time in one process on the
+embedded default, ``pair`` (the plant on its compiled raw path over an AF_UNIX pair, the
+ECU on python-can bridged to it: :class:`bevhil.testing.harness.PlantHarness`), or on
+python-can's ``virtual`` bus (the plant's Python path), or, given a SocketCAN channel, as
+two processes (``bevhil run`` and the ECU here). The ECU drives the
 scenario's cycle over CAN; the run directory ends up with the CAN log, the plant trace,
 the ECU's own view, the paper-style figure (HIL against ``bevhil simulate`` of the same
 scenario) and the timing-jitter report.
@@ -60,9 +62,32 @@ def _read_trace(path: Path) -> dict[str, np.ndarray]:
     return {n: arr[:, i] for i, n in enumerate(head)}
 
 
+#: the demo's loop priority where it may have one and the config asks for none
+DEMO_FIFO_PRIORITY = 80
+
+
+def _demo_scheduling(cfg):
+    """The config, with SCHED_FIFO :data:`DEMO_FIFO_PRIORITY` for the loop where this
+    process may have it (root, CAP_SYS_NICE shown by an RLIMIT_RTPRIO that allows it) and
+    the config leaves the loop on normal scheduling: the demo shows the loop as a bench
+    runs it. Elsewhere the config as it is, without a warning."""
+    import os
+    import resource
+
+    from bevhil.config import with_overrides
+
+    if cfg.loop.sched_fifo_priority:
+        return cfg
+    soft = resource.getrlimit(resource.RLIMIT_RTPRIO)[0]
+    allowed = os.geteuid() == 0 or soft == resource.RLIM_INFINITY or soft >= DEMO_FIFO_PRIORITY
+    if not allowed:
+        return cfg
+    return with_overrides(cfg, loop={"sched_fifo_priority": DEMO_FIFO_PRIORITY})
+
+
 def run_demo(config: str | None = None, scenario: str = "hill-up", *,
              out: str | Path | None = None, duration_s: float | None = None,
-             interface: str = "virtual", channel: str | None = None,
+             interface: str = "pair", channel: str | None = None,
              status: callable = None) -> DemoResult:
     """Run the demo; ``status(snapshot)`` is called ~5 times a second while it runs."""
     from bevhil.ecu.node import EcuNode
@@ -71,7 +96,7 @@ def run_demo(config: str | None = None, scenario: str = "hill-up", *,
     from bevhil.sim.offline import simulate
     from bevhil.testing.harness import PlantHarness
 
-    cfg = as_config(config)
+    cfg = _demo_scheduling(as_config(config))
     sc = get_scenario(scenario, cfg.terrain.grade_index)
     if duration_s is not None and not (math.isfinite(duration_s) and duration_s > 0):
         from bevhil.errors import ConfigError
@@ -82,7 +107,7 @@ def run_demo(config: str | None = None, scenario: str = "hill-up", *,
     run_dir = Path(out) if out else Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S",
                                                                   time.gmtime())
     run_dir.mkdir(parents=True, exist_ok=True)
-    two_process = interface != "virtual"
+    two_process = interface not in ("pair", "virtual")
     plant_proc = None
     harness = None
     if two_process:
@@ -108,7 +133,7 @@ def run_demo(config: str | None = None, scenario: str = "hill-up", *,
         plant_proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL)
         start_timeout = 120.0  # the plant process compiles or loads its kernels first
     else:
-        harness = PlantHarness(cfg, interface="virtual", channel=channel or "bevhil-demo",
+        harness = PlantHarness(cfg, interface=interface, channel=channel or "bevhil-demo",
                                record_dir=run_dir, scenario=scenario)
         harness.start()
         ecu_bus = harness.open_client_bus()

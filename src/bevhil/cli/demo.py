@@ -1,7 +1,9 @@
 """``bevhil demo``: plant and reference ECU on a CAN bus in real time, then the reports.
 
-Default: the paper's car on the hill-up scenario, both nodes on python-can's ``virtual``
-bus in this process. ``--interface socketcan --channel vcan0`` runs the plant as a second
+Default: the paper's car on the hill-up scenario, both nodes in this process: the plant
+on its compiled raw path over an AF_UNIX pair (interface ``pair``), the ECU on python-can
+bridged to it. ``--interface virtual`` puts the plant on python-can's virtual bus instead
+(its Python path). ``--interface socketcan --channel vcan0`` runs the plant as a second
 process (``bevhil run``). The run directory gets the CAN log, trace.csv, the ECU's view,
 fig.png (HIL against the offline simulation) and report.json/.png/.html.
 """
@@ -24,10 +26,12 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="run directory (default runs/demo-<time>)")
     p.add_argument("--duration", type=float, default=None,
                    help="cut the scenario short after this many seconds")
-    p.add_argument("-i", "--interface", default="virtual",
-                   help="python-can interface (default virtual: both nodes in this process)")
+    p.add_argument("-i", "--interface", default="pair",
+                   help="pair (default: both nodes in this process, the plant on its raw "
+                        "path), virtual, or a python-can interface")
     p.add_argument("-c", "--channel", default=None,
-                   help="channel (needed for every interface but virtual; default $CAN_CHANNEL)")
+                   help="channel (needed for every interface but pair and virtual; default "
+                        "$CAN_CHANNEL)")
     return p
 
 
@@ -66,12 +70,12 @@ def check_args(args) -> str | None:
     from bevhil.errors import ConfigError
 
     check_positive("--duration", args.duration)
-    if args.interface not in can.VALID_INTERFACES:
-        raise ConfigError(f"--interface: expected a python-can interface "
+    if args.interface != "pair" and args.interface not in can.VALID_INTERFACES:
+        raise ConfigError(f"--interface: expected pair or a python-can interface "
                           f"({', '.join(sorted(can.VALID_INTERFACES))}), but got "
                           f"{args.interface!r}")
     channel = args.channel or os.environ.get("CAN_CHANNEL") or None
-    if args.interface != "virtual" and not channel:
+    if args.interface not in ("pair", "virtual") and not channel:
         example = {"socketcan": "e.g. vcan0 or can0; ", "pcan": "e.g. PCAN_USBBUS1; "}.get(
             args.interface, "")
         raise ConfigError(f"--channel: expected a channel for --interface {args.interface} "

@@ -55,6 +55,7 @@ import math
 import os
 import platform
 import sys
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 
@@ -288,12 +289,15 @@ class HilLoop:
         self._txbuf = np.zeros(rawio.CANFD_MTU, dtype=np.uint8)
         self._ts = np.zeros(2, dtype=np.int64)
         self._ctl = np.zeros(rawio.NCTL, dtype=np.int64)
-        self._rings = rawio.new_rings(self.max_rx)
+        self._rings = rawio.new_ring_sets(self.max_rx)
+        self._hand = np.zeros((rawio.NSETS, rawio.NH), dtype=np.int64)
         self._packed = np.zeros(rawio.FRAME_RING * 84, dtype=np.uint8)
         self._chan_index = np.zeros(nb, dtype=np.int64)
 
-        #: cycles per compiled chunk: about 10 ms (the shell's supervision interval)
+        #: cycles per ring set: about 10 ms (how often the shell gets a set to drain)
         self.raw_chunk = max(1, int(round(0.01 * self.rate_hz)))
+        #: CPU time of the shell thread per drained set (s; None: not kept; benchmarks)
+        self.shell_cpu: list | None = None
 
     def _new_bus(self, new) -> None:
         self.bus = new
@@ -325,6 +329,8 @@ class HilLoop:
         if not self._stop:
             self.result.stop_reason = reason
         self._stop = True
+        if self.raw:
+            self._ctl[rawio.C_STOP] = 1  # the compiled loop looks at it every cycle
 
     @property
     def stopping(self) -> bool:
@@ -560,103 +566,195 @@ class HilLoop:
             self._row_open = True
 
     # ---- the raw fast path ----
+    # Two threads. The loop thread (started here; it inherits the real-time settings
+    # apply_realtime gave the caller) runs rawio.raw_run, which returns only for what needs
+    # Python: a stop, the end, a bus error, an event to log, full rings. The caller's thread
+    # becomes the shell: with normal scheduling (off the loop's CPUs where there are others)
+    # it drains the ring sets the loop hands over every ~10 ms into the recorder, the
+    # benchmarks' lists, systemd's watchdog and status line, and on_cycle; Python's signal
+    # handlers run there too (request_stop reaches the compiled loop through ctl).
     def _raw_call(self, ncycles: int, t0: float) -> int:
         node = self.node
         frames, fdata, fts, timing, trace = self._rings
         plant = self.plant
-        return rawio.raw_cycles(
+        return rawio.raw_run(
             node._args, self._fds, len(self.bus_list), self._hdrs, self._rxbuf, self._ctlbuf,
             self._txbuf, t0, self.period, self.sched.spin_s, self.max_rx, ncycles, self._ctl,
-            frames, fdata, fts, timing, trace, node.rx_meta, node.rx_data, node.tx_meta,
-            node.tx_data, self._ts, plant.x, plant.u, plant.y, time.time() - time.monotonic())
+            self._hand, frames, fdata, fts, timing, trace, node.rx_meta, node.rx_data,
+            node.tx_meta, node.tx_data, self._ts, plant.x, plant.u, plant.y,
+            time.time() - time.monotonic())
 
     def _raw_warm_up(self) -> None:
-        """Compile the raw chunk (or load it) without touching any state: zero cycles."""
+        """Compile the raw loop (or load it) without touching any state: zero cycles."""
         ctl = self._ctl
         ctl[rawio.C_END_K] = 0
         self._raw_call(0, 0.0)
-        rawio.pack_frames(*self._rings[:3], 0, self._chan_index, self._packed)
+        rawio.hand_over(ctl, self._hand, self._rings[3], True)
+        rawio.set_free(self._hand, 0)
+        ctl[:] = 0
+        self._hand[:] = 0
+        rawio.pack_frames(self._rings[0][0], self._rings[1][0], self._rings[2][0], 0,
+                          self._chan_index, self._packed)
 
     def _raw_run(self) -> None:
-        sched = self.sched
-        res = self.result
         ctl = self._ctl
         ctl[:] = 0
+        self._hand[:] = 0
         ctl[rawio.C_END_K] = self._end_k if math.isfinite(self._end_k) else 2**62
         ctl[rawio.C_TRACE_EVERY] = self.trace_every
-        ctl[rawio.C_POLICY_SKIP] = 1 if sched.policy == "skip" else 0
+        ctl[rawio.C_POLICY_SKIP] = 1 if self.sched.policy == "skip" else 0
+        ctl[rawio.C_STOP] = 1 if self._stop else 0
         rec = self.recorder
-        if rec is not None:
-            names = [str(getattr(b, "channel", i)) for i, b in enumerate(self.bus_list)]
-            for i, name in enumerate(names):
-                self._chan_index[i] = rec.channel_index(name)
         self._channel_names = [str(getattr(b, "channel", i)) for i, b in enumerate(self.bus_list)]
+        if rec is not None:
+            for i, name in enumerate(self._channel_names):
+                self._chan_index[i] = rec.channel_index(name)
+        self._drain_si, self._drain_seq = 0, 1
+        self._rt_exc = None
+        self._rt_done = False
+        self._rt_wake = threading.Event()
+        thread = threading.Thread(target=self._raw_loop_body, name="bevhil-loop", daemon=True)
+        thread.start()
+        if rec is not None:
+            rec.watch_thread(thread.ident)
+        self.result.realtime["loop_thread"] = thread.native_id
+        self._shell_scheduling()
+        try:
+            poll = min(0.005, max(0.0005, 0.5 * self.raw_chunk * self.period))
+            while not self._rt_done:
+                self._rt_wake.wait(poll)
+                self._rt_wake.clear()
+                self._raw_drain_ready()
+        finally:
+            ctl[rawio.C_STOP] = 1
+            thread.join()
+        if self._rt_exc is not None:
+            raise self._rt_exc
+        self._raw_drain_ready()
+        if rawio.hand_over(ctl, self._hand, self._rings[3], True):  # the last set, all rows
+            self._raw_drain_ready()
+
+    def _shell_scheduling(self) -> None:
+        """The shell thread (this one) leaves SCHED_FIFO and the loop's CPUs to the loop."""
+        rt = self.rt
+        if rt is None:
+            return
+        if rt.scheduler == "SCHED_FIFO":
+            try:
+                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            except OSError as exc:  # pragma: no cover - lowering is always allowed
+                log.warning("loop shell: normal scheduling: %s", exc)
+        if self.realtime_request.cpus:
+            try:
+                others = set(os.sched_getaffinity(0)) - set(rt.cpus)
+                if not others:
+                    others = set(range(os.cpu_count() or 1)) - set(rt.cpus)
+                if others:
+                    os.sched_setaffinity(0, others)
+                    self.result.realtime["shell_cpus"] = sorted(others)
+            except OSError as exc:
+                log.debug("loop shell: CPU affinity: %s", exc)
+
+    def _raw_loop_body(self) -> None:
+        try:
+            self._raw_loop()
+        except BaseException as exc:  # pragma: no cover - reported by run()
+            self._rt_exc = exc
+        finally:
+            self._rt_done = True
+            self._rt_wake.set()
+
+    def _raw_loop(self) -> None:
+        """The loop thread: compiled cycles; between two calls what needs it (rare)."""
+        ctl = self._ctl
+        t0 = self.sched.t0
+        res = self.result
         while True:
-            ctl[rawio.C_FRAMES] = ctl[rawio.C_TRACE] = 0
-            ctl[rawio.C_STOP] = 1 if self._stop else 0
-            code = self._raw_call(self.raw_chunk, sched.t0)
-            self._raw_after(code)
+            code = self._raw_call(self.raw_chunk, t0)
             if code == rawio.EXIT_END:
                 if not res.stop_reason:
                     res.stop_reason = "duration"
-                break
+                return
             if code == rawio.EXIT_STOP or self._stop:
-                break
-        nt = int(ctl[rawio.C_TIMING])  # the last row: no wait after it
-        if nt and self.recorder is not None:
-            self.recorder.timing.extend(self._rings[3][:nt])
-        if nt and self.cycle_cpu is not None:
-            self.cycle_cpu.extend(self._rings[3][:nt, rawio.T_CPU].tolist())
-        ctl[rawio.C_TIMING] = 0
+                return
+            if code == rawio.EXIT_RING:  # both sets full: the shell was late
+                self._rt_wake.set()
+                while not rawio.hand_over(ctl, self._hand, self._rings[3], False):
+                    time.sleep(0.0005)
+                continue
+            self._raw_exit(code)
+            ctl[rawio.C_EACH] = 1 if self.link.lost else 0
 
-    def _raw_after(self, code: int) -> None:
-        """Between chunks: the scheduler's figures, rings to the recorder, events, bus
-        faults, systemd and the status line."""
+    def _raw_exit(self, code: int) -> None:
+        """A bus error, an event, or a chunk while a bus is lost: the frames of the set being
+        filled that were not looked at yet tell which sends failed and which worked."""
         ctl = self._ctl
-        sched = self.sched
-        node = self.node
-        res = self.result
-        sched.k = int(ctl[rawio.C_K])
-        sched._next = int(ctl[rawio.C_NEXT])
-        sched.cycles = int(ctl[rawio.C_CYCLES])
-        sched.overruns = int(ctl[rawio.C_OVERRUNS])
-        sched.skipped = int(ctl[rawio.C_SKIPPED])
-        self.plant.t = node.s[kn.S_T]
-        self.state = _STATES[node.state]
-        res.rx_frames = int(ctl[rawio.C_RXFRAMES])
-        res.rx_limit_hits = int(ctl[rawio.C_LIMIT_HITS])
-        self._tx_sent = int(ctl[rawio.C_TXFRAMES])
-        frames, fdata, fts, timing, trace = self._rings
-        nf = int(ctl[rawio.C_FRAMES])
         now = self.clock.now()
+        cur = int(ctl[rawio.C_SET])
+        nf = int(ctl[rawio.C_FRAMES])
         if ctl[rawio.C_TXERR] or self.link.lost:
-            self._raw_tx_results(frames, nf, now)
-        rec = self.recorder
-        if rec is not None:
-            if nf:
-                nbytes = rawio.pack_frames(frames, fdata, fts, nf, self._chan_index, self._packed)
-                count = nf - int(np.count_nonzero((frames[:nf, rawio.FR_DIR] == 1)
-                                                  & (frames[:nf, rawio.FR_ERRNO] != 0)))
-                rec.frame_records(self._packed[:nbytes].tobytes(), count, self._channel_names)
-        nt = int(ctl[rawio.C_TIMING])
-        if nt > 1:  # the last row stays open for the next wait's overrun and skipped
-            if rec is not None:
-                rec.timing.extend(timing[:nt - 1])
-            if self.cycle_cpu is not None:
-                self.cycle_cpu.extend(timing[:nt - 1, rawio.T_CPU].tolist())
-            timing[0] = timing[nt - 1]
-            ctl[rawio.C_TIMING] = 1
-        if rec is not None:
-            ntr = int(ctl[rawio.C_TRACE])
-            if ntr:
-                rec.trace.extend(trace[:ntr])
-            rec.tick(now)
-        if node.s[kn.S_EVENTS] != 0.0:
+            self._raw_tx_results(self._rings[0][cur], int(ctl[rawio.C_TXSCAN]), nf, now)
+        ctl[rawio.C_TXSCAN] = nf
+        if self.node.s[kn.S_EVENTS] != 0.0:
             self._log_events(now)
         if code == rawio.EXIT_RXERR:
             self._raw_rx_error(int(ctl[rawio.C_ERRBUS]), int(ctl[rawio.C_ERRNO]), now)
         if self.link.lost:
             self.link.tick(now)
+        if code == rawio.EXIT_CHUNK:  # one chunk at a time while a bus is lost
+            rawio.hand_over(ctl, self._hand, self._rings[3], False)
+
+    def _raw_drain_ready(self) -> None:
+        hand = self._hand
+        while hand[self._drain_si, rawio.H_SEQ] == self._drain_seq:
+            si = self._drain_si
+            if self.shell_cpu is not None:
+                c0 = time.thread_time()
+                self._raw_drain(si)
+                self.shell_cpu.append(time.thread_time() - c0)
+            else:
+                self._raw_drain(si)
+            hand[si, rawio.H_SEQ] = 0  # the loop may fill it again
+            self._drain_si = 1 - si
+            self._drain_seq += 1
+
+    def _raw_drain(self, si: int) -> None:
+        """One handed-over set: the scheduler's figures, rings to the recorder, systemd and
+        the status line."""
+        h = self._hand[si]
+        sched = self.sched
+        node = self.node
+        res = self.result
+        sched.k = int(h[rawio.H_K])
+        sched._next = int(h[rawio.H_NEXT])
+        sched.cycles = int(h[rawio.H_CYCLES])
+        sched.overruns = int(h[rawio.H_OVERRUNS])
+        sched.skipped = int(h[rawio.H_SKIPPED])
+        self.plant.t = node.s[kn.S_T]
+        self.state = _STATES[node.state]
+        res.rx_frames = int(h[rawio.H_RXFRAMES])
+        res.rx_limit_hits = int(h[rawio.H_LIMIT_HITS])
+        self._tx_sent = int(h[rawio.H_TXFRAMES])
+        frames, fdata, fts, timing, trace = (r[si] for r in self._rings)
+        nf = int(h[rawio.H_NF])
+        now = self.clock.now()
+        rec = self.recorder
+        if rec is not None and nf:
+            nbytes = rawio.pack_frames(frames, fdata, fts, nf, self._chan_index, self._packed)
+            count = nf - int(np.count_nonzero((frames[:nf, rawio.FR_DIR] == 1)
+                                              & (frames[:nf, rawio.FR_ERRNO] != 0)))
+            rec.frame_records(self._packed[:nbytes].tobytes(), count, self._channel_names)
+        nt = int(h[rawio.H_NT])
+        if nt:
+            if rec is not None:
+                rec.timing.extend(timing[:nt])
+            if self.cycle_cpu is not None:
+                self.cycle_cpu.extend(timing[:nt, rawio.T_CPU].tolist())
+        if rec is not None:
+            ntr = int(h[rawio.H_NTR])
+            if ntr:
+                rec.trace.extend(trace[:ntr])
+            rec.tick(now)
         self._pinger.tick(now)
         st = self._status
         if st.due(now):
@@ -673,12 +771,13 @@ class HilLoop:
             name = errno_name(code)
             self.result.bus_errors[name] = self.result.bus_errors.get(name, 0) + 1
 
-    def _raw_tx_results(self, frames, nf: int, now: float) -> None:
-        """Send results of a chunk's frames, in order: failures counted, successes end a loss."""
+    def _raw_tx_results(self, frames, start: int, nf: int, now: float) -> None:
+        """Send results of frames ``[start, nf)``, in order: failures counted, successes end
+        a loss."""
         self._ctl[rawio.C_TXERR] = 0
         link = self.link
         res = self.result
-        for i in range(nf):
+        for i in range(start, nf):
             if frames[i, rawio.FR_DIR] != 1:
                 continue
             code = int(frames[i, rawio.FR_ERRNO])

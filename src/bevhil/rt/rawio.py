@@ -2,13 +2,15 @@
 
 With ``--interface socketcan`` the loop does not go through python-can: each bus is a raw
 ``AF_CAN`` socket (kernel filters for the mapped ids, CAN FD frames where the mapping has
-them, ``SO_TIMESTAMPNS`` receive timestamps) and :func:`raw_cycles` runs a chunk of cycles
-in one ``@njit(nogil=True)`` call: ``clock_nanosleep`` to the deadline minus the spin, spin
-on ``clock_gettime``, ``recvmsg`` until the queue is empty, :func:`bevhil.node.kernel.node_cycle`,
-``send`` of the due frames, the timing row. libc is called through ctypes function pointers
-(numba calls them directly). Frames and timing rows go to preallocated rings that the
-Python shell drains between chunks into the recorder; it also does everything that is rare
-(logging, systemd, bus loss and reopening).
+them, ``SO_TIMESTAMPNS`` receive timestamps) and :func:`raw_run`, one
+``@njit(nogil=True)`` call on the loop thread, runs the cycles: ``clock_nanosleep`` to the
+deadline minus the spin, spin on ``clock_gettime``, ``recvmsg`` until the queue is empty,
+:func:`bevhil.node.kernel.node_cycle`, ``send`` of the due frames, the timing row. libc is
+called directly (external symbols, :func:`_extern`). Frames, timing and trace rows go to
+two preallocated ring sets: every ~10 ms the loop hands the one it filled to the Python
+shell on another thread (an atomic release store; :func:`hand_over`), which drains it
+into the recorder while the loop fills the other. The loop returns to Python only for
+what is rare (a stop, the end, a bus error, an event to log).
 
 The same code runs on any socket that carries ``struct can_frame`` (16 bytes) /
 ``struct canfd_frame`` (72 bytes) records: the benchmark and the host tests use an
@@ -34,7 +36,7 @@ from bevhil.node import kernel as kn
 from bevhil.node.tables import FL_BRS, FL_ERR, FL_EXT, FL_FD, FL_RTR
 from bevhil.sim.trace import NCOL, fill_trace_row
 
-__all__ = ["RawSocket", "raw_cycles", "FRAME_RING", "TIMING_COLS"]
+__all__ = ["RawSocket", "raw_run", "hand_over", "new_ring_sets", "FRAME_RING", "TIMING_COLS"]
 
 def _extern(name: str, restype, *argtypes):
     """An intrinsic that calls the C function *name* of this process (libc) directly.
@@ -96,20 +98,27 @@ CAN_MTU = 16
 CANFD_MTU = 72
 
 # frame ring rows: timestamp (s) | then int64 columns | data
-FRAME_RING = 4096
+FRAME_RING = 8192
 FR_DIR, FR_BUS, FR_ID, FR_FLAGS, FR_LEN, FR_ERRNO = range(6)
 FRC = 6
 # timing ring rows (float64): the timing.bin columns, then the thread CPU time of the cycle
-TIMING_RING = 1024
+TIMING_RING = 2048
 TIMING_COLS = 10
 T_CPU = 9
 # control / status words (int64 ctl[...])
 (C_STOP, C_K, C_NEXT, C_CYCLES, C_OVERRUNS, C_SKIPPED, C_FRAMES, C_TIMING, C_TRACE,
  C_EXIT, C_ERRNO, C_ERRBUS, C_RXFRAMES, C_TXFRAMES, C_LIMIT_HITS, C_END_K, C_TRACE_K,
- C_TRACE_EVERY, C_POLICY_SKIP, C_TXERR) = range(20)
-NCTL = 20
+ C_TRACE_EVERY, C_POLICY_SKIP, C_TXERR, C_SET, C_SEQ, C_EACH, C_TXSCAN) = range(24)
+NCTL = 24
 EXIT_CHUNK, EXIT_STOP, EXIT_END, EXIT_RXERR, EXIT_TXERR, EXIT_EVENT, EXIT_RING = range(7)
-TRACE_RING = 256
+TRACE_RING = 512
+# the two ring sets: while the loop fills one, the shell drains the other (hand[set, H_*]:
+# H_SEQ 0 = free, else the hand-over's sequence number; the rest is what the set holds and
+# the loop's counters when it was handed over)
+NSETS = 2
+(H_SEQ, H_NF, H_NT, H_NTR, H_K, H_NEXT, H_CYCLES, H_OVERRUNS, H_SKIPPED, H_RXFRAMES,
+ H_LIMIT_HITS, H_TXFRAMES) = range(12)
+NH = 12
 
 
 def _loader(t):
@@ -142,6 +151,31 @@ def _store_u64(typingctx, addr, value):
     return sig, codegen
 
 
+@intrinsic
+def _load_acquire_i64(typingctx, addr):
+    """An atomic load (acquire) of the int64 at *addr*: what the other thread released."""
+
+    def codegen(context, builder, signature, args):
+        ptr = builder.inttoptr(args[0], context.get_value_type(types.CPointer(types.int64)))
+        return builder.load_atomic(ptr, "acquire", 8)
+
+    return types.int64(types.uint64), codegen
+
+
+@intrinsic
+def _store_release_i64(typingctx, addr, value):
+    """An atomic store (release) of int64 *value* at *addr*: every store before it is
+    visible to a thread that sees this one."""
+    sig = types.void(types.uint64, types.int64)
+
+    def codegen(context, builder, signature, args):
+        ptr = builder.inttoptr(args[0], context.get_value_type(types.CPointer(types.int64)))
+        builder.store_atomic(args[1], ptr, "release", 8)
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
 # offset of msg_controllen in struct msghdr (x86-64 / arm64 Linux)
 _CONTROLLEN = 40
 _CTLBUF = 64
@@ -165,32 +199,95 @@ def _last_errno():
 
 
 @njit(nogil=True)
-def raw_cycles(node_args, fds, nfds, hdr_addr, rxbuf, ctl_buf, txbuf, t0, period, spin,
-               max_rx, ncycles, ctl, frames, fdata, fts, timing, trace, rx_meta, rx_data,
-               tx_meta, tx_data, ts, plant_x, plant_u, plant_y, rt_offset):
-    """Run up to *ncycles* cycles on raw sockets; returns the exit reason (``EXIT_*``).
+def set_free(hand, si):
+    """Whether ring set *si* is free (its last hand-over was drained)."""
+    return _load_acquire_i64(np.uint64(hand.ctypes.data + (si * NH + H_SEQ) * 8)) == 0
+
+
+@njit(nogil=True)
+def hand_over(ctl, hand, timing2, final):
+    """Hand the set being filled (``ctl[C_SET]``) to the shell and go on in the other one;
+    False (nothing changed) while the other set is not drained yet.
+
+    The last timing row stays open for the next wait's overrun and skipped columns: it moves
+    to row 0 of the next set, unless *final* (the run is over).
+    """
+    cur = ctl[C_SET]
+    other = 1 - cur
+    if not set_free(hand, other):
+        return False
+    nt = ctl[C_TIMING]
+    keep = 1 if nt > 0 and not final else 0
+    hand[cur, H_NF] = ctl[C_FRAMES]
+    hand[cur, H_NT] = nt - keep
+    hand[cur, H_NTR] = ctl[C_TRACE]
+    hand[cur, H_K] = ctl[C_K]
+    hand[cur, H_NEXT] = ctl[C_NEXT]
+    hand[cur, H_CYCLES] = ctl[C_CYCLES]
+    hand[cur, H_OVERRUNS] = ctl[C_OVERRUNS]
+    hand[cur, H_SKIPPED] = ctl[C_SKIPPED]
+    hand[cur, H_RXFRAMES] = ctl[C_RXFRAMES]
+    hand[cur, H_LIMIT_HITS] = ctl[C_LIMIT_HITS]
+    hand[cur, H_TXFRAMES] = ctl[C_TXFRAMES]
+    if keep:
+        for c in range(TIMING_COLS):
+            timing2[other, 0, c] = timing2[cur, nt - 1, c]
+    ctl[C_TIMING] = keep
+    ctl[C_FRAMES] = 0
+    ctl[C_TRACE] = 0
+    ctl[C_TXSCAN] = 0
+    ctl[C_SEQ] += 1
+    _store_release_i64(np.uint64(hand.ctypes.data + (cur * NH + H_SEQ) * 8), ctl[C_SEQ])
+    ctl[C_SET] = other
+    return True
+
+
+@njit(nogil=True)
+def raw_run(node_args, fds, nfds, hdr_addr, rxbuf, ctl_buf, txbuf, t0, period, spin,
+            max_rx, chunk, ctl, hand, frames2, fdata2, fts2, timing2, trace2, rx_meta, rx_data,
+            tx_meta, tx_data, ts, plant_x, plant_u, plant_y, rt_offset):
+    """Cycles on raw sockets until something needs the Python shell; returns the exit
+    reason (``EXIT_*``).
 
     *node_args* is the tuple of the node's fixed kernel arguments; *fds* the bus sockets
     (bus index order); *hdr_addr[i]* the address of bus i's prebuilt ``struct msghdr``
     whose iovec points at ``rxbuf[i]`` (72 bytes) and whose control buffer at
-    ``ctl_buf[i]``; *ctl* the control words (``C_*``); the rings: *frames*/*fdata*/*fts*
-    (every frame received and sent; timestamps on the wall clock: the kernel's receive
-    stamp, else ``now + rt_offset``), *timing* (one row per cycle), *trace* (plant rows).
+    ``ctl_buf[i]``; *ctl* the control words (``C_*``). The rings come in two sets (leading
+    axis): *frames2*/*fdata2*/*fts2* (every frame received and sent; timestamps on the wall
+    clock: the kernel's receive stamp, else ``now + rt_offset``), *timing2* (one row per
+    cycle), *trace2* (plant rows). Every *chunk* cycles the set being filled goes to the
+    shell (:func:`hand_over`), which drains it from another thread while this fills the
+    other; while the other is not drained yet this one fills on, and ``EXIT_RING`` comes
+    only when it is full. With ``ctl[C_EACH]`` set every chunk returns ``EXIT_CHUNK`` (the
+    shell looks at each chunk while a bus is lost).
     """
     (msg, bind, bindf, enum, muxv, reserved, e2e_rows, par, s, n, ms, ring, vals, out, buf,
      init) = node_args
+    cur = ctl[C_SET]
+    frames, fdata, fts, timing, trace = frames2[cur], fdata2[cur], fts2[cur], timing2[cur], trace2[cur]
     nf = frames.shape[0]
     ntm = timing.shape[0]
     ntr = trace.shape[0]
     skip_policy = ctl[C_POLICY_SKIP] != 0
-    for _ in range(ncycles):
+    done = 0
+    while True:
         if ctl[C_STOP] != 0:
             return EXIT_STOP
         k = ctl[C_NEXT]
         if k >= ctl[C_END_K]:
             return EXIT_END
-        if ctl[C_FRAMES] + max_rx + 256 > nf or ctl[C_TIMING] + 2 > ntm or ctl[C_TRACE] + 2 > ntr:
-            return EXIT_RING
+        full = ctl[C_FRAMES] + max_rx + 256 > nf or ctl[C_TIMING] + 2 > ntm or ctl[C_TRACE] + 2 > ntr
+        if done >= chunk or full:
+            if ctl[C_EACH] != 0 and not full:
+                return EXIT_CHUNK
+            if hand_over(ctl, hand, timing2, False):
+                cur = ctl[C_SET]
+                frames, fdata, fts, timing, trace = (frames2[cur], fdata2[cur], fts2[cur],
+                                                     timing2[cur], trace2[cur])
+                done = 0
+            elif full:
+                return EXIT_RING
+        done += 1
         # ---- wait for the deadline (absolute; bevhil.rt.schedule's rules) ----
         due = t0 + k * period
         now = _now(ts)
@@ -371,7 +468,13 @@ def raw_cycles(node_args, fds, nfds, hdr_addr, rxbuf, ctl_buf, txbuf, t0, period
             return exit_code
         if s[kn.S_EVENTS] != 0.0:
             return EXIT_EVENT
-    return EXIT_CHUNK
+
+
+def new_ring_sets(max_rx: int):
+    """(frames, fdata, fts, timing, trace) ring arrays, two sets each (leading axis)."""
+    return (np.zeros((NSETS, FRAME_RING, FRC), dtype=np.int64),
+            np.zeros((NSETS, FRAME_RING, 64), dtype=np.uint8), np.zeros((NSETS, FRAME_RING)),
+            np.zeros((NSETS, TIMING_RING, TIMING_COLS)), np.zeros((NSETS, TRACE_RING, NCOL)))
 
 
 # ---------------------------------------------------------------- the sockets (Python)
@@ -493,12 +596,6 @@ def unpack_frame(rec: bytes) -> tuple[int, bool, bool, bytes]:
     ext = bool(cid & CAN_EFF_FLAG)
     fid = cid & (CAN_EFF_MASK if ext else 0x7FF)
     return fid, ext, len(rec) == CANFD_MTU, rec[8:8 + ln]
-
-
-def new_rings(max_rx: int):
-    """(frames, fdata, fts, timing, trace) ring arrays."""
-    return (np.zeros((FRAME_RING, FRC), dtype=np.int64), np.zeros((FRAME_RING, 64), dtype=np.uint8),
-            np.zeros(FRAME_RING), np.zeros((TIMING_RING, TIMING_COLS)), np.zeros((TRACE_RING, NCOL)))
 
 
 

@@ -141,10 +141,10 @@ class _EventHandler(logging.Handler):
     def __init__(self, rec: Recorder, thread_id: int):
         super().__init__(logging.INFO)
         self.rec = rec
-        self.thread_id = thread_id
+        self.thread_ids = {thread_id}
 
     def emit(self, record: logging.LogRecord) -> None:
-        if record.thread != self.thread_id and record.name != __name__:
+        if record.thread not in self.thread_ids and record.name != __name__:
             return
         try:
             self.rec._add_event(record.levelname, record.name, record.getMessage(),
@@ -308,6 +308,12 @@ class Recorder:
         logging.getLogger("bevhil").addHandler(self._handler)
         if self.link_latest:
             point_latest(self.dir)
+
+    def watch_thread(self, ident: int) -> None:
+        """Also take the log records of thread *ident* as events (the raw path's loop
+        thread; :mod:`bevhil.rt.loop`)."""
+        if self._handler is not None:
+            self._handler.thread_ids.add(ident)
 
     def write_meta(self, extra: dict | None = None) -> None:
         """Update meta.json (atomically: temporary file, fsync, rename)."""

@@ -27,6 +27,8 @@ import numpy as np
 import math
 
 from bevhil.canio.bus import BusSettings, open_bus, resolve_bus_settings
+from bevhil.canio.seqpacket import SeqpacketBus, socket_pair
+from bevhil.rt.rawio import RawSocket
 from bevhil.canio.dbc import load_dbc
 from bevhil.config import Config, as_config, with_overrides
 from bevhil.errors import BevhilError
@@ -40,6 +42,9 @@ log = logging.getLogger(__name__)
 __all__ = ["PlantHarness", "HarnessError"]
 
 _channel_ids = itertools.count()
+#: the interface name of the in-process pair: the plant on the compiled raw path
+#: (:mod:`bevhil.rt.rawio`) over an AF_UNIX pair, bridged to a virtual channel
+PAIR = "pair"
 _RAD_S_PER_RPM = 2.0 * math.pi / 60.0
 
 
@@ -53,7 +58,8 @@ class PlantHarness:
     ``config``: a :class:`Config`, a TOML path, or None (the paper's car). PlantControl is
     enabled on the harness's plant (``control.plant_control_enabled``) so tests can set grade
     and SOC. ``interface``/``channel``: ``virtual`` with a unique channel by default;
-    ``socketcan``/``vcan0`` for vcan. ``record_dir``: where the run directory goes (a
+    ``pair`` (the plant on the compiled raw path over an in-process AF_UNIX pair, the
+    clients on a virtual channel bridged to it); ``socketcan``/``vcan0`` for vcan. ``record_dir``: where the run directory goes (a
     temporary folder by default). ``scenario``: a road (terrain) for the plant, e.g.
     ``"hill-up"``. ``mapping``: a :class:`~bevhil.node.mapping.Mapping` (default: the
     config's).
@@ -67,11 +73,14 @@ class PlantHarness:
         cfg = as_config(config)
         self.cfg = with_overrides(cfg, control={"plant_control_enabled": True})
         if channel is None:
-            channel = f"bevhil-test-{_channel_ids.__next__()}" if interface == "virtual" \
+            channel = f"bevhil-test-{_channel_ids.__next__()}" if interface in ("virtual", PAIR) \
                 else "vcan0"
+        #: "pair": the plant on the compiled raw path over an AF_UNIX pair; the test's and
+        #: every client bus are python-can virtual buses on *channel*, bridged to the pair
+        self.pair = interface == PAIR
         self.settings: BusSettings = resolve_bus_settings(
-            {"interface": interface, "channel": channel}, self.cfg.bus, environ={},
-            file_config={})
+            {"interface": "virtual" if self.pair else interface, "channel": channel},
+            self.cfg.bus, environ={}, file_config={})
         self._tmp = None
         if record_dir is None:
             self._tmp = tempfile.TemporaryDirectory(prefix="bevhil-run-")
@@ -101,6 +110,8 @@ class PlantHarness:
         self._plant_bus = None
         self._thread: threading.Thread | None = None
         self._notifier: can.Notifier | None = None
+        self._bridge: list[can.Notifier] = []
+        self._bridge_buses: list = []
         self._error: BaseException | None = None
 
     # ---- lifecycle ----
@@ -117,7 +128,10 @@ class PlantHarness:
         tables = build_tables(self.mapping, 1.0 / rate)
         main = tables.bus_names[0]
         fd = tables.bus_has_fd(main)
-        self._plant_bus = open_bus(self.settings, filters=tables.rx_filters(main), fd=fd)
+        if self.pair:
+            self._plant_bus = self._open_pair()
+        else:
+            self._plant_bus = open_bus(self.settings, filters=tables.rx_filters(main), fd=fd)
         self.bus = open_bus(self.settings, filters=self._client_filters(), fd=fd)
         self._notifier = can.Notifier(self.bus, [self._on_frame], timeout=0.05)
         recorder = Recorder(self.run_dir, can_log=self.can_log, period_s=1.0 / rate,
@@ -151,10 +165,13 @@ class PlantHarness:
         if self._notifier is not None:
             self._notifier.stop()
             self._notifier = None
-        for b in (self.bus, self._plant_bus):
+        for n in self._bridge:
+            n.stop()
+        for b in (self.bus, self._plant_bus, *self._bridge_buses):
             if b is not None:
                 b.shutdown()
         self.bus = self._plant_bus = None
+        self._bridge, self._bridge_buses = [], []
         if self._error is not None:
             raise HarnessError(f"plant loop: expected a clean run, but it failed with "
                                f"{type(self._error).__name__}: {self._error}") from self._error
@@ -171,6 +188,19 @@ class PlantHarness:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+    def _open_pair(self):
+        """The plant's end of an AF_UNIX pair (raw path) and the bridge of the other end to
+        the virtual channel: frames the plant sends reach every client bus, and what a
+        client sends reaches the plant."""
+        a, b = socket_pair()
+        name = self.settings.channel
+        peer = SeqpacketBus(b, name)
+        tap = can.Bus(interface="virtual", channel=name)
+        self._bridge_buses = [peer, tap]
+        self._bridge = [can.Notifier(peer, [tap.send], timeout=0.05),
+                        can.Notifier(tap, [peer.send], timeout=0.05)]
+        return RawSocket.from_socket(a, name)
 
     def open_client_bus(self) -> can.BusABC:
         """Another bus handle on the plant's channel (for an ECU of your own: each handle
