@@ -53,7 +53,7 @@ after the first second, and a robust std (1.4826 x the median absolute deviation
 typical jitter, without the machine's rare multi-millisecond stalls).
 
 Usage: ``.venv/bin/python bench/bench_node.py [--seconds 20] [--fifo 80] [--cpu 1]
-[--flood 5000] [--spin-1k S] [--spin-10k S] [--skip-callgrind] [--skip-demo] [--skip-10k]
+[--flood 5000] [--spin-1k S] [--spin-10k S] [--spin-pycan S] [--skip-callgrind] [--skip-demo] [--skip-10k]
 [--skip-old]`` (``--fifo 0`` for normal scheduling;
 the default is 80 as root, else 0). Numbers go into docs/performance.md by hand.
 """
@@ -312,7 +312,8 @@ def _finish_phase(tag, loop, res, run_dir, steal, rx, extra) -> dict:
     return out
 
 
-def run_raw(tag, rate, seconds, prio, cpu, flood, two_bus, workdir: Path, spin_s) -> dict:
+def run_raw(tag, rate, seconds, prio, cpu, flood, two_bus, workdir: Path, spin_s,
+            warm=True) -> dict:
     """One raw-path phase (see the module docstring)."""
     from bevhil.node.mapping import load_mapping
     from bevhil.rt import rawio
@@ -336,6 +337,7 @@ def run_raw(tag, rate, seconds, prio, cpu, flood, two_bus, workdir: Path, spin_s
         raise RuntimeError("expected HilLoop on the raw fast path")
     loop.cycle_cpu = []
     loop.shell_cpu = []  # the shell thread's CPU time per drained ring set (s)
+    loop.raw_warm = warm and spin_s > 0.0  # the dry plant step in the spin window
     loop.prepare()  # compile / load the kernels before the peer starts sending
     peer = RawPeer([p[1] for p in pairs], flood, max(0, prio - 10) if prio > 10 else 0,
                    workdir / f"{tag.replace(' ', '-')}-peer.json", dbc)
@@ -355,8 +357,12 @@ def run_raw(tag, rate, seconds, prio, cpu, flood, two_bus, workdir: Path, spin_s
                           "commands": peer_res["commands"], "spin_s": spin_s})
 
 
-def run_pycan(tag, rate, seconds, prio, cpu, flood, workdir: Path) -> dict:
-    cfg = with_overrides(Config(), loop={"rate_hz": rate})
+def run_pycan(tag, rate, seconds, prio, cpu, flood, workdir: Path, spin_s=None,
+              warm=True) -> dict:
+    loop_cfg = {"rate_hz": rate}
+    if spin_s is not None:
+        loop_cfg["spin_s"] = spin_s
+    cfg = with_overrides(Config(), loop=loop_cfg)
     codec = Codec.from_file(bevhil_dbc())
     channel = f"bench-node-{uuid.uuid4().hex}"
     bus = can.Bus(interface="virtual", channel=channel)
@@ -366,6 +372,8 @@ def run_pycan(tag, rate, seconds, prio, cpu, flood, workdir: Path) -> dict:
     rec = Recorder(run_dir, can_log="can.blf", period_s=1.0 / rate)
     loop = HilLoop(cfg, bus, codec=codec, recorder=rec, duration_s=seconds,
                    realtime=_realtime(prio, cpu))
+    if not warm:
+        loop.sched.warm = None  # no dry plant step in the spin window
     loop.cycle_cpu = []
     loop.prepare()
     ecu.start()
@@ -688,6 +696,8 @@ def main() -> None:
                     help="SCHED_FIFO priority of the loop (0: normal); peers run 10 below")
     ap.add_argument("--cpu", type=int, default=None, help="pin the loop (and cyclictest)")
     ap.add_argument("--flood", type=float, default=5000.0, help="frames/s of other ids")
+    ap.add_argument("--spin-pycan", type=float, default=None,
+                    help="also a python-can 1 kHz phase with this loop.spin_s")
     ap.add_argument("--spin-1k", type=float, default=None,
                     help="loop.spin_s of the raw phases at 1 kHz (default: the config's)")
     ap.add_argument("--spin-10k", type=float, default=5e-5, help="loop.spin_s at 10 kHz")
@@ -743,11 +753,17 @@ def main() -> None:
         floor(1000.0)
         spin = Config().loop.spin_s if args.spin_1k is None else args.spin_1k
         phase(run_raw, "raw 1k", 1000.0, s, prio, cpu, 0.0, False, wd, spin, target=20.0)
+        phase(run_raw, "raw 1k, no warm-up", 1000.0, s, prio, cpu, 0.0, False, wd, spin, False)
         phase(run_raw, "raw 1k flood", 1000.0, s, prio, cpu, args.flood, False, wd, spin,
               target=30.0)
         phase(run_raw, "raw 1k two-bus (20 msg)", 1000.0, s, prio, cpu, 0.0, True, wd, spin,
               target=40.0)
         phase(run_pycan, "python-can 1k", 1000.0, s, prio, cpu, 0.0, wd, target=100.0)
+        phase(run_pycan, "python-can 1k, no warm-up", 1000.0, s, prio, cpu, 0.0, wd, None,
+              False)
+        if args.spin_pycan is not None:
+            phase(run_pycan, f"python-can 1k spin {args.spin_pycan * 1e3:g} ms", 1000.0, s,
+                  prio, cpu, 0.0, wd, args.spin_pycan, target=100.0)
         phase(run_pycan, "python-can 1k flood", 1000.0, s, prio, cpu, args.flood, wd)
         old_src = None
         if not args.skip_old:

@@ -654,6 +654,15 @@ def node_cycle(msg, bind, bindf, enum, muxv, reserved, e2e_rows, par, s, n, ms, 
     return ntx
 
 
+@njit(nogil=True)
+def warm(s, par, buf, scratch):
+    """A dry plant step on *scratch* (a copy of *buf*, the result thrown away): the code
+    and data of the next cycle in the caches before its deadline (the raw path calls it in
+    the spin window). Changes nothing of the node's state."""
+    scratch[:] = buf
+    plant_step_packed(s[S_T], par[P_STEP], int(par[P_NSUB]), int(par[P_NGRADE]), scratch)
+
+
 @njit
 def tx_failed(s, msg, m):
     """A frame of message *m* could not be sent: its latched flags go out with the next."""

@@ -72,6 +72,7 @@ class PlantNode:
         self.rx_data = np.zeros((MAX_RX, MAX_DATA), dtype=np.uint8)
         self.tx_meta = np.zeros((MAX_TX, kn.RC), dtype=np.int64)
         self.tx_data = np.zeros((MAX_TX, MAX_DATA), dtype=np.uint8)
+        self._scratch = np.zeros_like(plant.buf)
         t = tables
         # the kernel's fixed arguments, in its order (one tuple: a cycle unpacks it once)
         self._args = (t.msg, t.bind, t.bindf, t.enum, t.muxv, t.reserved, t.e2e, par, self.s,
@@ -84,6 +85,11 @@ class PlantNode:
                             late, overran, self.tx_meta, self.tx_data)
         self.plant.t = self.s[kn.S_T]
         return ntx
+
+    def warm_caches(self) -> None:
+        """A dry plant step on a scratch copy (:func:`bevhil.node.kernel.warm`): the
+        cycle's code and data in the caches before a deadline. Changes no state."""
+        kn.warm(self.s, self.par, self.plant.buf, self._scratch)
 
     def reset_monitor(self, now: float) -> None:
         kn.monitor_reset(self.s, self.par, now)
@@ -103,6 +109,7 @@ class PlantNode:
         scratch = self.s.copy()
         kn.monitor_reset(scratch, self.par, 0.0)
         kn.tx_failed(scratch, self.tables.msg, 0)
+        self.warm_caches()
 
     def take_events(self) -> int:
         ev = int(self.s[kn.S_EVENTS])

@@ -243,6 +243,8 @@ class HilLoop:
                               max_catchup_steps=MAX_CATCHUP_STEPS, status_window_cycles=w)
         self.monitor = _MonitorView(self.node, float(self.node.par[kn.P_TIMEOUT]))
         self.sched = Scheduler(self.clock, self.period, lp.spin_s, lp.overrun_policy)
+        if lp.spin_s > 0.0:  # a dry plant step in the spin window: warm caches at the deadline
+            self.sched.warm = self.node.warm_caches
         self.max_rx = self.node.max_rx
         cmd = self.mapping.command
         self.cmd_id = cmd.frame_id
@@ -291,6 +293,10 @@ class HilLoop:
         self._ctl = np.zeros(rawio.NCTL, dtype=np.int64)
         self._rings = rawio.new_ring_sets(self.max_rx)
         self._hand = np.zeros((rawio.NSETS, rawio.NH), dtype=np.int64)
+        self._scratch = np.zeros_like(self.plant.buf)
+        #: a dry plant step in the spin window before each deadline (warm caches;
+        #: bevhil.node.kernel.warm); only where there is a spin window
+        self.raw_warm = self.sched.spin_s > 0.0
         self._packed = np.zeros(rawio.FRAME_RING * 84, dtype=np.uint8)
         self._chan_index = np.zeros(nb, dtype=np.int64)
 
@@ -582,7 +588,7 @@ class HilLoop:
             self._txbuf, t0, self.period, self.sched.spin_s, self.max_rx, ncycles, self._ctl,
             self._hand, frames, fdata, fts, timing, trace, node.rx_meta, node.rx_data,
             node.tx_meta, node.tx_data, self._ts, plant.x, plant.u, plant.y,
-            time.time() - time.monotonic())
+            time.time() - time.monotonic(), self._scratch)
 
     def _raw_warm_up(self) -> None:
         """Compile the raw loop (or load it) without touching any state: zero cycles."""
@@ -604,6 +610,7 @@ class HilLoop:
         ctl[rawio.C_TRACE_EVERY] = self.trace_every
         ctl[rawio.C_POLICY_SKIP] = 1 if self.sched.policy == "skip" else 0
         ctl[rawio.C_STOP] = 1 if self._stop else 0
+        ctl[rawio.C_WARM] = 1 if self.raw_warm else 0
         rec = self.recorder
         self._channel_names = [str(getattr(b, "channel", i)) for i, b in enumerate(self.bus_list)]
         if rec is not None:

@@ -108,8 +108,8 @@ T_CPU = 9
 # control / status words (int64 ctl[...])
 (C_STOP, C_K, C_NEXT, C_CYCLES, C_OVERRUNS, C_SKIPPED, C_FRAMES, C_TIMING, C_TRACE,
  C_EXIT, C_ERRNO, C_ERRBUS, C_RXFRAMES, C_TXFRAMES, C_LIMIT_HITS, C_END_K, C_TRACE_K,
- C_TRACE_EVERY, C_POLICY_SKIP, C_TXERR, C_SET, C_SEQ, C_EACH, C_TXSCAN) = range(24)
-NCTL = 24
+ C_TRACE_EVERY, C_POLICY_SKIP, C_TXERR, C_SET, C_SEQ, C_EACH, C_TXSCAN, C_WARM) = range(25)
+NCTL = 25
 EXIT_CHUNK, EXIT_STOP, EXIT_END, EXIT_RXERR, EXIT_TXERR, EXIT_EVENT, EXIT_RING = range(7)
 TRACE_RING = 512
 # the two ring sets: while the loop fills one, the shell drains the other (hand[set, H_*]:
@@ -245,7 +245,7 @@ def hand_over(ctl, hand, timing2, final):
 @njit(nogil=True)
 def raw_run(node_args, fds, nfds, hdr_addr, rxbuf, ctl_buf, txbuf, t0, period, spin,
             max_rx, chunk, ctl, hand, frames2, fdata2, fts2, timing2, trace2, rx_meta, rx_data,
-            tx_meta, tx_data, ts, plant_x, plant_u, plant_y, rt_offset):
+            tx_meta, tx_data, ts, plant_x, plant_u, plant_y, rt_offset, scratch):
     """Cycles on raw sockets until something needs the Python shell; returns the exit
     reason (``EXIT_*``).
 
@@ -259,7 +259,9 @@ def raw_run(node_args, fds, nfds, hdr_addr, rxbuf, ctl_buf, txbuf, t0, period, s
     shell (:func:`hand_over`), which drains it from another thread while this fills the
     other; while the other is not drained yet this one fills on, and ``EXIT_RING`` comes
     only when it is full. With ``ctl[C_EACH]`` set every chunk returns ``EXIT_CHUNK`` (the
-    shell looks at each chunk while a bus is lost).
+    shell looks at each chunk while a bus is lost). With ``ctl[C_WARM]`` set the wait does
+    a dry plant step on *scratch* (:func:`bevhil.node.kernel.warm`) when it wakes for the
+    spin, so the cycle after a long sleep does not start with cold caches.
     """
     (msg, bind, bindf, enum, muxv, reserved, e2e_rows, par, s, n, ms, ring, vals, out, buf,
      init) = node_args
@@ -313,6 +315,8 @@ def raw_run(node_args, fds, nfds, hdr_addr, rxbuf, ctl_buf, txbuf, t0, period, s
                 ts[1] = np.int64((wake_at - sec) * 1e9)
                 while c_clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, ts.ctypes.data, 0) == EINTR:
                     pass
+                if ctl[C_WARM] != 0:
+                    kn.warm(s, par, buf, scratch)
             now = _now(ts)
             while now < due:
                 now = _now(ts)

@@ -43,7 +43,7 @@ class Scheduler:
     """
 
     __slots__ = ("clock", "period", "spin_s", "policy", "t0", "k", "due", "wake", "cycles",
-                 "overruns", "skipped", "overran", "skipped_now", "_next", "_skip")
+                 "overruns", "skipped", "overran", "skipped_now", "_next", "_skip", "warm")
 
     @property
     def next_index(self) -> int:
@@ -75,6 +75,9 @@ class Scheduler:
         self.overran = False
         self.skipped_now = 0
         self._next = 0
+        #: called (no arguments) when the wait wakes for its spin: warms the caches for
+        #: the cycle (None: nothing)
+        self.warm = None
 
     def start(self, t0: float | None = None) -> None:
         """Set the first deadline (cycle 0) to ``t0`` (default: now)."""
@@ -114,6 +117,8 @@ class Scheduler:
             wake_at = due - self.spin_s
             if now < wake_at:
                 clock.sleep_until(wake_at)
+                if self.warm is not None:
+                    self.warm()
             now = clock.spin_until(due)
         self.k = k
         self.due = due
