@@ -9,6 +9,11 @@ cleanly: files flushed, exit 0. The run directory is printed at the end.
 Recording: ``--record-in DIR`` makes a new folder ``DIR/<UTC yyyymmdd-hhmmss>`` per start
 (never reused) and points ``DIR/latest`` at it; ``--record DIR`` records into DIR itself,
 which must be new or empty (a run is never overwritten); neither: ``--record-in runs``.
+
+Under systemd (``$NOTIFY_SOCKET`` set) each start-up step is one line on stdout, which is
+the journal: config checked, DBC checked, bus open, warm-up begun, ready; each with the
+``CLOCK_MONOTONIC`` time it was reached, the clock of systemd's own ``*TimestampMonotonic``
+properties, so the journal shows that READY=1 came after every step (docs/deployment.md).
 """
 
 from __future__ import annotations
@@ -17,7 +22,10 @@ import argparse
 import signal
 import sys
 import threading
+import time
 from pathlib import Path
+
+from bevhil.rt.sdnotify import Notifier
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
@@ -59,6 +67,22 @@ def add_parser(sub) -> argparse.ArgumentParser:
                         ".asc .blf .csv .log .trc, .mf4 for ASAM MDF4 with the trace; "
                         "repeat for several; default: config)")
     return p
+
+
+class _StartupLog(Notifier):
+    """The service's notifier that also puts each start-up step in the journal (stdout)."""
+
+    def extend_timeout(self, seconds: float) -> bool:
+        _startup("warm-up begun (numba kernels compiled or loaded from the cache)")
+        return super().extend_timeout(seconds)
+
+    def ready(self, status: str | None = None) -> bool:
+        _startup("ready: sending READY=1")
+        return super().ready(status)
+
+
+def _startup(step: str) -> None:
+    _say(f"start-up: {step} (monotonic {time.monotonic():.6f} s)")
 
 
 def _status_line(snap: dict) -> str:
@@ -112,15 +136,15 @@ def run(args) -> int:
     from bevhil.rt.loop import HilLoop
     from bevhil.rt.realtime import RealtimeRequest
     from bevhil.rt.recorder import Recorder
-    from bevhil.rt.sdnotify import Notifier
-
     _check_args(args)
+    notifier = _StartupLog.from_environment(unset_environment=True)
     cfg = load_config(args.config) if args.config else Config()
+    if notifier.enabled:
+        _startup(f"config checked: {cfg.source}")
     if args.mapping:
         from bevhil.config.load import with_overrides
 
         cfg = with_overrides(cfg, bus={"mapping": str(Path(args.mapping).resolve())})
-    notifier = Notifier.from_environment(unset_environment=True)
     settings = resolve_bus_settings({"interface": args.interface, "channel": args.channel,
                                      "bitrate": args.bitrate}, cfg.bus)
     lp = cfg.loop
@@ -165,6 +189,8 @@ def run(args) -> int:
         mapping = mapping_for(cfg)
         tables = build_tables(mapping, 1.0 / rate)
         dbc_path = mapping.dbc_path
+        if notifier.enabled:
+            _startup(f"DBC checked against the mapping: {dbc_path}")
         plant = None
         if args.scenario:
             from bevhil.plant.plant import Plant
@@ -193,6 +219,9 @@ def run(args) -> int:
             extra_settings = replace(settings, interface=spec.get("interface", settings.interface),
                                      channel=spec["channel"])
             extra[name] = open_one(extra_settings, name)
+        if notifier.enabled:
+            _startup(f"bus open: {settings.interface} {settings.channel}"
+                     + "".join(f", {mapping.buses[n]['channel']}" for n in names[1:]))
         loop = HilLoop(cfg, bus, mapping=mapping, plant=plant, buses=extra, recorder=recorder,
                        notifier=notifier, realtime=req, rate_hz=rate, duration_s=args.duration,
                        meta={"bus_settings": settings.to_dict(), "dbc": str(dbc_path),

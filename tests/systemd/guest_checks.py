@@ -1,0 +1,190 @@
+"""Runs inside the systemd guest (as root, the guest's /usr/bin/python3, stdlib only):
+installs bevhil the README's way, drives ``bevhil@bench`` through systemd, and writes
+what systemd, the kernel and bevhil reported to ``JOB/results.json``. It asserts nothing:
+tests/systemd/test_bench_unit.py asserts on the results on the host.
+
+    python3 guest_checks.py JOB     (JOB: params.json and frames.txt in, results out)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+UNIT = "bevhil@bench.service"
+VENV = "/opt/bevhil/venv"
+SHOW = ("ActiveState", "SubState", "Result", "StatusText", "MainPID", "NRestarts",
+        "ExecMainStatus", "ExecMainCode", "WatchdogUSec", "TimeoutStopUSec",
+        "ExecMainStartTimestampMonotonic", "ExecMainExitTimestampMonotonic",
+        "ActiveEnterTimestampMonotonic", "ActiveExitTimestampMonotonic",
+        "InactiveEnterTimestampMonotonic", "InactiveExitTimestampMonotonic",
+        "KillMode", "CPUSchedulingPolicy", "CPUSchedulingPriority", "CPUAffinity",
+        "LimitMEMLOCK", "LimitRTPRIO", "User", "NoNewPrivileges", "ProtectSystem",
+        "ProtectHome", "PrivateTmp", "PrivateDevices", "CapabilityBoundingSet",
+        "RestrictAddressFamilies", "SystemCallFilter", "ProtectKernelModules",
+        "ExecStartPre")
+
+
+def sh(*argv: str, timeout: float = 120.0) -> dict:
+    """Run argv; its exit status, output and the monotonic times around it."""
+    t0 = time.monotonic()
+    try:
+        p = subprocess.run(argv, capture_output=True, text=True, timeout=timeout)
+        rc, out, err = p.returncode, p.stdout, p.stderr
+    except subprocess.TimeoutExpired as exc:
+        rc, out, err = "timeout", str(exc.stdout or ""), str(exc.stderr or "")
+    except OSError as exc:
+        rc, out, err = "oserror", "", str(exc)
+    return {"argv": list(argv), "rc": rc, "out": out, "err": err, "t0": t0,
+            "t1": time.monotonic()}
+
+
+def show(unit: str = UNIT, props=SHOW) -> dict:
+    out = sh("systemctl", "show", unit, "-p", ",".join(props))["out"]
+    return dict(line.split("=", 1) for line in out.splitlines() if "=" in line)
+
+
+def wait_for(pred, timeout: float, step: float = 0.2):
+    end = time.monotonic() + timeout
+    while True:
+        value = pred()
+        if value or time.monotonic() > end:
+            return value
+        time.sleep(step)
+
+
+def read(path: str) -> str | None:
+    try:
+        return Path(path).read_text(errors="replace")
+    except OSError as exc:
+        return f"<{exc}>"
+
+
+def process_facts(pid: str) -> dict:
+    """What the kernel says about the loop process (the unit's main process)."""
+    facts = {"pid": pid}
+    for name in ("sched", "status", "limits", "cmdline"):
+        facts[name] = read(f"/proc/{pid}/{name}")
+    facts["chrt"] = sh("chrt", "-p", pid)
+    facts["taskset"] = sh("taskset", "-cp", pid)
+    facts["threads"] = sh("ps", "-L", "-o", "tid,cls,rtprio,psr,comm", "-p", pid)
+    facts["children"] = sh("ps", "--ppid", pid, "-o", "pid,cls,rtprio,psr,comm")
+    return facts
+
+
+def main(job: Path) -> int:
+    (job / "started").write_text(f"{time.time():.6f}")
+    params = json.loads((job / "params.json").read_text())
+    frames = (job / "frames.txt").read_text().split()
+    r: dict = {"params": params, "t_begin": time.monotonic()}
+    out = job / "results.json"
+
+    def save():
+        out.write_text(json.dumps(r, indent=1))
+
+    r["guest"] = {"pid1": read("/proc/1/comm").strip(), "uname": os.uname().release,
+                  "nproc": os.cpu_count(), "system": sh("systemctl", "is-system-running"),
+                  "seccomp_actions": read("/proc/sys/kernel/seccomp/actions_avail"),
+                  "config_sched_debug": os.path.exists("/proc/sched_debug")
+                  or os.path.exists("/sys/kernel/debug/sched")}
+
+    # 1. The README's bench section: install-systemd into the booted system.
+    r["install"] = sh(f"{VENV}/bin/bevhil", "install-systemd", "--venv", VENV,
+                      "--config-name", "bench", "--interface", "vcan0")
+    r["user"] = sh("getent", "passwd", "bevhil")
+    # docs/deployment.md step 3, "edit /etc/bevhil/bench.toml for the bench": lock memory.
+    cfg = Path("/etc/bevhil/bench.toml")
+    text = cfg.read_text()
+    cfg.write_text(re.sub(r"(?m)^lock_memory = false", "lock_memory = true", text))
+    r["config_edit"] = text != cfg.read_text()
+    if (os.cpu_count() or 1) < 2:
+        # docs/deployment.md: "override the setting per bench in a drop-in". A
+        # uniprocessor guest has no CPU 1.
+        d = Path(f"/etc/systemd/system/{UNIT}.d")
+        (d / "cpu.conf").write_text("[Service]\nCPUAffinity=0\n")
+        r["cpu_dropin"] = "CPUAffinity=0"
+        sh("systemctl", "daemon-reload")
+    r["check_config"] = sh(f"{VENV}/bin/bevhil", "check-config", str(cfg))
+    seed = job / "numba-seed"
+    if seed.is_dir():  # kernels the host compiled from the same sources at the same paths
+        cache = Path("/var/cache/bevhil/bench/numba")
+        cache.mkdir(parents=True)
+        r["numba_seed"] = sh("cp", "-a", str(seed), str(cache / params["numba_dir"]))
+        sh("chown", "-R", "bevhil:bevhil", "/var/cache/bevhil/bench")
+    # modules-load.d/bevhil.conf is read at boot; it was installed after that boot step.
+    r["modules_load"] = sh("systemctl", "restart", "systemd-modules-load.service")
+    r["modules"] = {m: os.path.isdir(f"/sys/module/{m}") for m in ("can", "can_raw", "vcan")}
+    r["vcan0_before_networkd"] = os.path.exists("/sys/class/net/vcan0")
+    r["networkd"] = sh("systemctl", "enable", "--now", "systemd-networkd")
+    save()
+
+    candump = subprocess.Popen(["candump", "-L", "any"], stdout=open(job / "candump.log", "w"),
+                               stderr=subprocess.DEVNULL)
+    # 2. Start: returns only once READY=1 came.
+    r["show_before"] = show()
+    r["start"] = sh("systemctl", "start", UNIT, timeout=400)
+    r["show_started"] = show()
+    r["networkd_units"] = {u: show(u, ("ActiveState", "Result", "ActiveEnterTimestampMonotonic",
+                                       "InactiveExitTimestampMonotonic"))
+                           for u in ("systemd-networkd.service",
+                                     "systemd-networkd-wait-online@vcan0.service",
+                                     "sys-subsystem-net-devices-vcan0.device")}
+    r["networkctl"] = sh("networkctl", "status", "--no-pager", "vcan0")
+    r["ip_link"] = sh("ip", "-details", "link", "show", "vcan0")
+    r["status_texts"] = []
+
+    def running_status():
+        text = show(props=("StatusText",)).get("StatusText", "")
+        r["status_texts"].append([time.monotonic(), text])
+        return text.startswith("running:") and "SOC" in text
+
+    wait_for(running_status, 20.0, 0.5)
+    pid = r["show_started"].get("MainPID", "0")
+    r["process"] = process_facts(pid)
+    save()
+
+    # 3. An external ECU: can-utils' cansend, one process per frame.
+    r["cansend_t0"] = time.monotonic()
+    r["cansend"] = [sh("cansend", "vcan0", f)["rc"] for f in frames]
+    r["cansend_t1"] = time.monotonic()
+    time.sleep(0.5)
+    r["show_after_ecu"] = show()
+
+    # 4. A stalled loop: SIGSTOP of the main process; the watchdog kills and restarts it.
+    r["runs_before_stall"] = sorted(os.listdir("/var/lib/bevhil/bench"))
+    r["stall"] = sh("systemctl", "kill", "--kill-who=main", "--signal=SIGSTOP", UNIT)
+
+    def restarted():
+        s = show()
+        return s if (s.get("NRestarts") == "1" and s.get("ActiveState") == "active"
+                     and s.get("MainPID") not in ("0", pid)) else None
+
+    r["show_restarted"] = wait_for(restarted, 120.0, 0.5) or show()
+    r["t_restarted"] = time.monotonic()
+    r["runs_after_restart"] = sorted(os.listdir("/var/lib/bevhil/bench"))
+    wait_for(running_status, 20.0, 0.5)
+    save()
+
+    # 5. Stop: exit 0 with a complete recording, within TimeoutStopSec.
+    r["stop"] = sh("systemctl", "stop", UNIT, timeout=120)
+    r["show_stopped"] = show()
+    candump.send_signal(signal.SIGINT)
+    candump.wait(10)
+    r["journal"] = sh("journalctl", "-b", "-u", UNIT, "-o", "json", "--no-pager")["out"]
+    r["journal_warnings"] = sh("journalctl", "-b", "-p", "warning", "-o", "short-monotonic",
+                               "--no-pager")["out"]
+    sh("sh", "-c", f"journalctl -b -o short-monotonic --no-pager > {job}/journal.txt")
+    r["copy_runs"] = sh("cp", "-a", "/var/lib/bevhil", str(job / "var-lib-bevhil"))
+    r["t_end"] = time.monotonic()
+    save()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(Path(sys.argv[1])))
