@@ -22,17 +22,20 @@ demo: $(STAMP)
 sysdeps:
 	@bash scripts/install-sysdeps
 
-# Host tests, then the vcan group in one guest (scripts/vcan-run, docs/vcan.md).
+# Host tests, then the vcan group in one guest (scripts/vcan-run, docs/vcan.md), then the
+# systemd group: one boot of a guest with systemd as PID 1 (tests/systemd, docs/deployment.md).
 # pytest exits 5 when it collects nothing: only for the vcan group is that a pass.
 # Where vcan cannot be brought up at all (vcan-run exits 125 and says why), the vcan group
-# is skipped with that reason on a developer's machine and fails under CI=true.
+# is skipped with that reason on a developer's machine and fails under CI=true; the systemd
+# group does the same by itself (not root, no debootstrap, the archive unreachable).
 test: $(STAMP) sysdeps
-	$(PY) -m pytest -m "not vcan"
+	$(PY) -m pytest -m "not vcan and not systemd"
 	@rc=0; scripts/vcan-run -- $(PY) -m pytest -m vcan || rc=$$?; \
 	if [ $$rc -eq 5 ]; then rc=0; fi; \
 	if [ $$rc -eq 125 ] && [ "$${CI:-}" != "true" ]; then \
 	    echo "make test: vcan group SKIPPED: vcan0 cannot be brought up here (see above)"; rc=0; fi; \
 	exit $$rc
+	$(PY) -m pytest -m systemd tests/systemd
 
 bench: $(STAMP)
 	for b in bench/bench_*.py; do $(PY) $$b || exit 1; done

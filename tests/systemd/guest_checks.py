@@ -14,6 +14,7 @@ import re
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -126,9 +127,19 @@ def main(job: Path) -> int:
 
     candump = subprocess.Popen(["candump", "-L", "any"], stdout=open(job / "candump.log", "w"),
                                stderr=subprocess.DEVNULL)
-    # 2. Start: returns only once READY=1 came.
+    # 2. Start (the README: enable --now): returns only once READY=1 came.
     r["show_before"] = show()
-    r["start"] = sh("systemctl", "start", UNIT, timeout=400)
+    r["status_texts"] = []
+    sampling = threading.Event()
+
+    def sample_status():  # STATUS= as systemd shows it, every 0.3 s until the stop
+        while not sampling.wait(0.3):
+            text = show(props=("StatusText",)).get("StatusText", "")
+            r["status_texts"].append([time.monotonic(), text])
+
+    sampler = threading.Thread(target=sample_status, daemon=True)
+    sampler.start()
+    r["start"] = sh("systemctl", "enable", "--now", UNIT, timeout=400)
     r["show_started"] = show()
     r["networkd_units"] = {u: show(u, ("ActiveState", "Result", "ActiveEnterTimestampMonotonic",
                                        "InactiveExitTimestampMonotonic"))
@@ -137,14 +148,7 @@ def main(job: Path) -> int:
                                      "sys-subsystem-net-devices-vcan0.device")}
     r["networkctl"] = sh("networkctl", "status", "--no-pager", "vcan0")
     r["ip_link"] = sh("ip", "-details", "link", "show", "vcan0")
-    r["status_texts"] = []
-
-    def running_status():
-        text = show(props=("StatusText",)).get("StatusText", "")
-        r["status_texts"].append([time.monotonic(), text])
-        return text.startswith("running:") and "SOC" in text
-
-    wait_for(running_status, 20.0, 0.5)
+    time.sleep(1.5)  # a STATUS= line or two before the ECU speaks
     pid = r["show_started"].get("MainPID", "0")
     r["process"] = process_facts(pid)
     save()
@@ -153,7 +157,7 @@ def main(job: Path) -> int:
     r["cansend_t0"] = time.monotonic()
     r["cansend"] = [sh("cansend", "vcan0", f)["rc"] for f in frames]
     r["cansend_t1"] = time.monotonic()
-    time.sleep(0.5)
+    time.sleep(1.5)
     r["show_after_ecu"] = show()
 
     # 4. A stalled loop: SIGSTOP of the main process; the watchdog kills and restarts it.
@@ -168,12 +172,14 @@ def main(job: Path) -> int:
     r["show_restarted"] = wait_for(restarted, 120.0, 0.5) or show()
     r["t_restarted"] = time.monotonic()
     r["runs_after_restart"] = sorted(os.listdir("/var/lib/bevhil/bench"))
-    wait_for(running_status, 20.0, 0.5)
+    time.sleep(1.0)
     save()
 
     # 5. Stop: exit 0 with a complete recording, within TimeoutStopSec.
     r["stop"] = sh("systemctl", "stop", UNIT, timeout=120)
-    r["show_stopped"] = show()
+    r["show_stopped"] = show()  # enabled, so still loaded: its last exit status
+    sampling.set()
+    sampler.join(5)
     candump.send_signal(signal.SIGINT)
     candump.wait(10)
     r["journal"] = sh("journalctl", "-b", "-u", UNIT, "-o", "json", "--no-pager")["out"]

@@ -22,7 +22,8 @@ pytestmark = pytest.mark.systemd
 
 RUNNING = 2
 STARTUP = re.compile(r"start-up: (.+) \(monotonic (\d+\.\d+) s\)$")
-STATUS = re.compile(r"running: SOC \d+\.\d %, late max \d+\.\d{3} ms, overruns \d+$")
+STATUS = re.compile(r"(ready|running|safe_state): SOC \d+\.\d %, late max \d+\.\d{3} ms, "
+                    r"overruns \d+$")
 
 
 def mono(props: dict, name: str) -> float:
@@ -81,7 +82,7 @@ def test_start_returns_only_after_ready_which_follows_every_start_up_step(bench)
     start, show = r["start"], r["show_started"]
     assert start["rc"] == 0, start["err"]
     assert show["ActiveState"] == "active" and show["SubState"] == "running"
-    assert "status=0/SUCCESS" in show["ExecStartPre"]  # bevhil check-config
+    assert "code=exited ; status=0 }" in show["ExecStartPre"]  # bevhil check-config
     steps = startup_steps(bench, show["MainPID"])
     order = ["config checked", "DBC checked against the mapping", "bus open",
              "warm-up begun", "ready"]
@@ -96,8 +97,13 @@ def test_start_returns_only_after_ready_which_follows_every_start_up_step(bench)
 
 
 def test_status_line_shows_state_soc_and_lateness(bench):
-    texts = [t for _, t in bench.results["status_texts"]]
-    assert any(STATUS.match(t) for t in texts), texts
+    r = bench.results
+    texts = [(t, text) for t, text in r["status_texts"] if text and text != "warming up"]
+    assert texts and all(STATUS.match(text) for _, text in texts), texts
+    # the plant waits in SafeState for an ECU, and runs while cansend feeds it
+    before = {text.split(":")[0] for t, text in texts if t < r["cansend_t0"]}
+    during = {text.split(":")[0] for t, text in texts if r["cansend_t0"] < t < r["stall"]["t0"]}
+    assert "safe_state" in before and "running" in during, texts
 
 
 def test_loop_runs_sched_fifo_pinned_with_locked_memory_and_hardening_on(bench):
@@ -150,10 +156,15 @@ def test_cansend_drives_the_plant_through_the_unit(bench):
     during = [codec.decode(0x200, d) for t, i, d in frames if i == 0x200 and t_first < t <= t_last]
     status = [codec.decode(0x310, d) for t, i, d in frames if i == 0x310 and t_first < t <= t_last]
     assert any(s["PlantState"] == RUNNING for s in status), status
-    torque = [m["MotorTorque"] for m in during]
-    assert max(torque) == pytest.approx(TORQUE_NM, abs=1.0), torque[-20:]
+    # the plant answered the ECU: positive torque (the motor's limit caps the 100 N·m asked),
+    # and it echoes the alive counter of the last command
+    assert max(m["MotorTorque"] for m in during) > 10.0, during[-5:]
+    after = [codec.decode(0x200, d) for t, i, d in frames if i == 0x200 and t > t_last]
+    assert after[0]["CommandCounterEcho"] == (N_FRAMES - 1) % 16
     run = open_run(run_folders(bench)[0])
-    assert run.meta["loop"]["command_reasons"]["OK"] >= N_FRAMES - 1
+    assert run.meta["loop"]["command_reasons"]["OK"] == N_FRAMES
+    trace = run.trace()
+    assert np.max(trace["torque_request_nm"]) == pytest.approx(TORQUE_NM)
 
 
 def test_stalled_loop_is_killed_by_the_watchdog_and_restarted(bench):
@@ -170,7 +181,7 @@ def test_stalled_loop_is_killed_by_the_watchdog_and_restarted(bench):
     first, second = run_folders(bench)
     killed = open_run(first)
     assert killed.state == "writer-finished", killed.recording
-    assert killed.losses() == [] or all("missing" not in str(x) for x in killed.losses())
+    assert killed.losses() == []
     trace = killed.trace()
     assert len(trace["t_s"]) > 10 and np.all(np.diff(trace["t_s"]) > 0)
     assert len(killed.frames()) > 0
@@ -184,9 +195,10 @@ def test_stop_exits_0_with_a_complete_recording_within_timeout_stop_sec(bench):
     s = r["show_stopped"]
     assert s["ActiveState"] == "inactive" and s["Result"] == "success"
     assert s["ExecMainStatus"] == "0" and s["ExecMainCode"] == "1"  # CLD_EXITED, 0
+    assert s["TimeoutStopUSec"] == "30s"
     took = mono(s, "InactiveEnterTimestampMonotonic") - mono(s, "ActiveExitTimestampMonotonic")
-    assert 0 < took < int(s["TimeoutStopUSec"].rstrip("s") or 0) if s["TimeoutStopUSec"].endswith("s") \
-        else took < 30
+    assert 0 < took < 30.0
+    assert "Deactivated successfully." in [m.split(": ", 1)[-1] for m in bench.messages()]
     run = open_run(run_folders(bench)[-1])
     assert run.state == "stopped" and run.complete, run.recording
     assert run.losses() == []

@@ -73,11 +73,13 @@ class _StartupLog(Notifier):
     """The service's notifier that also puts each start-up step in the journal (stdout)."""
 
     def extend_timeout(self, seconds: float) -> bool:
-        _startup("warm-up begun (numba kernels compiled or loaded from the cache)")
+        if self.enabled:
+            _startup("warm-up begun (numba kernels compiled or loaded from the cache)")
         return super().extend_timeout(seconds)
 
     def ready(self, status: str | None = None) -> bool:
-        _startup("ready: sending READY=1")
+        if self.enabled:
+            _startup("ready: sending READY=1")
         return super().ready(status)
 
 
@@ -138,6 +140,7 @@ def run(args) -> int:
     from bevhil.rt.recorder import Recorder
     _check_args(args)
     notifier = _StartupLog.from_environment(unset_environment=True)
+    notifier.status("warming up")  # systemctl status while activating
     cfg = load_config(args.config) if args.config else Config()
     if notifier.enabled:
         _startup(f"config checked: {cfg.source}")
