@@ -175,6 +175,8 @@ def test_stalled_loop_is_killed_by_the_watchdog_and_restarted(bench):
     assert restarted["MainPID"] != r["show_started"]["MainPID"]
     msgs = bench.messages()
     assert any(m.endswith("Watchdog timeout (limit 5s)!") for m in msgs), msgs[-30:]
+    # SIGABRT (with SIGCONT) ends the stopped process; no SIGKILL after TimeoutStopSec
+    assert any(m.endswith("Main process exited, code=killed, status=6/ABRT") for m in msgs)
     assert any("Scheduled restart job" in m for m in msgs)
     # the restart recorded into a new folder beside the stalled run's
     assert len(r["runs_after_restart"]) == len(r["runs_before_stall"]) + 1
