@@ -37,7 +37,7 @@ def startup_steps(bench, pid: str) -> dict[str, float]:
     for e in bench.journal():
         m = STARTUP.match(str(e.get("MESSAGE", "")))
         if m and e.get("_PID") == pid:
-            steps[m.group(1).split(":")[0]] = float(m.group(2))
+            steps[m.group(1).split(":")[0].split(" (")[0]] = float(m.group(2))
     return steps
 
 
@@ -161,8 +161,9 @@ def test_cansend_drives_the_plant_through_the_unit(bench):
     assert max(m["MotorTorque"] for m in during) > 10.0, during[-5:]
     after = [codec.decode(0x200, d) for t, i, d in frames if i == 0x200 and t > t_last]
     assert after[0]["CommandCounterEcho"] == (N_FRAMES - 1) % 16
+    # the run (the one the watchdog ends later) recorded every command it received
     run = open_run(run_folders(bench)[0])
-    assert run.meta["loop"]["command_reasons"]["OK"] == N_FRAMES
+    assert sum(1 for m in run.frames() if m.arbitration_id == 0x100 and m.is_rx) == N_FRAMES
     trace = run.trace()
     assert np.max(trace["torque_request_nm"]) == pytest.approx(TORQUE_NM)
 
@@ -183,7 +184,10 @@ def test_stalled_loop_is_killed_by_the_watchdog_and_restarted(bench):
     first, second = run_folders(bench)
     killed = open_run(first)
     assert killed.state == "writer-finished", killed.recording
-    assert killed.losses() == []
+    # the one loss a killed loop must leave: what it had not handed to the writer yet
+    losses = killed.losses()
+    assert [(x["file"], x["count"]) for x in losses] == [(None, None)], losses
+    assert losses[0]["reason"].startswith("the loop's process ended without stopping")
     trace = killed.trace()
     assert len(trace["t_s"]) > 10 and np.all(np.diff(trace["t_s"]) > 0)
     assert len(killed.frames()) > 0
