@@ -96,6 +96,13 @@ def main(job: Path) -> int:
                   or os.path.exists("/sys/kernel/debug/sched")}
 
     # 1. The README's bench section: install-systemd into the booted system.
+    if (os.cpu_count() or 1) < 2:
+        # docs/deployment.md: "override the setting per bench in a drop-in". A
+        # uniprocessor guest has no CPU 1. (install-systemd's daemon-reload reads it.)
+        d = Path(f"/etc/systemd/system/{UNIT}.d")
+        d.mkdir(parents=True)
+        (d / "cpu.conf").write_text("[Service]\nCPUAffinity=0\n")
+        r["cpu_dropin"] = "CPUAffinity=0"
     r["install"] = sh(f"{VENV}/bin/bevhil", "install-systemd", "--venv", VENV,
                       "--config-name", "bench", "--interface", "vcan0")
     r["user"] = sh("getent", "passwd", "bevhil")
@@ -104,14 +111,7 @@ def main(job: Path) -> int:
     text = cfg.read_text()
     cfg.write_text(re.sub(r"(?m)^lock_memory = false", "lock_memory = true", text))
     r["config_edit"] = text != cfg.read_text()
-    if (os.cpu_count() or 1) < 2:
-        # docs/deployment.md: "override the setting per bench in a drop-in". A
-        # uniprocessor guest has no CPU 1.
-        d = Path(f"/etc/systemd/system/{UNIT}.d")
-        (d / "cpu.conf").write_text("[Service]\nCPUAffinity=0\n")
-        r["cpu_dropin"] = "CPUAffinity=0"
-        sh("systemctl", "daemon-reload")
-    r["check_config"] = sh(f"{VENV}/bin/bevhil", "check-config", str(cfg))
+    # (`bevhil check-config` is the unit's ExecStartPre: its exit status is checked there)
     seed = job / "numba-seed"
     if seed.is_dir():  # kernels the host compiled from the same sources at the same paths
         cache = Path("/var/cache/bevhil/bench/numba")

@@ -56,7 +56,6 @@ def test_guest_runs_systemd_and_install_systemd_sets_up_the_bench(bench):
     assert "ran            systemctl daemon-reload" in inst["out"]
     assert "/etc/systemd/system/bevhil@bench.service.d/vcan0.conf" in inst["out"]
     assert r["user"]["rc"] == 0 and r["user"]["out"].startswith("bevhil:")
-    assert r["check_config"]["rc"] == 0, r["check_config"]["err"]
     assert bench.guest_path("/usr/local/bin/bevhil").is_symlink()
 
 

@@ -8,8 +8,8 @@ folder, the way a bench PC is set up (README, "A bench from scratch"):
 2. the guest kernel's CAN modules copied to ``lib/modules/<release>/`` (the guest's
    ``modprobe`` and systemd-networkd look there);
 3. ``python3 -m venv /opt/bevhil/venv`` with the guest's own Python, then ``pip install -e
-   CHECKOUT`` in a chroot, from wheels that the host's pip downloads first (the guest
-   needs no network; the checkout is bind-mounted at its own path for the install and
+   CHECKOUT`` in a chroot, from wheels that the host's pip downloads while debootstrap
+   runs (the chroot needs no network; the checkout is bind-mounted at its own path for the install and
    mounted from the host at each boot, so the sources are always the current ones).
 
 The result lives in ``CACHE/<hash of the inputs>/`` (``$BEVHIL_SYSTEMD_ROOT_CACHE``, else
@@ -29,9 +29,11 @@ import os
 import shutil
 import subprocess
 import sys
+import tempfile
 import time
 import tomllib
 from collections.abc import Iterator, Mapping, Sequence
+from typing import IO
 from pathlib import Path
 
 from bevhil.errors import BevhilError
@@ -143,6 +145,30 @@ def _run(argv: Sequence[str], what: str, env: Mapping[str, str] | None = None,
                                f"{' / '.join(tail) or 'no message'}")
 
 
+def _start(argv: Sequence[str], what: str, log_file: Path) -> tuple[subprocess.Popen, IO]:
+    """Start *argv* in the background (its stderr to a temporary file); see :func:`_finish`."""
+    log.info("%s: %s", what, " ".join(argv))
+    err = tempfile.TemporaryFile()
+    try:
+        with open(log_file, "ab") as out:
+            proc = subprocess.Popen(list(argv), stdout=out, stderr=err)
+    except OSError as exc:
+        err.close()
+        raise SystemdRootError(f"{what}: expected {argv[0]} to run, but got {exc}") from exc
+    return proc, err
+
+
+def _finish(started: tuple[subprocess.Popen, IO], what: str) -> None:
+    proc, err = started
+    rc = proc.wait()
+    err.seek(0)
+    tail = err.read().decode(errors="replace").strip().splitlines()[-3:]
+    err.close()
+    if rc != 0:
+        raise SystemdRootError(f"{what}: expected exit status 0, but got {rc}: "
+                               f"{' / '.join(tail) or 'no message'}")
+
+
 @contextlib.contextmanager
 def bind_mount(source: Path, target: Path, read_only: bool = True) -> Iterator[Path]:
     """``mount --bind source target`` for the duration of the block."""
@@ -186,33 +212,49 @@ def build(spec: RootSpec, cache: Path | None = None, python: str = sys.executabl
     build_log.write_text("")
     times: dict[str, float] = {}
     t0 = time.monotonic()
+    wheels = cache / f".wheels-{spec.digest()}-{os.getpid()}"
     try:
-        _run(["debootstrap", "--variant=minbase", f"--include={','.join(spec.packages)}",
-              spec.suite, str(work), spec.mirror], "debootstrap", log_file=build_log)
+        # The host's pip (its index and cache) fetches the wheels while debootstrap runs:
+        # the chroot needs no network.
+        download = _start(
+            [python, "-m", "pip", "download", "--quiet", "--only-binary=:all:",
+             "--dest", str(wheels), *spec.requirements()], "pip download", build_log)
+        try:
+            _run(["debootstrap", "--variant=minbase", f"--include={','.join(spec.packages)}",
+                  spec.suite, str(work), spec.mirror], "debootstrap", log_file=build_log)
+        except BaseException:
+            download[0].kill()
+            download[0].wait()
+            download[1].close()
+            raise
+        _finish(download, "pip download")
         times["debootstrap_s"] = time.monotonic() - t0
         copy_modules(spec.modules, spec.releases(), work)
         t1 = time.monotonic()
-        wheels = work / "tmp" / "bevhil-wheels"
-        wheels.mkdir(parents=True)
-        # The host's pip (its index and cache) fetches the wheels: the chroot needs no network.
-        _run([python, "-m", "pip", "download", "--quiet", "--only-binary=:all:",
-              "--dest", str(wheels), *spec.requirements()], "pip download", log_file=build_log)
         _run(["chroot", str(work), "python3", "-m", "venv", VENV], "python3 -m venv",
              log_file=build_log)
         checkout = spec.checkout.resolve()
         env = {"PATH": "/usr/sbin:/usr/bin:/sbin:/bin", "HOME": "/root", "LANG": "C.UTF-8"}
-        with bind_mount(checkout, work / checkout.relative_to("/"), read_only=False):
+        with bind_mount(wheels, work / "tmp" / "bevhil-wheels"), \
+                bind_mount(checkout, work / checkout.relative_to("/"), read_only=False):
             _run(["chroot", str(work), f"{VENV}/bin/pip", "install", "--quiet", "--no-index",
                   "--find-links", "/tmp/bevhil-wheels", "-e", str(checkout)],
                  "pip install -e (in the guest root)", env=env, log_file=build_log)
-        shutil.rmtree(wheels)
+        (work / "tmp" / "bevhil-wheels").rmdir()
         times["venv_s"] = time.monotonic() - t1
         marker = {"key": spec.key(), "built_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ",
                                                                 time.gmtime()), **times}
         (work / MARKER).write_text(json.dumps(marker, indent=1) + "\n")
-        os.replace(work, final)
+        try:
+            os.replace(work, final)
+        except OSError:  # another build of the same inputs finished first
+            if cached_root(spec, cache) is None:
+                raise
+            shutil.rmtree(work, ignore_errors=True)
     except BaseException:
         shutil.rmtree(work, ignore_errors=True)
         raise
+    finally:
+        shutil.rmtree(wheels, ignore_errors=True)
     log.info("systemd guest root built in %.0f s: %s", time.monotonic() - t0, final)
     return final
