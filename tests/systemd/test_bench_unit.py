@@ -126,6 +126,8 @@ def test_loop_runs_sched_fifo_pinned_with_locked_memory_and_hardening_on(bench):
     assert main and main[0][1:3] == ["FF", "40"], threads
     others = [t.split() for t in threads if t.split()[0] != show["MainPID"]]
     assert all(t[1] == "TS" for t in others), threads  # CPUSchedulingResetOnFork=yes
+    children = [c.split() for c in p["children"]["out"].splitlines()[1:]]
+    assert children and all(c[1] == "TS" for c in children), children  # the writer
     limits = p["limits"]
     assert re.search(r"Max locked memory\s+unlimited", limits)
     assert re.search(r"Max realtime priority\s+40\s+40", limits)
