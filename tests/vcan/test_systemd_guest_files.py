@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import shutil
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -79,8 +80,6 @@ def test_job_files_unit_script_wants_link_and_tmpfs(tmp_path):
 
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze missing")
 def test_job_unit_passes_systemd_analyze_verify(tmp_path):
-    import subprocess
-
     upper = tmp_path / "upper"
     sdguest.write_job_files(upper, ["/bin/true"])
     unit = upper / "etc/systemd/system/bevhil-job.service"
