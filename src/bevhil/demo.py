@@ -63,8 +63,9 @@ def _read_trace(path: Path) -> dict[str, np.ndarray]:
 def run_demo(config: str | None = None, scenario: str = "hill-up", *,
              out: str | Path | None = None, duration_s: float | None = None,
              interface: str = "virtual", channel: str | None = None,
-             status: callable = None) -> DemoResult:
-    """Run the demo; ``status(snapshot)`` is called ~5 times a second while it runs."""
+             bitrate: int | None = None, status: callable = None) -> DemoResult:
+    """Run the demo; ``status(snapshot)`` is called ~5 times a second while it runs.
+    ``bitrate`` (bit/s) is for an interface other than ``virtual``; None: the config's."""
     from bevhil.ecu.node import EcuNode
     from bevhil.reports.plots import plot_traces
     from bevhil.reports.runreport import write_report
@@ -96,11 +97,13 @@ def run_demo(config: str | None = None, scenario: str = "hill-up", *,
                "--duration", f"{sc.duration_s + 15.0:g}"]
         if config:
             cmd += ["--config", str(config)]
+        if bitrate is not None:
+            cmd += ["--bitrate", str(int(bitrate))]
         from bevhil.canio.bus import open_bus, resolve_bus_settings
         from bevhil.node.mapping import mapping_for
 
-        settings = resolve_bus_settings({"interface": interface, "channel": channel},
-                                        cfg.bus)
+        settings = resolve_bus_settings({"interface": interface, "channel": channel,
+                                         "bitrate": bitrate}, cfg.bus)
         mapping = mapping_for(cfg)
         # the ECU's bus first: if it cannot open, no plant process is left behind
         ecu_bus = open_bus(settings, filters=EcuNode.rx_filters(mapping),

@@ -27,6 +27,7 @@ SUBCOMMANDS = {
     "run": "run",
     "ecu": "ecu",
     "check-config": "check_config",
+    "config": "config",
     "mapping": "mapping",
     "report": "report",
     "jitter": "jitter",

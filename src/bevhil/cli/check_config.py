@@ -19,7 +19,8 @@ import argparse
 def add_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("check-config", help="validate a configuration and its DBC",
                        description=__doc__)
-    p.add_argument("file", help="configuration TOML")
+    p.add_argument("file", metavar="CONFIG",
+                   help="configuration TOML, or the name of a shipped one (bevhil config list)")
     p.add_argument("--json", metavar="PATH", default=None,
                    help="also write what was checked as JSON to PATH; '-': only the JSON, "
                         "on stdout")
@@ -46,7 +47,7 @@ def run(args) -> int:
         import json
         import sys
 
-        doc = {"ok": True, "config": str(args.file), "mapping": str(mapping.source),
+        doc = {"ok": True, "config": str(cfg.source), "mapping": str(mapping.source),
                "dbc": str(mapping.dbc_path),
                "receives": [m.name for m in (mapping.command, mapping.control) if m is not None],
                "status_messages": ntx, "rate_hz": cfg.loop.rate_hz,
@@ -56,7 +57,8 @@ def run(args) -> int:
             sys.stdout.write(text)
             return 0
         write_json("--json", args.json, text)
-    print(f"OK: {args.file}: mapping {mapping.source}, DBC {mapping.dbc_path} (receives {rx}; "
+    shown = args.file if str(cfg.source) == str(args.file) else f"{args.file} ({cfg.source})"
+    print(f"OK: {shown}: mapping {mapping.source}, DBC {mapping.dbc_path} (receives {rx}; "
           f"{ntx} status messages at {cfg.loop.rate_hz:g} Hz on {', '.join(tables.bus_names)})")
     return 0
 

@@ -11,23 +11,24 @@ from __future__ import annotations
 import argparse
 import sys
 
+from bevhil.cli.options import (add_bus_arguments, add_config_argument, add_duration_argument,
+                                check_bus_arguments, check_duration)
+
 from bevhil.sim.scenarios import SCENARIO_NAMES
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="plant + reference ECU live on a bus, then the reports",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", default=None, help="configuration TOML (default: the paper's car)")
+    add_config_argument(p)
     p.add_argument("--scenario", default="hill-up",
                    choices=[n for n in SCENARIO_NAMES if n != "pulse-discharge"],
                    help="drive cycle and road the ECU follows (default hill-up)")
-    p.add_argument("--out", default=None, help="run directory (default runs/demo-<time>)")
-    p.add_argument("--duration", type=float, default=None,
-                   help="cut the scenario short after this many seconds")
-    p.add_argument("-i", "--interface", default="virtual",
-                   help="python-can interface (default virtual: both nodes in this process)")
-    p.add_argument("-c", "--channel", default=None,
-                   help="channel (needed for every interface but virtual; default $CAN_CHANNEL)")
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="run directory to write (default runs/demo-<UTC time>)")
+    add_duration_argument(p, "the scenario's full length, 30 s")
+    add_bus_arguments(p, "virtual", "python-can interface (default virtual: both nodes in this "
+                                    "process; any other runs the plant as bevhil run)")
     return p
 
 
@@ -62,10 +63,10 @@ def check_args(args) -> str | None:
 
     import can
 
-    from bevhil.cli import check_positive
     from bevhil.errors import ConfigError
 
-    check_positive("--duration", args.duration)
+    check_duration(args.duration)
+    check_bus_arguments(args)
     if args.interface not in can.VALID_INTERFACES:
         raise ConfigError(f"--interface: expected a python-can interface "
                           f"({', '.join(sorted(can.VALID_INTERFACES))}), but got "
@@ -96,20 +97,21 @@ def run(args) -> int:
     from bevhil.demo import run_demo
 
     channel = check_args(args)
-    tty = sys.stdout.isatty()
+    from bevhil.cli.term import StatusLine
+
+    line = StatusLine(sys.stdout) if sys.stdout.isatty() else None
 
     def status(s):
-        if tty:
-            sys.stdout.write(f"\r{state_name(s['state']):<10} SOC {s['soc'] * 100:6.2f} %  "
-                             f"{s['pack_v']:7.2f} V {s['pack_i']:8.2f} A  "
-                             f"{s['speed_kmh']:6.2f} km/h  late max "
-                             f"{s['late_max_s'] * 1e6:7.1f} us\x1b[K")
-            sys.stdout.flush()
+        if line is not None:
+            line.show(f"{state_name(s['state']):<10} SOC {s['soc'] * 100:6.2f} %  "
+                      f"{s['pack_v']:7.2f} V {s['pack_i']:8.2f} A  "
+                      f"{s['speed_kmh']:6.2f} km/h  late max {s['late_max_s'] * 1e6:7.1f} us")
 
     res = run_demo(args.config, args.scenario, out=args.out, duration_s=args.duration,
-                   interface=args.interface, channel=channel, status=status)
-    if tty:
-        sys.stdout.write("\n")
+                   interface=args.interface, channel=channel, bitrate=args.bitrate,
+                   status=status)
+    if line is not None:
+        line.end()
     if res.ecu_summary is not None:
         print(f"ECU: {res.ecu_summary.line()}")
     print(f"final SOC: HIL {100 * res.final_soc_hil:.4f} %, offline "

@@ -18,6 +18,9 @@ import argparse
 import signal
 import threading
 
+from bevhil.cli.options import (add_bus_arguments, add_config_argument, add_duration_argument,
+                                check_bus_arguments, check_duration)
+
 from bevhil.sim.scenarios import SCENARIO_NAMES
 
 _SPEED_SCENARIOS = tuple(n for n in SCENARIO_NAMES if n != "pulse-discharge")
@@ -26,22 +29,19 @@ _SPEED_SCENARIOS = tuple(n for n in SCENARIO_NAMES if n != "pulse-discharge")
 def add_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("ecu", help="run the reference ECU (drive-cycle tracking) on a CAN bus",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", default=None, help="configuration TOML: [driver] gains, "
-                   "[vehicle] gear and tyre radius, [bus] (default: built-in, the paper's car)")
+    add_config_argument(p, "built-in, the paper's car; its [driver] gains, [vehicle] gear "
+                           "and tyre radius and [bus] are used")
     p.add_argument("--scenario", default="hill-up", choices=_SPEED_SCENARIOS,
                    help="drive cycle to track (default hill-up)")
     p.add_argument("--mapping", default=None, metavar="TOML",
                    help="mapping of the plant's inputs and outputs onto the DBC (docs/mapping.md; "
                         "default: the config's [bus] mapping, else bevhil's own)")
-    p.add_argument("--interface", default=None, help="python-can interface (socketcan, ...)")
-    p.add_argument("--channel", default=None, help="python-can channel (can0, vcan0, ...)")
-    p.add_argument("--bitrate", type=int, default=None, help="bit/s (default: config, 500000)")
+    add_bus_arguments(p)
     p.add_argument("--record", default=None, metavar="DIR",
                    help="write ecu.csv and ecu-summary.json into DIR")
     p.add_argument("--start-timeout", type=float, default=5.0, metavar="S",
                    help="seconds to wait for the plant's PlantStatus (default 5)")
-    p.add_argument("--duration", type=float, default=None, metavar="S",
-                   help="end the scenario after S seconds (default: its full length)")
+    add_duration_argument(p, "the scenario's full length")
     p.add_argument("--grade-index", choices=("time", "distance"), default=None,
                    help="terrain indexing of the scenario (default: config)")
     return p
@@ -51,9 +51,10 @@ def run(args) -> int:
     from bevhil.canio.bus import open_bus, resolve_bus_settings
     from bevhil.config import Config, load_config
     from bevhil.ecu.node import EcuError, EcuNode
-    from bevhil.errors import ConfigError
     from bevhil.sim.scenarios import get_scenario
 
+    check_duration(args.duration)
+    check_bus_arguments(args)
     cfg = load_config(args.config) if args.config else Config()
     if args.mapping:
         from pathlib import Path
@@ -64,11 +65,7 @@ def run(args) -> int:
     scenario = get_scenario(args.scenario, args.grade_index or cfg.terrain.grade_index)
     if args.duration is not None:
         import dataclasses
-        import math
 
-        if not (math.isfinite(args.duration) and args.duration > 0):
-            raise ConfigError(f"--duration: expected a number of seconds > 0, but got "
-                              f"{args.duration:g}")
         scenario = dataclasses.replace(scenario, duration_s=min(args.duration,
                                                                 scenario.duration_s))
     settings = resolve_bus_settings({"interface": args.interface, "channel": args.channel,

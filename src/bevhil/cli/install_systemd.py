@@ -94,7 +94,8 @@ def systemd_source_candidates() -> list[Path]:
 def example_config_candidates() -> list[Path]:
     """Where the example config may be: the checkout's ``configs/``, then package data."""
     pkg = _package_root()
-    return [pkg.parents[1] / "configs" / "bev-realistic.toml", pkg / "data" / "bev-realistic.toml"]
+    return [pkg.parents[1] / "configs" / "bev-realistic.toml",
+            pkg / "data" / "configs" / "bev-realistic.toml"]
 
 
 def find_systemd_source() -> Path:

@@ -19,7 +19,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--control", metavar="MESSAGE", help="a PlantControl-like message (optional)")
     p.add_argument("--tx", metavar="MESSAGE", action="append", help="a message the plant sends "
                    "(repeat; default: every message with a cycle time)")
-    p.add_argument("-o", "--output", metavar="FILE", help="write here instead of stdout")
+    p.add_argument("-o", "--out", "--output", dest="output", metavar="FILE",
+                   help="write the mapping to FILE instead of stdout")
     return p
 
 

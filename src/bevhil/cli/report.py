@@ -15,6 +15,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("run_dir", metavar="RUN_DIR", help="a run folder (or its parent's latest)")
     p.add_argument("--dbc", default=None, help="DBC for message names (default: the run's)")
+    p.add_argument("--json", metavar="PATH", default=None,
+                   help="also write the report (schema bevhil.report/2, as report.json) to "
+                        "PATH; '-': only the JSON, on stdout")
     return p
 
 
@@ -36,13 +39,24 @@ def loss_lines(rec: dict) -> list[str]:
 
 def run(args) -> int:
     import json
+    import sys
 
-    from bevhil.cli import check_input_file
+    from bevhil.cli import check_input_file, check_output_path
     from bevhil.reports.runreport import write_report
 
     check_input_file("--dbc", args.dbc, "DBC file")  # not silently the run's own DBC
+    if args.json and args.json != "-":
+        check_output_path("--json", args.json)
     out = write_report(args.run_dir, args.dbc)
-    rep = json.loads(out["json"].read_text())
+    text = out["json"].read_text(encoding="utf-8")
+    if args.json == "-":  # the JSON alone on stdout, for a pipe
+        sys.stdout.write(text if text.endswith("\n") else text + "\n")
+        return 0
+    if args.json:
+        from bevhil.cli.check_config import write_json
+
+        write_json("--json", args.json, text)
+    rep = json.loads(text)
     for line in loss_lines(rep.get("recording") or {}):
         print(line)
     lat = rep["loop"]["lateness_us"]

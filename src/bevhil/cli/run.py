@@ -19,18 +19,16 @@ import sys
 import threading
 from pathlib import Path
 
+from bevhil.cli.options import (add_bus_arguments, add_config_argument, add_duration_argument,
+                                check_bus_arguments, check_duration)
+
 
 def add_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="run the HIL plant on a CAN bus in real time",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", default=None, help="configuration TOML (default: built-in "
-                   "defaults, the paper's car)")
-    p.add_argument("--interface", default=None, help="python-can interface (socketcan, "
-                   "virtual, ...)")
-    p.add_argument("--channel", default=None, help="python-can channel (can0, vcan0, ...)")
-    p.add_argument("--bitrate", type=int, default=None, help="bit/s (default: config, 500000)")
-    p.add_argument("--duration", type=float, default=None,
-                   help="seconds to run (default: until SIGTERM/Ctrl-C)")
+    add_config_argument(p, "built-in defaults, the paper's car")
+    add_bus_arguments(p)
+    add_duration_argument(p, "until SIGTERM, SIGHUP or Ctrl-C")
     p.add_argument("--record", default=None, metavar="DIR",
                    help="record into DIR, which must be new or empty")
     p.add_argument("--record-in", default=None, metavar="DIR",
@@ -62,7 +60,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 
 def _status_line(snap: dict) -> str:
-    return (f"{snap['state']:<10} SOC {snap['soc'] * 100:6.2f} %  {snap['pack_v']:7.2f} V "
+    from bevhil.cli import state_name
+
+    return (f"{state_name(snap['state']):<10} SOC {snap['soc'] * 100:6.2f} %  {snap['pack_v']:7.2f} V "
             f"{snap['pack_i']:8.2f} A  {snap['speed_kmh']:7.2f} km/h  "
             f"late max {snap['late_max_s'] * 1e6:7.1f} us  overruns {snap['overruns']}")
 
@@ -73,10 +73,8 @@ def _check_args(args) -> None:
 
     from bevhil.errors import ConfigError
 
-    d = args.duration
-    if d is not None and not (math.isfinite(d) and d > 0):
-        what = "a number > 0 (s)" if math.isfinite(d) else "a finite number > 0 (s)"
-        raise ConfigError(f"--duration: expected {what}, but got {d:g}")
+    check_duration(args.duration)
+    check_bus_arguments(args)
     r = args.rate_hz
     if r is not None and not (math.isfinite(r) and 100.0 <= r <= 10000.0):
         raise ConfigError(f"--rate-hz: expected a loop rate from 100 to 10000 Hz, but got {r:g}")
@@ -95,6 +93,46 @@ def _check_args(args) -> None:
     if len(given) > 1:
         raise ConfigError(f"{' and '.join(given)}: expected at most one of --record, "
                           f"--record-in and --no-record, but got {len(given)}")
+
+
+def _spin_set_by_user(cfg) -> bool:
+    """Whether the config file sets ``loop.spin_s`` itself (not the schema's default)."""
+    from bevhil.config.load import read_toml
+
+    src = getattr(cfg, "source", None)
+    if not src or str(src).startswith("<"):
+        return False
+    return "spin_s" in (read_toml(src).get("loop") or {})
+
+
+def _fit_spin_to_rate(cfg, rate_hz: float | None):
+    """``--rate-hz`` and the busy-wait before each deadline (``loop.spin_s``, which must be
+    shorter than the period). The default spin was chosen for 1 kHz: for another rate it
+    becomes at most half the period, with an INFO line. A value the user set is kept;
+    one that does not fit the period is an error naming both."""
+    import logging
+
+    from bevhil.errors import ConfigError
+
+    if rate_hz is None:
+        return cfg
+    period = 1.0 / rate_hz
+    spin = cfg.loop.spin_s
+    if spin < 0.5 * period:
+        return cfg
+    if _spin_set_by_user(cfg):
+        if spin < period:
+            return cfg  # the user's choice, and it fits
+        raise ConfigError(f"--rate-hz: expected a loop period (1/{rate_hz:g} Hz = "
+                          f"{period * 1e6:g} us) longer than loop.spin_s ({spin * 1e6:g} us, "
+                          f"set in {cfg.source}), but got {rate_hz:g} Hz; lower loop.spin_s "
+                          f"or the rate")
+    from bevhil.config.load import with_overrides
+
+    logging.getLogger(__name__).info(
+        "--rate-hz %g: loop.spin_s (not set, default %g us) becomes %g us, half the period",
+        rate_hz, spin * 1e6, 0.5 * period * 1e6)
+    return with_overrides(cfg, loop={"spin_s": 0.5 * period})
 
 
 def _run_folder(args) -> tuple[Path, bool]:
@@ -123,14 +161,9 @@ def run(args) -> int:
     notifier = Notifier.from_environment(unset_environment=True)
     settings = resolve_bus_settings({"interface": args.interface, "channel": args.channel,
                                      "bitrate": args.bitrate}, cfg.bus)
+    cfg = _fit_spin_to_rate(cfg, args.rate_hz)
     lp = cfg.loop
     rate = args.rate_hz if args.rate_hz is not None else lp.rate_hz
-    if args.rate_hz is not None and lp.spin_s >= 0.5 / rate:
-        # the config's busy-wait was meant for its own rate: at most half of this period
-        from bevhil.config.load import with_overrides
-
-        cfg = with_overrides(cfg, loop={"spin_s": 0.5 / rate})
-        lp = cfg.loop
     req = RealtimeRequest(
         fifo_priority=lp.sched_fifo_priority if args.fifo is None else args.fifo,
         cpus=tuple(args.cpu) if args.cpu else tuple(lp.cpu_affinity),
@@ -252,12 +285,13 @@ def _say(line: str) -> None:
 
 
 def _display(loop, stop_evt: threading.Event) -> None:
-    out = sys.stdout
+    from bevhil.cli.term import StatusLine
+
+    line = StatusLine(sys.stdout)
     while not stop_evt.wait(0.2):
         if loop.state.name == "INIT":
             continue
         try:
-            out.write("\r" + _status_line(loop.snapshot()) + "\x1b[K")
-            out.flush()
+            line.show(_status_line(loop.snapshot()))
         except (OSError, ValueError):  # the terminal hung up: SIGHUP stops the run
             return

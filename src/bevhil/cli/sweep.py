@@ -18,7 +18,8 @@ from pathlib import Path
 def add_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("sweep", help="powertrain matching: metrics over many configurations",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("spec", help="sweep spec TOML (see configs/sweep-example.toml)")
+    p.add_argument("spec", metavar="SPEC", help="sweep spec TOML, or sweep-example (the shipped "
+                   "one: bevhil config show sweep-example)")
     p.add_argument("--out", default="sweep-out", help="output folder (default sweep-out)")
     p.add_argument("--dask", action="store_true", help="run on a Dask LocalCluster")
     p.add_argument("--scheduler", default=None, metavar="ADDR",
@@ -39,7 +40,9 @@ def run(args) -> int:
                           f"{args.workers}")
     if Path(args.out).exists() and not Path(args.out).is_dir():
         raise ConfigError(f"--out {args.out}: expected an output folder, but got a file")
-    spec = load_spec(args.spec)
+    from bevhil.config.shipped import SPEC_NAMES, resolve_config_path
+
+    spec = load_spec(resolve_config_path(args.spec, SPEC_NAMES, "sweep spec"))
     n = spec.size
     opt = spec.options()
     print(f"sweep: {n} configurations ({spec.sweep.sample}) of {spec.base.source}, "

@@ -10,6 +10,7 @@ from typing import Any
 
 from bevhil.config.fields import build_section, require
 from bevhil.config.schema import SECTIONS, Config
+from bevhil.config.shipped import resolve_config_path
 from bevhil.errors import ConfigError
 
 
@@ -36,7 +37,10 @@ def load_config(path: str | os.PathLike) -> Config:
 
     A file already loaded and unchanged since (same inode, size and mtime) is not parsed
     again: Configs are frozen, so the same object is returned (repeated ``simulate`` calls
-    and sweeps stop paying for the TOML parser)."""
+    and sweeps stop paying for the TOML parser). ``path`` may name a shipped config
+    (``bev-realistic``, ``paper-2010``; :mod:`bevhil.config.shipped`) where no such file
+    exists."""
+    path = resolve_config_path(path)
     source = str(path)
     try:
         st = os.stat(path)
