@@ -2,7 +2,14 @@
 
 __version__ = "0.1.0"
 
+import os
+from typing import TYPE_CHECKING
+
 from bevhil.errors import BevhilError, BusError, ConfigError, DbcError, DeadlineError, ScenarioError
+
+if TYPE_CHECKING:  # annotations only: importing these here would load numpy and numba
+    from bevhil.config import Config
+    from bevhil.sim.trace import Trace
 
 __all__ = [
     "BevhilError",
@@ -15,11 +22,30 @@ __all__ = [
 ]
 
 
-def simulate(config=None, scenario="hill-up", *, step_s=None, record_every_s=None,
-             driver_period_s=None, grade_index=None, initial_soc=None):
-    """Offline simulation of a scenario; returns a :class:`bevhil.sim.trace.Trace`.
+def simulate(config: "Config | str | os.PathLike | None" = None, scenario: str = "hill-up", *,
+             step_s: float | None = None, record_every_s: float | None = None,
+             driver_period_s: float | None = None, grade_index: str | None = None,
+             initial_soc: float | None = None) -> "Trace":
+    """Run a scenario offline, faster than real time, and return its Trace.
 
-    See :func:`bevhil.sim.offline.simulate` (imported on first use: numba compiles there).
+    config: a Config, a TOML file, the name of a shipped config ("paper-2010",
+        "bev-realistic"), or None for the paper's car.
+    scenario: "hard", "gentle", "hill-up", "hill-down" (30 s, Figs. 5-7 of the paper) or
+        "pulse-discharge" (one cell, pulsed constant-current discharge, Fig. 4).
+    step_s: RK4 step in s, at most 0.1 (default: the scenario's, else the config's
+        simulation.step_s).
+    record_every_s: trace row period in s, a whole number of steps (default: every step;
+        pulse-discharge: 1 s).
+    driver_period_s: speed-PID sample period in s, a whole number of steps (default: the
+        config's driver.period_s).
+    grade_index: "time" (the paper) or "distance": what the terrain table is indexed by
+        (default: the config's terrain.grade_index).
+    initial_soc: state of charge at t = 0, 0..1 (default: the config's).
+
+    The Trace holds numpy arrays in SI units by column name (tr["soc"], tr["t_s"], ...),
+    tr.energy_balance(), tr.to_csv(path). Bad values raise bevhil.errors.ConfigError with
+    one line naming the parameter. numba compiles (or loads from its cache) the kernel on
+    the first call.
     """
     from bevhil.sim.offline import simulate as _simulate
 

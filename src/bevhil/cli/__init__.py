@@ -34,6 +34,7 @@ SUBCOMMANDS = {
     "sweep": "sweep",
     "install-systemd": "install_systemd",
     "vcan-run": "vcan_run",
+    "completion": "completion",
 }
 
 _ROLE = re.compile(r":(?:mod|func|class|data|meth|attr|obj|exc):`~?([^`]+)`")

@@ -18,19 +18,17 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
     p = sub.add_parser("config", help="list or print the configurations shipped with bevhil",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    action = p.add_subparsers(dest="action", metavar="ACTION")
+    action = p.add_subparsers(dest="action", metavar="ACTION",
+                              help="list: the shipped names; show NAME: print one")
     action.required = True
     action.add_parser("list", help="the shipped configs and sweep specs, one a line",
                       description="The shipped configs and sweep specs: name, what it is.")
     show = action.add_parser("show", help="print a shipped config (TOML) to stdout",
                              description="Print a shipped config or sweep spec (TOML).")
-    show.add_argument("name", metavar="NAME", help=f"one of {', '.join(CONFIG_NAMES + SPEC_NAMES)}")
+    show.add_argument("name", metavar="NAME",
+                      help=f"one of {', '.join(CONFIG_NAMES + SPEC_NAMES)}")
     show.add_argument("-o", "--out", metavar="FILE", default=None,
                       help="write it to FILE (a new file) instead of stdout")
-    for sp in (p, *action.choices.values()):
-        for a in sp._actions:
-            if a.help is None:
-                a.help = "show this help message and exit"
     return p
 
 
