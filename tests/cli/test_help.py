@@ -3,8 +3,7 @@ described, the subcommands in order, --version, -v/-q after the subcommand.
 
 The snapshots are ``tests/cli/help/<command>.txt`` at 100 columns. After changing a help
 text on purpose, rewrite them with ``BEVHIL_UPDATE_HELP=1 pytest tests/cli/test_help.py``
-and read the diff. ``bevhil run`` and ``bevhil report`` are not snapshotted yet (both are
-being changed as this is written).
+and read the diff. Nested pages (``config list``, ``config show``) are snapshotted too.
 """
 
 from __future__ import annotations
@@ -22,7 +21,7 @@ from bevhil import __version__
 from bevhil.cli import SUBCOMMANDS, build_parser, log_level, main
 
 HELP_DIR = Path(__file__).with_name("help")
-SNAPSHOT = [c for c in SUBCOMMANDS if c not in ("run", "report")]
+SNAPSHOT = [*SUBCOMMANDS, "config list", "config show"]
 
 
 def help_text(monkeypatch, *argv: str) -> str:
@@ -36,8 +35,8 @@ def help_text(monkeypatch, *argv: str) -> str:
 
 @pytest.mark.parametrize("command", ["bevhil", *SNAPSHOT])
 def test_help_snapshot(monkeypatch, command):
-    text = help_text(monkeypatch, *([] if command == "bevhil" else [command]))
-    snap = HELP_DIR / f"{command}.txt"
+    text = help_text(monkeypatch, *([] if command == "bevhil" else command.split()))
+    snap = HELP_DIR / f"{command.replace(' ', '-')}.txt"
     if os.environ.get("BEVHIL_UPDATE_HELP") == "1":
         HELP_DIR.mkdir(exist_ok=True)
         snap.write_text(text)
@@ -53,8 +52,9 @@ def subparsers() -> dict[str, argparse.ArgumentParser]:
 
 
 def test_subcommands_in_a_sensible_order():
-    assert list(subparsers()) == ["demo", "simulate", "run", "ecu", "check-config", "mapping",
-                                  "report", "jitter", "sweep", "install-systemd", "vcan-run"]
+    assert list(subparsers()) == ["demo", "simulate", "run", "ecu", "check-config", "config",
+                                  "mapping", "report", "jitter", "sweep", "install-systemd",
+                                  "vcan-run", "completion"]
 
 
 @pytest.mark.parametrize("command", list(SUBCOMMANDS))

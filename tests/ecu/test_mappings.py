@@ -226,4 +226,4 @@ def test_cli_ecu_rejects_a_bad_duration(capsys):
 
     assert main(["ecu", "--duration", "0", "--interface", "virtual", "--channel", "x"]) == 2
     assert capsys.readouterr().err.strip() == (
-        "error: --duration: expected a number of seconds > 0, but got 0")
+        "error: --duration: expected a number > 0 (s), but got 0")

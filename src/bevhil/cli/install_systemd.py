@@ -261,7 +261,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         type=Path,
         default=None,
         metavar="FILE",
-        help="config to install as /etc/bevhil/NAME.toml (default configs/bev-realistic.toml)",
+        help="config to install as /etc/bevhil/NAME.toml (default: the shipped bev-realistic)",
     )
     p.add_argument("--dry-run", action="store_true", help="show what would be done, change nothing")
     p.add_argument("--no-reload", action="store_true", help="do not run systemd-sysusers / daemon-reload")

@@ -6,6 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from bevhil.cli.options import add_config_argument
 from bevhil.sim.scenarios import KIND_PACK_CURRENT, SCENARIO_NAMES
 
 DEFAULT_OUT = "trace.csv"
@@ -14,13 +15,13 @@ DEFAULT_OUT = "trace.csv"
 def add_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("simulate", help="run a scenario offline, faster than real time",
                        description=__doc__)
-    p.add_argument("--config", default=None,
-                   help="configuration TOML (default: the paper's car, configs/paper-2010.toml)")
+    add_config_argument(p, "the paper's car, as paper-2010")
     p.add_argument("--scenario", action="append", choices=SCENARIO_NAMES,
                    help="scenario; repeat to overlay several (default hill-up)")
-    p.add_argument("--out", default=DEFAULT_OUT,
-                   help="trace CSV; with several scenarios, NAME is inserted before the suffix")
-    p.add_argument("--plot", default=None, help="write the paper-style figure (the suffix picks the format: .png, .pdf, .svg, ...)")
+    p.add_argument("--out", default=DEFAULT_OUT, metavar="FILE",
+                   help="trace CSV to write (default trace.csv); with several scenarios, "
+                        "-NAME is inserted before the suffix")
+    p.add_argument("--plot", default=None, metavar="FILE", help="write the paper-style figure (the suffix picks the format: .png, .pdf, .svg, ...)")
     p.add_argument("--json", metavar="PATH", default=None,
                    help="also write the summary (final SOC, energy balance, wall time) as JSON "
                         "to PATH; '-': only the JSON, on stdout")

@@ -20,7 +20,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("spec", metavar="SPEC", help="sweep spec TOML, or sweep-example (the shipped "
                    "one: bevhil config show sweep-example)")
-    p.add_argument("--out", default="sweep-out", help="output folder (default sweep-out)")
+    p.add_argument("--out", default="sweep-out", metavar="DIR",
+                   help="output folder to write (default sweep-out)")
     p.add_argument("--dask", action="store_true", help="run on a Dask LocalCluster")
     p.add_argument("--scheduler", default=None, metavar="ADDR",
                    help="run on the Dask cluster at ADDR, e.g. tcp://HOST:8786")
