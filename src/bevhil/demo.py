@@ -80,18 +80,18 @@ def run_demo(config: str | None = None, scenario: str = "hill-up", *,
         raise ConfigError(f"duration_s: expected a number > 0 (s), but got {duration_s!r}")
     if duration_s is not None:
         sc = dataclasses.replace(sc, duration_s=min(float(duration_s), sc.duration_s))
+    two_process = interface != "virtual"
+    if two_process and not channel:  # before the run folder: no empty folder left behind
+        from bevhil.errors import ConfigError
+
+        raise ConfigError(f"channel: expected a channel (e.g. vcan0) with interface "
+                          f"{interface}, but got none")
     run_dir = Path(out) if out else Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S",
                                                                   time.gmtime())
     run_dir.mkdir(parents=True, exist_ok=True)
-    two_process = interface != "virtual"
     plant_proc = None
     harness = None
     if two_process:
-        if not channel:
-            from bevhil.errors import ConfigError
-
-            raise ConfigError(f"channel: expected a channel (e.g. vcan0) with interface "
-                              f"{interface}, but got none")
         cmd = [sys.executable, "-m", "bevhil", "run", "--interface", interface, "--channel",
                channel, "--scenario", scenario, "--record", str(run_dir),
                "--duration", f"{sc.duration_s + 15.0:g}"]

@@ -103,8 +103,9 @@ def test_run_demo_api_without_channel_is_a_bevhil_error():
 
 @pytest.mark.parametrize("value", ["-1", "0", "nan"])
 def test_demo_duration(capsys, value):
+    what = "a finite number" if value == "nan" else "a number"  # as run and ecu say it
     assert one_line(capsys, "demo", "--duration", value) == (
-        f"error: --duration: expected a number > 0 (s), but got {float(value):g}")
+        f"error: --duration: expected {what} > 0 (s), but got {float(value):g}")
 
 
 @pytest.mark.parametrize("flag", ["--step-ms", "--record-ms", "--driver-ms"])
