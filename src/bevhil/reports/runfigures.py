@@ -26,8 +26,10 @@ def _title(report: dict) -> str:
     run = report.get("run") or {}
     started = (run.get("bevhil") or {}).get("started_utc")
     parts = [f"bevhil run {Path(report['run_dir']).name}"]
-    if run.get("config_source"):
-        parts.append(f"config {run['config_source']}")
+    src = run.get("config_source")
+    if src:
+        parts.append("config " + ("built-in defaults (the paper's car)" if src.startswith("<")
+                                  else Path(src).name))
     if started:
         parts.append(f"started {started.replace('T', ' ')}")
     loop = report["loop"]
@@ -42,6 +44,16 @@ def _cyclic(report: dict) -> list[dict]:
     return sorted(msgs, key=lambda m: (m.get("name") is None, m["id"], m["direction"]))
 
 
+def _keep_off_the_frame(ax, hi: float) -> None:
+    """x from a little below 0 to a little past ``hi``: the bars at 0 µs and at the maximum
+    stand clear of the axes' frame instead of merging into it; five ticks at most, so the
+    labels of wide ranges (µs up to 10^5) do not run into each other."""
+    from matplotlib.ticker import MaxNLocator
+
+    ax.set_xlim(-0.03 * hi, 1.03 * hi)
+    ax.xaxis.set_major_locator(MaxNLocator(nbins=5, min_n_ticks=3))
+
+
 def _loop_panels(fig, gs, rows: np.ndarray, loop: dict) -> None:
     from bevhil.rt.timing import TC
 
@@ -54,6 +66,7 @@ def _loop_panels(fig, gs, rows: np.ndarray, loop: dict) -> None:
         ax.hist(late_us, bins=bins, log=True, color="tab:blue", label="wake lateness")
         ax.hist(comp_us, bins=bins, log=True, color="tab:orange", alpha=0.5, label="compute")
         ax.legend(fontsize=8)
+        _keep_off_the_frame(ax, bins[-1])
     ax.set(xlabel="µs", ylabel="cycles (log)", title="Loop: lateness and compute time")
     ax = fig.add_subplot(gs[0, 1:])
     due = rows[:, TC["due_s"]]
@@ -70,7 +83,8 @@ def _loop_panels(fig, gs, rows: np.ndarray, loop: dict) -> None:
         ax.plot(misses, np.full(misses.size, 0.90), "|", ms=8, mew=1.0, color="black",
                 transform=trans, label=f"deadline miss ({loop['deadline_misses']['count']})")
     if due.size:
-        ax.set_ylim(0.0, max(10.0, float(late_us.max())) * 1.3)  # ticks above the data
+        top = max(10.0, float(late_us.max())) * 1.3  # the event ticks above the data
+        ax.set_ylim(-0.03 * top, top)  # cycles on time stand clear of the bottom frame
     ax.set(xlabel="time since start (s)", ylabel="lateness (µs)")
     ax.set_title("Loop: wake lateness per cycle", loc="left")
     # above the axes, right of the title: nothing of the data is covered
@@ -131,7 +145,7 @@ def _message_panel(ax, m: dict) -> None:
     ax.text(lat["p99"], 0.97, f" p99 {lat['p99']:.0f} " if right else f" p99 {lat['p99']:.0f}",
             transform=ax.get_xaxis_transform(), va="top", ha="right" if right else "left",
             fontsize=7)
-    ax.set_xlim(0.0, edges[-1])
+    _keep_off_the_frame(ax, edges[-1])
 
 
 def plot_report(report: dict, rows: np.ndarray, log_path: Path | None, path: Path) -> Path:
