@@ -53,6 +53,20 @@ def test_python_cans_short_bus_flags(command):
 
 
 @pytest.mark.parametrize("command", BUS_COMMANDS)
+def test_unknown_interface_lists_python_cans(capsys, command):
+    import can
+
+    assert one_line(capsys, command, "-i", "nosuch", "-c", "x") == (
+        f"error: --interface: expected a python-can interface "
+        f"({', '.join(sorted(can.VALID_INTERFACES))}), but got 'nosuch'")
+
+
+def test_ecu_start_timeout_must_be_positive(capsys):
+    assert one_line(capsys, "ecu", "-i", "virtual", "-c", "x", "--start-timeout", "0") == (
+        "error: --start-timeout: expected a number > 0 (s), but got 0")
+
+
+@pytest.mark.parametrize("command", BUS_COMMANDS)
 def test_bitrate_must_be_positive(capsys, command):
     assert one_line(capsys, command, "-i", "virtual", "-c", "x", "-b", "0") == (
         "error: --bitrate: expected a bit rate > 0 in bit/s, but got 0")
@@ -83,13 +97,15 @@ def _run(tmp_path, *extra, env=None):
                   "--duration", "0.3", *extra, env=env, cwd=tmp_path)
 
 
-def test_rate_hz_keeps_a_spin_the_user_set_and_says_when_it_cannot(tmp_path):
+def test_rate_hz_keeps_a_spin_the_user_set_and_says_when_it_cannot(capsys, tmp_path,
+                                                                     monkeypatch):
+    monkeypatch.chdir(tmp_path)
     (tmp_path / "spin.toml").write_text("[loop]\nspin_s = 0.0003\n")
-    r = _run(tmp_path, "--no-record", "--rate-hz", "5000", "--config", "spin.toml")
-    assert r.returncode == 2 and r.stdout == "", r.stderr
-    assert r.stderr == ("error: --rate-hz: expected a loop period (1/5000 Hz = 200 us) longer "
-                        "than loop.spin_s (300 us, set in spin.toml), but got 5000 Hz; lower "
-                        "loop.spin_s or the rate\n")
+    assert one_line(capsys, "run", "-i", "virtual", "-c", uuid.uuid4().hex, "--no-record",
+                    "--rate-hz", "5000", "--config", "spin.toml") == (
+        "error: --rate-hz: expected a loop period (1/5000 Hz = 200 us) longer than "
+        "loop.spin_s (300 us, set in spin.toml), but got 5000 Hz; lower loop.spin_s or the "
+        "rate")
 
 
 def test_rate_hz_adapts_only_the_default_spin():
@@ -109,19 +125,19 @@ def test_rate_hz_adapts_only_the_default_spin():
 
 # ------------------------------------------------------------------ report --json, -b in meta
 
-def test_run_records_the_bitrate_and_report_json(tmp_path):
+def test_run_records_the_bitrate_and_report_json(tmp_path, capsys):
     r = _run(tmp_path, "--record", "rec", "--rate-hz", "5000", "-v")
     assert r.returncode == 0, r.stderr
     assert "loop.spin_s (not set, default 200 us) becomes 100 us" in r.stderr
     meta = json.loads((tmp_path / "rec" / "meta.json").read_text())
     assert meta["bus_settings"]["bitrate"] == 250000
-    r = bevhil("report", "rec", "--json", "-", cwd=tmp_path)
-    assert r.returncode == 0, r.stderr
-    doc = json.loads(r.stdout)  # nothing but the JSON on stdout
+    assert main(["report", str(tmp_path / "rec"), "--json", "-"]) == 0
+    doc = json.loads(capsys.readouterr().out)  # nothing but the JSON on stdout
     assert doc["schema"] == "bevhil.report/2"
     assert doc == json.loads((tmp_path / "rec" / "report.json").read_text())
     out = tmp_path / "out" / "r.json"
     assert main(["report", str(tmp_path / "rec"), "--json", str(out)]) == 0
+    assert "cycles; lateness p50" in capsys.readouterr().out  # and the summary as before
     assert json.loads(out.read_text())["loop"] == doc["loop"]
 
 
@@ -145,7 +161,7 @@ def _status_bytes(tmp_path, env) -> bytes:
     master, slave = pty.openpty()
     try:
         p = subprocess.Popen([sys.executable, "-m", "bevhil", "run", "-i", "virtual", "-c",
-                              uuid.uuid4().hex, "--no-record", "--duration", "1.5"],
+                              uuid.uuid4().hex, "--no-record", "--duration", "1"],
                              stdout=slave, stderr=subprocess.PIPE, cwd=tmp_path,
                              env={**os.environ, "TERM": "xterm", **env})
         os.close(slave)
@@ -165,12 +181,26 @@ def _status_bytes(tmp_path, env) -> bytes:
     return b"".join(chunks)
 
 
-@pytest.mark.parametrize("env, escapes", [({}, True), ({"NO_COLOR": "1"}, False),
-                                          ({"TERM": "dumb"}, False)])
+@pytest.mark.parametrize("env, escapes", [({}, True), ({"NO_COLOR": "1"}, False)])
 def test_status_line_without_escapes_under_no_color(tmp_path, env, escapes):
     out = _status_bytes(tmp_path, {"NO_COLOR": "", **env})
     assert b"\rSafeState " in out  # the live status line, the DBC's state spelling
     assert (b"\x1b" in out) is escapes, out[:300]
+
+
+def test_status_line_pads_instead_of_erasing_on_a_dumb_terminal():
+    import io
+
+    from bevhil.cli.term import StatusLine, plain_terminal
+
+    assert plain_terminal({"TERM": "dumb"}) and plain_terminal({"NO_COLOR": "1"})
+    assert not plain_terminal({"TERM": "xterm", "NO_COLOR": ""})
+    buf = io.StringIO()
+    line = StatusLine(buf, plain=True)
+    line.show("Running  SOC 80.00 %")
+    line.show("Running  SOC 9 %")
+    line.end()
+    assert buf.getvalue() == "\rRunning  SOC 80.00 %\rRunning  SOC 9 %    \n"
 
 
 # ------------------------------------------------------------------ completion

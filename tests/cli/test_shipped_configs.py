@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from bevhil.cli import main
 from bevhil.cli import install_systemd as inst
+from bevhil.cli import main
 from bevhil.config import load_config
 from bevhil.config.shipped import CONFIG_NAMES, SHIPPED_DIR, SPEC_NAMES, shipped_path
 
@@ -115,9 +115,8 @@ def test_config_show_unknown_name(capsys):
 
 
 def test_sweep_takes_the_shipped_example_by_name(capsys, elsewhere):
-    from bevhil.sweep.spec import load_spec
-
     from bevhil.config.shipped import resolve_config_path
+    from bevhil.sweep.spec import load_spec
 
     spec = load_spec(resolve_config_path("sweep-example", SPEC_NAMES, "sweep spec"))
     assert spec.size > 1 and spec.base.source == str(SHIPPED_DIR / "bev-realistic.toml")

@@ -61,16 +61,10 @@ def check_args(args) -> str | None:
     """Argument checks before anything starts; returns the channel to use."""
     import os
 
-    import can
-
     from bevhil.errors import ConfigError
 
     check_duration(args.duration)
     check_bus_arguments(args)
-    if args.interface not in can.VALID_INTERFACES:
-        raise ConfigError(f"--interface: expected a python-can interface "
-                          f"({', '.join(sorted(can.VALID_INTERFACES))}), but got "
-                          f"{args.interface!r}")
     channel = args.channel or os.environ.get("CAN_CHANNEL") or None
     if args.interface != "virtual" and not channel:
         example = {"socketcan": "e.g. vcan0 or can0; ", "pcan": "e.g. PCAN_USBBUS1; "}.get(

@@ -54,6 +54,7 @@ def run(args) -> int:
     from bevhil.sim.scenarios import get_scenario
 
     check_duration(args.duration)
+    check_duration(args.start_timeout, "--start-timeout")
     check_bus_arguments(args)
     cfg = load_config(args.config) if args.config else Config()
     if args.mapping:

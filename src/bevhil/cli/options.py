@@ -43,6 +43,14 @@ def add_duration_argument(p: argparse.ArgumentParser, default: str) -> None:
 
 
 def check_bus_arguments(args: argparse.Namespace) -> None:
+    """-i names an interface python-can has; -b is > 0."""
+    i = getattr(args, "interface", None)
+    if i is not None:
+        import can  # the bus-facing commands load it anyway
+
+        if i not in can.VALID_INTERFACES:
+            raise ConfigError(f"--interface: expected a python-can interface "
+                              f"({', '.join(sorted(can.VALID_INTERFACES))}), but got {i!r}")
     b = getattr(args, "bitrate", None)
     if b is not None and b <= 0:
         raise ConfigError(f"--bitrate: expected a bit rate > 0 in bit/s, but got {b}")

@@ -19,8 +19,13 @@ import sys
 import threading
 from pathlib import Path
 
-from bevhil.cli.options import (add_bus_arguments, add_config_argument, add_duration_argument,
-                                check_bus_arguments, check_duration)
+from bevhil.cli.options import (
+    add_bus_arguments,
+    add_config_argument,
+    add_duration_argument,
+    check_bus_arguments,
+    check_duration,
+)
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
@@ -62,8 +67,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
 def _status_line(snap: dict) -> str:
     from bevhil.cli import state_name
 
-    return (f"{state_name(snap['state']):<10} SOC {snap['soc'] * 100:6.2f} %  {snap['pack_v']:7.2f} V "
-            f"{snap['pack_i']:8.2f} A  {snap['speed_kmh']:7.2f} km/h  "
+    return (f"{state_name(snap['state']):<10} SOC {snap['soc'] * 100:6.2f} %  "
+            f"{snap['pack_v']:7.2f} V {snap['pack_i']:8.2f} A  {snap['speed_kmh']:7.2f} km/h  "
             f"late max {snap['late_max_s'] * 1e6:7.1f} us  overruns {snap['overruns']}")
 
 
