@@ -84,3 +84,21 @@ def test_version(capsys):
 ])
 def test_verbose_and_quiet_before_or_after_the_subcommand(argv, level):
     assert log_level(build_parser().parse_args(argv)) == level
+
+
+def test_help_of_bevhil_simulate_shows_its_real_signature_and_every_parameter():
+    import inspect
+    import pydoc
+
+    import bevhil
+    from bevhil.sim.offline import simulate as real
+
+    sig = inspect.signature(bevhil.simulate)
+    assert list(sig.parameters) == list(inspect.signature(real).parameters)
+    assert sig.parameters["step_s"].kind is inspect.Parameter.KEYWORD_ONLY
+    text = pydoc.render_doc(bevhil.simulate, renderer=pydoc.plaintext)
+    assert "simulate(config: " in text and "*, step_s: float | None = None" in text
+    assert "`" not in text and ":class:" not in text and ":func:" not in text
+    for name in sig.parameters:  # each described, with its unit where it has one
+        assert f"\n    {name}: " in text, name
+    assert "step_s: RK4 step in s" in text
