@@ -20,7 +20,6 @@ import threading
 
 from bevhil.cli.options import (add_bus_arguments, add_config_argument, add_duration_argument,
                                 check_bus_arguments, check_duration)
-
 from bevhil.sim.scenarios import SCENARIO_NAMES
 
 _SPEED_SCENARIOS = tuple(n for n in SCENARIO_NAMES if n != "pulse-discharge")

@@ -49,14 +49,16 @@ def run(args) -> int:
         check_output_path("--json", args.json)
     out = write_report(args.run_dir, args.dbc)
     text = out["json"].read_text(encoding="utf-8")
-    if args.json == "-":  # the JSON alone on stdout, for a pipe
+    rep = json.loads(text)
+    if args.json == "-":  # the JSON alone on stdout, for a pipe; a loss is still said
+        for line in loss_lines(rep.get("recording") or {}):
+            print(line, file=sys.stderr)
         sys.stdout.write(text if text.endswith("\n") else text + "\n")
         return 0
     if args.json:
         from bevhil.cli.check_config import write_json
 
         write_json("--json", args.json, text)
-    rep = json.loads(text)
     for line in loss_lines(rep.get("recording") or {}):
         print(line)
     lat = rep["loop"]["lateness_us"]
