@@ -157,3 +157,16 @@ def test_report_files_are_written_atomically(tmp_path, name):
     write_report(run, str(DBC))
     assert (run / name).stat().st_size > 0
     assert not [p for p in run.iterdir() if ".tmp-" in p.name]
+
+
+def test_report_json_to_stdout_still_says_the_loss_on_stderr(tmp_path, capsys):
+    """Issue 22: with ``--json -`` stdout is the JSON's alone; the LOSS lines go to stderr."""
+    from bevhil.cli import main
+
+    run = _run(tmp_path, "drop", queue_size=5, push_interval_s=10.0, flush_interval_s=10.0)
+    assert main(["report", str(run), "--json", "-"]) == 0
+    cap = capsys.readouterr()
+    assert json.loads(cap.out)["recording"]["loss"] is True
+    lines = cap.err.splitlines()
+    assert lines[0] == "LOSS: the recording is incomplete (state stopped); see report.html"
+    assert lines[1].startswith("LOSS: can.blf: 95 frames: 95 dropped")
