@@ -28,7 +28,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    help="run directory to write (default runs/demo-<UTC time>)")
     add_duration_argument(p, "the scenario's full length, 30 s")
     add_bus_arguments(p, "virtual", "python-can interface (default virtual: both nodes in this "
-                                    "process; any other runs the plant as bevhil run)")
+                                    "process; any other runs the plant as bevhil run)",
+                      "python-can channel: can0, vcan0, PCAN_USBBUS1, ...; needed for every "
+                      "interface but virtual (default: $CAN_CHANNEL)")
     return p
 
 

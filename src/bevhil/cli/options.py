@@ -16,15 +16,15 @@ from bevhil.errors import ConfigError
 
 
 def add_bus_arguments(p: argparse.ArgumentParser, interface_default: str | None = None,
-                      interface_help: str | None = None) -> None:
+                      interface_help: str | None = None, channel_help: str | None = None) -> None:
     """python-can's ``-i/-c/-b``; a value not given comes from $CAN_INTERFACE, $CAN_CHANNEL,
     $CAN_BITRATE, the config's [bus], python-can's config files (in that order)."""
     p.add_argument("-i", "--interface", default=interface_default, metavar="INTERFACE",
                    help=interface_help or "python-can interface: socketcan, virtual, pcan, ... "
                                           "(default: $CAN_INTERFACE, else the config's [bus])")
     p.add_argument("-c", "--channel", default=None, metavar="CHANNEL",
-                   help="python-can channel: can0, vcan0, PCAN_USBBUS1, ... (default: "
-                        "$CAN_CHANNEL, else the config's [bus])")
+                   help=channel_help or "python-can channel: can0, vcan0, PCAN_USBBUS1, ... "
+                                        "(default: $CAN_CHANNEL, else the config's [bus])")
     p.add_argument("-b", "--bitrate", type=int, default=None, metavar="BIT_S",
                    help="bit rate in bit/s (default: $CAN_BITRATE, else the config's [bus], "
                         "500000)")
