@@ -131,14 +131,12 @@ def test_run_records_the_bitrate_and_report_json(tmp_path, capsys):
     assert "loop.spin_s (not set, default 200 us) becomes 100 us" in r.stderr
     meta = json.loads((tmp_path / "rec" / "meta.json").read_text())
     assert meta["bus_settings"]["bitrate"] == 250000
-    assert main(["report", str(tmp_path / "rec"), "--json", "-"]) == 0
-    doc = json.loads(capsys.readouterr().out)  # nothing but the JSON on stdout
-    assert doc["schema"] == "bevhil.report/2"
-    assert doc == json.loads((tmp_path / "rec" / "report.json").read_text())
-    out = tmp_path / "out" / "r.json"
+    out = tmp_path / "out" / "r.json"  # (--json -: tests/reports/test_report_losses.py)
     assert main(["report", str(tmp_path / "rec"), "--json", str(out)]) == 0
     assert "cycles; lateness p50" in capsys.readouterr().out  # and the summary as before
-    assert json.loads(out.read_text())["loop"] == doc["loop"]
+    doc = json.loads(out.read_text())
+    assert doc["schema"] == "bevhil.report/2"
+    assert doc == json.loads((tmp_path / "rec" / "report.json").read_text())
 
 
 def test_report_json_path_checked_before_the_report(capsys, tmp_path):
@@ -181,11 +179,12 @@ def _status_bytes(tmp_path, env) -> bytes:
     return b"".join(chunks)
 
 
-@pytest.mark.parametrize("env, escapes", [({}, True), ({"NO_COLOR": "1"}, False)])
-def test_status_line_without_escapes_under_no_color(tmp_path, env, escapes):
-    out = _status_bytes(tmp_path, {"NO_COLOR": "", **env})
+def test_status_line_without_escapes_under_no_color(tmp_path):
+    """A real terminal (a pty) with NO_COLOR: the status line, and not one escape byte.
+    Without NO_COLOR the line ends in ESC [ K (the unit test below)."""
+    out = _status_bytes(tmp_path, {"NO_COLOR": "1"})
     assert b"\rSafeState " in out  # the live status line, the DBC's state spelling
-    assert (b"\x1b" in out) is escapes, out[:300]
+    assert b"\x1b" not in out, out[:300]
 
 
 def test_status_line_pads_instead_of_erasing_on_a_dumb_terminal():
@@ -201,6 +200,9 @@ def test_status_line_pads_instead_of_erasing_on_a_dumb_terminal():
     line.show("Running  SOC 9 %")
     line.end()
     assert buf.getvalue() == "\rRunning  SOC 80.00 %\rRunning  SOC 9 %    \n"
+    buf = io.StringIO()
+    StatusLine(buf, plain=False).show("Running")
+    assert buf.getvalue() == "\rRunning\x1b[K"
 
 
 # ------------------------------------------------------------------ completion

@@ -166,7 +166,9 @@ def test_report_json_to_stdout_still_says_the_loss_on_stderr(tmp_path, capsys):
     run = _run(tmp_path, "drop", queue_size=5, push_interval_s=10.0, flush_interval_s=10.0)
     assert main(["report", str(run), "--json", "-"]) == 0
     cap = capsys.readouterr()
-    assert json.loads(cap.out)["recording"]["loss"] is True
+    doc = json.loads(cap.out)  # nothing but the JSON on stdout: report.json's document
+    assert doc == json.loads((run / "report.json").read_text())
+    assert doc["schema"] == "bevhil.report/2" and doc["recording"]["loss"] is True
     lines = cap.err.splitlines()
     assert lines[0] == "LOSS: the recording is incomplete (state stopped); see report.html"
     assert lines[1].startswith("LOSS: can.blf: 95 frames: 95 dropped")
