@@ -2,8 +2,8 @@
 
 One test per item: the exit status and the exact one line on stderr (``error: <thing>:
 expected X, but got Y``), checked before any work is done. ``bevhil run``'s items are at
-the end: ``--fifo`` and ``--cpu`` need their fix in ``src/bevhil/cli/run.py`` and are
-non-strict xfail tests that state the expected line.
+the end. (The bus flags, --duration and --rate-hz of every bus-facing command:
+test_conventions_2.py.)
 """
 
 from __future__ import annotations
@@ -288,12 +288,10 @@ def test_state_names_are_spelt_as_in_the_dbc():
 
 
 # --------------------------------------------------------------------------- bevhil run
-# --duration and --rate-hz are checked in src/bevhil/cli/run.py now; --fifo and --cpu still
-# need their fix there (another engineer's file): these xfail tests state the line.
+# --duration, --rate-hz, --fifo and --cpu, checked in src/bevhil/cli/run.py before anything
+# starts.
 
 RUN = ["run", "--interface", "virtual", "--channel", "errors-test", "--no-record"]
-_pending = pytest.mark.xfail(reason="issue 22: needs the fix in src/bevhil/cli/run.py",
-                             strict=False)
 
 
 def test_run_fifo_out_of_range(capsys):
