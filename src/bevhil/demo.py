@@ -88,8 +88,9 @@ def _demo_scheduling(cfg):
 def run_demo(config: str | None = None, scenario: str = "hill-up", *,
              out: str | Path | None = None, duration_s: float | None = None,
              interface: str = "pair", channel: str | None = None,
-             status: callable = None) -> DemoResult:
-    """Run the demo; ``status(snapshot)`` is called ~5 times a second while it runs."""
+             bitrate: int | None = None, status: callable = None) -> DemoResult:
+    """Run the demo; ``status(snapshot)`` is called ~5 times a second while it runs.
+    ``bitrate`` (bit/s) is for an interface other than ``pair`` and ``virtual``; None: the config's."""
     from bevhil.ecu.node import EcuNode
     from bevhil.reports.plots import plot_traces
     from bevhil.reports.runreport import write_report
@@ -104,28 +105,30 @@ def run_demo(config: str | None = None, scenario: str = "hill-up", *,
         raise ConfigError(f"duration_s: expected a number > 0 (s), but got {duration_s!r}")
     if duration_s is not None:
         sc = dataclasses.replace(sc, duration_s=min(float(duration_s), sc.duration_s))
+    two_process = interface not in ("pair", "virtual")
+    if two_process and not channel:  # before the run folder: no empty folder left behind
+        from bevhil.errors import ConfigError
+
+        raise ConfigError(f"channel: expected a channel (e.g. vcan0) with interface "
+                          f"{interface}, but got none")
     run_dir = Path(out) if out else Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S",
                                                                   time.gmtime())
     run_dir.mkdir(parents=True, exist_ok=True)
-    two_process = interface not in ("pair", "virtual")
     plant_proc = None
     harness = None
     if two_process:
-        if not channel:
-            from bevhil.errors import ConfigError
-
-            raise ConfigError(f"channel: expected a channel (e.g. vcan0) with interface "
-                              f"{interface}, but got none")
         cmd = [sys.executable, "-m", "bevhil", "run", "--interface", interface, "--channel",
                channel, "--scenario", scenario, "--record", str(run_dir),
                "--duration", f"{sc.duration_s + 15.0:g}"]
         if config:
             cmd += ["--config", str(config)]
+        if bitrate is not None:
+            cmd += ["--bitrate", str(int(bitrate))]
         from bevhil.canio.bus import open_bus, resolve_bus_settings
         from bevhil.node.mapping import mapping_for
 
-        settings = resolve_bus_settings({"interface": interface, "channel": channel},
-                                        cfg.bus)
+        settings = resolve_bus_settings({"interface": interface, "channel": channel,
+                                         "bitrate": bitrate}, cfg.bus)
         mapping = mapping_for(cfg)
         # the ECU's bus first: if it cannot open, no plant process is left behind
         ecu_bus = open_bus(settings, filters=EcuNode.rx_filters(mapping),

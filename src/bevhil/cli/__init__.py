@@ -27,12 +27,14 @@ SUBCOMMANDS = {
     "run": "run",
     "ecu": "ecu",
     "check-config": "check_config",
+    "config": "config",
     "mapping": "mapping",
     "report": "report",
     "jitter": "jitter",
     "sweep": "sweep",
     "install-systemd": "install_systemd",
     "vcan-run": "vcan_run",
+    "completion": "completion",
 }
 
 _ROLE = re.compile(r":(?:mod|func|class|data|meth|attr|obj|exc):`~?([^`]+)`")

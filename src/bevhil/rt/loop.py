@@ -463,6 +463,7 @@ class HilLoop:
         sched = self.sched
         late = sched.wait()
         if sched.k >= self._end_k:  # dropped deadlines reached the end: no cycle past it
+            sched.cycles -= 1  # the wait counted a cycle that does not run
             return
         cpu_list = self.cycle_cpu
         if cpu_list is not None:
