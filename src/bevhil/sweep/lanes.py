@@ -1,0 +1,633 @@
+"""Structure-of-arrays kernels: ``W`` configurations advanced together, one SIMD lane each.
+
+The drive-cycle and full-torque runs of :mod:`bevhil.sweep.batch` rewritten so the compiler
+can use the vector units: a *tile* of ``W`` configurations keeps every per-configuration
+quantity as a row of ``W`` values (state, parameters, cell exponentials, driver state) in
+local arrays of constant shape, and each RK4 substep is one loop over the ``W`` lanes whose
+body is straight-line code (branches are selects). LLVM vectorizes that loop (4 doubles a
+vector with the host's default tuning, 8 with ``NUMBA_CPU_FEATURES=<host>,-prefer-256-bit``;
+docs/sweep.md has the measured effect). Local tiles matter: on argument arrays the loop
+needs a run-time alias check per row pair and LLVM gives up; on a tile of constant shape
+every row offset is a compile-time constant.
+
+The arithmetic is :func:`bevhil.plant.model.prepare` / ``dynamics_at`` and
+:func:`bevhil.integrate.rk4.rk4_substep` operation for operation, for torque mode (the only
+mode the sweep's experiments use), with three differences, all in the last bits:
+
+- ``tanh`` (the smoothed sign of rolling resistance and friction brake) is :func:`_tanh`
+  below, branch-free and vectorizable (libm's is a call, which stops vectorization); it is
+  the same value to ~2 ulp and exactly +-1 beyond |z| = 19, where libm's is too.
+- the cell exponentials are refreshed in a scalar pass before the vector loop, with the same
+  rule as :func:`bevhil.plant.battery.cell_params_cached` (bit-identical values);
+- the grade is a function of time only, so it is looked up once per stage for the whole
+  tile (the terrain cache of ``prepare``, same values). Grade-by-distance terrain would need
+  a table search per lane: :func:`supported` says so and the caller uses ``batch``.
+
+So a lane equals the looped plant to rounding: tests/sweep/test_lanes.py measures 1e-12
+relative on the paper car and bev-realistic; the documented tolerance is 1e-9.
+
+Units: SI throughout (s, m/s, rad/s, rad, N*m, J).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import prange
+
+from bevhil._jit import njit
+from bevhil.integrate.rk4 import STEP_OK
+from bevhil.plant.battery import EXP_CACHE_REACH, _cell_exps, _exp_small
+from bevhil.plant.indices import (
+    NP, NX, P_BRAKE_MAX, P_CAP_AS, P_CDA, P_CONV_A, P_CONV_B, P_CONV_C, P_CONV_IMAX,
+    P_CONV_PMAX, P_CRR, P_G, P_GEAR, P_GRADE_BY_DIST, P_ICHG_MAX, P_IDIS_MAX, P_IPEAK, P_JA,
+    P_K, P_LA, P_LIMITS_ON, P_MASS, P_NP, P_NS, P_PPEAK, P_RA, P_RADIUS, P_RHO_AIR,
+    P_SOC_MAX, P_SOC_MIN, P_TAU_I, P_V_EPS, P_VCELL_MAX, P_VCELL_MIN, X_E_BRAKE, X_E_CHEM,
+    X_E_CONV, X_E_CU, X_E_PACK, X_E_RES, X_IM, X_OMEGA, X_POS, X_SOC, X_VTL, X_VTS,
+)
+from bevhil.plant.model import NC, _grade_segment, grade_at
+from bevhil.plant.tables import interp
+from bevhil.plant.vehicle import equivalent_inertia
+from bevhil.sim.driver import D_KAW, D_KD, D_KI, D_KP, D_PERIOD, D_TMAX
+from bevhil.sweep.batch import (
+    AC_STEPS, AC_V_END, CY_DIST, CY_E_BRAKE, CY_E_CHEM, CY_E_CONV, CY_E_CU, CY_E_PACK,
+    CY_E_RES, CY_MAX_ERR, CY_SOC0, CY_SOC1, CY_STEPS,
+)
+
+W = 32  # lanes per tile (4 AVX-512 or 8 AVX2 vectors)
+
+# ---- tile rows: state T ----
+T_SOC, T_VTS, T_VTL, T_IM, T_OMEGA, T_POS = 0, 1, 2, 3, 4, 5
+T_EPACK, T_ECU, T_ECONV, T_EBRAKE, T_ERES, T_ECHEM = 6, 7, 8, 9, 10, 11
+NT = 12
+#: the plant state entries each tile row holds
+T_FROM_X = (X_SOC, X_VTS, X_VTL, X_IM, X_OMEGA, X_POS, X_E_PACK, X_E_CU, X_E_CONV,
+            X_E_BRAKE, X_E_RES, X_E_CHEM)
+
+# ---- tile rows: per-lane constants K (from p, as prepare computes them) ----
+(K_NS, K_NP, K_SOCMIN, K_SOCMAX, K_VCMIN, K_VCMAX, K_RATE_HI, K_RATE_LO, K_LIM, K_PMAX,
+ K_K, K_RA, K_LA, K_CA, K_CB, K_CC, K_IPEAK, K_PPEAK, K_GEAR, K_RADIUS, K_BRAKEMAX, K_MASS,
+ K_G, K_CRR, K_CDA, K_RHO, K_VEPS, K_INVJEQ, K_INVTAU, K_DSOC, K_RG, K_ROAD, K_BLEND,
+ K_TORQUE) = range(34)
+NK = 34
+
+# ---- tile rows: cell exponentials E (battery.cell_params_cached's cache) ----
+E_VALID, E_REF, E_VOC, E_RS, E_RTS, E_CTS, E_RTL, E_CTL = range(8)
+NE = 8
+
+# ---- tile rows: driver and bookkeeping M ----
+(M_INT, M_PREV_V, M_HAVE_PREV, M_KP, M_KI, M_KD, M_TMAX, M_KAW, M_DT, M_MAXERR, M_ALIVE,
+ M_DONE, M_VPREV) = range(13)
+NM = 13
+
+INF = math.inf
+#: |x| > BIG stands for isinf(x): a comparison LLVM does not turn into llvm.is.fpclass (which
+#: does not vectorize); no physical quantity here comes near 1e308
+BIG = 1e308
+LN2_HI = 6.93147180369123816490e-01  # Cody-Waite split of ln 2: k * LN2_HI is exact
+LN2_LO = 1.90821492927058770002e-10
+
+
+@njit(inline="always")
+def _exp_neg(x):
+    """exp(x) for -50 <= x <= 0 to ~1 ulp, branch-free: x = k ln2 + r, |r| <= ln2/2,
+    degree-13 Taylor series of exp(r), times 2^k built from the bits of -k (exact)."""
+    kf = math.floor(x * 1.4426950408889634 + 0.5)
+    r = (x - kf * LN2_HI) - kf * LN2_LO
+    p = 1.0 / 6227020800.0
+    p = 1.0 / 479001600.0 + r * p
+    p = 1.0 / 39916800.0 + r * p
+    p = 1.0 / 3628800.0 + r * p
+    p = 1.0 / 362880.0 + r * p
+    p = 1.0 / 40320.0 + r * p
+    p = 1.0 / 5040.0 + r * p
+    p = 1.0 / 720.0 + r * p
+    p = 1.0 / 120.0 + r * p
+    p = 1.0 / 24.0 + r * p
+    p = 1.0 / 6.0 + r * p
+    p = 0.5 + r * p
+    p = 1.0 + r * p
+    p = 1.0 + r * p
+    n = int(-kf)
+    s = 1.0
+    s *= 0.5 if n & 1 else 1.0
+    s *= 0.25 if n & 2 else 1.0
+    s *= 0.0625 if n & 4 else 1.0
+    s *= 2.0**-8 if n & 8 else 1.0
+    s *= 2.0**-16 if n & 16 else 1.0
+    s *= 2.0**-32 if n & 32 else 1.0
+    s *= 2.0**-64 if n & 64 else 1.0
+    return p * s
+
+
+@njit(inline="always")
+def _tanh(z):
+    """tanh(z), branch-free: odd series below |z| = 1/16, (1 - e)/(1 + e) with
+    e = exp(-2|z|) above (|z| clamped at 22, where both round to exactly 1)."""
+    a = min(abs(z), 22.0)
+    e = _exp_neg(-2.0 * a)
+    big = (1.0 - e) / (1.0 + e)
+    a2 = a * a
+    small = a * (1.0 + a2 * (-1.0 / 3 + a2 * (2.0 / 15 + a2 * (-17.0 / 315 + a2 * (
+        62.0 / 2835 + a2 * (-1382.0 / 155925))))))
+    t = small if a < 0.0625 else big
+    return -t if z < 0.0 else t
+
+
+def supported(grade_by_distance: bool) -> bool:
+    """Whether the lane kernels run this cycle: terrain indexed by time (or flat)."""
+    return not grade_by_distance
+
+
+@njit
+def _load_tile(lo, cnt, X0, P, TORQUE, BLEND, T, K, E, M):
+    """Tile rows for configurations lo..lo+cnt-1; lanes past ``cnt`` repeat the last one."""
+    for j in range(W):
+        i = lo + min(j, cnt - 1)
+        x = X0[i]
+        p = P[i]
+        for r in range(NT):
+            T[r, j] = x[T_FROM_X[r]]
+        K[K_NS, j] = p[P_NS]
+        K[K_NP, j] = p[P_NP]
+        K[K_SOCMIN, j] = p[P_SOC_MIN]
+        K[K_SOCMAX, j] = p[P_SOC_MAX]
+        K[K_VCMIN, j] = p[P_VCELL_MIN]
+        K[K_VCMAX, j] = p[P_VCELL_MAX]
+        K[K_RATE_HI, j] = min(p[P_IDIS_MAX], p[P_CONV_IMAX])
+        K[K_RATE_LO, j] = -min(p[P_ICHG_MAX], p[P_CONV_IMAX])
+        K[K_LIM, j] = 1.0 if p[P_LIMITS_ON] > 0.5 else 0.0
+        K[K_PMAX, j] = p[P_CONV_PMAX]
+        K[K_K, j] = p[P_K]
+        K[K_RA, j] = p[P_RA]
+        K[K_LA, j] = p[P_LA]
+        K[K_CA, j] = p[P_CONV_A]
+        K[K_CB, j] = p[P_CONV_B]
+        K[K_CC, j] = p[P_CONV_C]
+        K[K_IPEAK, j] = p[P_IPEAK]
+        K[K_PPEAK, j] = p[P_PPEAK]
+        K[K_GEAR, j] = p[P_GEAR]
+        K[K_RADIUS, j] = p[P_RADIUS]
+        K[K_BRAKEMAX, j] = p[P_BRAKE_MAX]
+        K[K_MASS, j] = p[P_MASS]
+        K[K_G, j] = p[P_G]
+        K[K_CRR, j] = p[P_CRR]
+        K[K_CDA, j] = p[P_CDA]
+        K[K_RHO, j] = p[P_RHO_AIR]
+        K[K_VEPS, j] = p[P_V_EPS]
+        K[K_INVJEQ, j] = 1.0 / equivalent_inertia(p[P_JA], p[P_MASS], p[P_RADIUS], p[P_GEAR])
+        K[K_INVTAU, j] = 1.0 / p[P_TAU_I]
+        K[K_DSOC, j] = -1.0 / (p[P_NP] * p[P_CAP_AS])
+        K[K_RG, j] = p[P_RADIUS] / p[P_GEAR]
+        K[K_ROAD, j] = 1.0 if (p[P_CRR] > 0.0 or p[P_CDA] > 0.0) else 0.0
+        K[K_BLEND, j] = BLEND[i]
+        K[K_TORQUE, j] = TORQUE[i]
+        for r in range(NE):
+            E[r, j] = 0.0
+        for r in range(NM):
+            M[r, j] = 0.0
+        M[M_ALIVE, j] = 1.0
+
+
+@njit
+def _refresh_exps(T, E):
+    """Re-evaluate the six cell exponentials of lanes whose SOC left the cache's reach
+    (battery.cell_params_cached's rule; scalar: exp does not vectorize here)."""
+    for j in range(W):
+        s = min(max(T[T_SOC, j], 0.0), 1.0)
+        if E[E_VALID, j] == 1.0 and abs(s - E[E_REF, j]) <= EXP_CACHE_REACH:
+            continue
+        e_voc, e_rs, e_rts, e_cts, e_rtl, e_ctl = _cell_exps(s)
+        E[E_VALID, j] = 1.0 if s == s else 0.0
+        E[E_REF, j] = s
+        E[E_VOC, j] = e_voc
+        E[E_RS, j] = e_rs
+        E[E_RTS, j] = e_rts
+        E[E_CTS, j] = e_cts
+        E[E_RTL, j] = e_rtl
+        E[E_CTL, j] = e_ctl
+
+
+@njit(inline="always")
+def _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0, dbts, atl0,
+           datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j, sin_a, cos_a):
+    """model.dynamics_at for one lane (torque mode): the derivatives of the 12 tile states.
+    (At most 30 arguments: beyond that CPython passes them as a tuple, which numba's inliner
+    does not take.)"""
+    k = K[K_K, j]
+    ra = K[K_RA, j]
+    la = K[K_LA, j]
+    ca = K[K_CA, j]
+    cb = K[K_CB, j]
+    cc = K[K_CC, j]
+    inv_tau = K[K_INVTAU, j]
+    dsoc_k = K[K_DSOC, j]
+    r_g = K[K_RG, j]
+    mass = K[K_MASS, j]
+    g = K[K_G, j]
+    crr = K[K_CRR, j]
+    cda = K[K_CDA, j]
+    rho = K[K_RHO, j]
+    veps = K[K_VEPS, j]
+    road = K[K_ROAD, j] > 0.5
+    inv_jeq = K[K_INVJEQ, j]
+    s = min(max(soc, 0.0), 1.0)
+    ds = s - s0
+    voc = voc0 + dvoc * ds
+    r_s = rs0 + drs * ds
+    a_ts = ats0 + dats * ds
+    b_ts = bts0 + dbts * ds
+    a_tl = atl0 + datl * ds
+    b_tl = btl0 + dbtl * ds
+    e_th = voc - vts - vtl
+    di = (i_ref - im) * inv_tau
+    vm = ra * im + la * di + k * omega
+    p_conv = ca + cb * abs(im) + cc * im * im
+    p_pack = vm * im + p_conv
+    # battery.pack_current_for_power as selects
+    disc = e_th * e_th - 4.0 * r_s * p_pack
+    ip = 2.0 * p_pack / (e_th + math.sqrt(abs(disc)))  # abs: lets LLVM vectorize sqrt
+    ip = e_th / (2.0 * r_s) if disc < 0.0 else ip
+    ip = ip if e_th > 0.0 else 0.0
+    ip = i_hi if ip > i_hi else (i_lo if ip < i_lo else ip)
+    v_t = e_th - r_s * ip
+    dsoc = ip * dsoc_k
+    v = omega * r_g
+    th = _tanh(v / veps)
+    f_grav = mass * g * sin_a
+    f_res = crr * mass * g * cos_a * th + 0.5 * rho * cda * v * abs(v)
+    f_res = f_res if road else 0.0
+    f_brake = fbm * th if fbm > 0.0 else 0.0
+    tau_load = (f_grav + f_res + f_brake) * r_g
+    dvts = a_ts * ip - b_ts * vts
+    dvtl = a_tl * ip - b_tl * vtl
+    domega = (k * im - tau_load) * inv_jeq
+    return (dsoc, dvts, dvtl, di, domega, v, v_t * ip, ra * im * im, p_conv, f_brake * v,
+            f_res * v, voc * ip)
+
+
+@njit(inline="always")
+def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4):
+    """One RK4 substep of lane ``j`` (rk4_substep with prepare), in place when the lane is
+    alive and the increment finite; returns whether it was finite."""
+    ns = K[K_NS, j]
+    npar = K[K_NP, j]
+    limits = K[K_LIM, j] > 0.5
+    soc = T[T_SOC, j]
+    vts = T[T_VTS, j]
+    vtl = T[T_VTL, j]
+    omega = T[T_OMEGA, j]
+    s = min(max(soc, 0.0), 1.0)
+    # battery.cell_params_cached (the refresh pass made d = 0 where it re-evaluated)
+    d = s - E[E_REF, j]
+    e_voc = E[E_VOC, j] * _exp_small(-35.0 * d)
+    e_rs = E[E_RS, j] * _exp_small(-24.37 * d)
+    e_rts = E[E_RTS, j] * _exp_small(-29.14 * d)
+    e_cts = E[E_CTS, j] * _exp_small(-13.51 * d)
+    e_rtl = E[E_RTL, j] * _exp_small(-155.2 * d)
+    e_ctl = E[E_CTL, j] * _exp_small(-27.12 * d)
+    voc = -1.031 * e_voc + 3.685 + 0.2156 * s - 0.1178 * s**2 + 0.3201 * s**3
+    dvoc = 35.0 * 1.031 * e_voc + 0.2156 - 2.0 * 0.1178 * s + 3.0 * 0.3201 * s**2
+    rs = 0.1562 * e_rs + 0.07446
+    drs = -24.37 * 0.1562 * e_rs
+    rts = 0.3208 * e_rts + 0.04669
+    drts = -29.14 * 0.3208 * e_rts
+    cts = -752.9 * e_cts + 703.6
+    dcts = 13.51 * 752.9 * e_cts
+    rtl = 6.603 * e_rtl + 0.04984
+    drtl = -155.2 * 6.603 * e_rtl
+    ctl = -6056.0 * e_ctl + 4475.0
+    dctl = 27.12 * 6056.0 * e_ctl
+    # model._pack_coeffs
+    sr = ns / npar
+    g_ts = 1.0 / rts
+    g_tl = 1.0 / rtl
+    e_ts = 1.0 / cts
+    e_tl = 1.0 / ctl
+    c_voc = ns * voc
+    c_dvoc = ns * dvoc
+    c_rs = sr * rs
+    c_drs = sr * drs
+    c_ats = sr * e_ts
+    c_dats = -sr * dcts * (e_ts * e_ts)
+    b = g_ts * e_ts
+    c_bts = b
+    c_dbts = -(drts * cts + rts * dcts) * (b * b)
+    c_atl = sr * e_tl
+    c_datl = -sr * dctl * (e_tl * e_tl)
+    b = g_tl * e_tl
+    c_btl = b
+    c_dbtl = -(drtl * ctl + rtl * dctl) * (b * b)
+    # 1. pack current window
+    inv_rs = 1.0 / c_rs
+    e_th = c_voc - vts - vtl
+    i_hi = 0.5 * e_th * inv_rs
+    i_lo = -math.inf
+    # every load is unconditional: LLVM may not speculate a load from an array, so a load
+    # under a condition (``x if c else K[...]``, ``c and K[...]``) stops vectorization
+    soc_min = K[K_SOCMIN, j]
+    soc_max = K[K_SOCMAX, j]
+    rate_hi = K[K_RATE_HI, j]
+    rate_lo = K[K_RATE_LO, j]
+    i_hi = 0.0 if soc <= soc_min else i_hi
+    i_lo = 0.0 if soc >= soc_max else i_lo
+    v_i_hi = (e_th - ns * K[K_VCMIN, j]) * inv_rs
+    v_i_lo = (e_th - ns * K[K_VCMAX, j]) * inv_rs
+    i_hi = min(min(i_hi, v_i_hi), rate_hi) if limits else i_hi
+    i_lo = max(max(i_lo, v_i_lo), rate_lo) if limits else i_lo
+    i_hi = max(i_hi, 0.0)
+    i_lo = min(i_lo, 0.0)
+    p_hi = (e_th - c_rs * i_hi) * i_hi
+    p_lo = -math.inf if i_lo < -BIG else (e_th - c_rs * i_lo) * i_lo
+    pmax = K[K_PMAX, j]
+    p_hi = min(p_hi, pmax) if limits else p_hi
+    p_lo = max(p_lo, -pmax) if limits else p_lo
+    # 2. converter.motor_current_window as selects
+    k = K[K_K, j]
+    ra = K[K_RA, j]
+    ca = K[K_CA, j]
+    cb = K[K_CB, j]
+    cc = K[K_CC, j]
+    kw = k * omega
+    A = ra + cc
+    B = kw + cb
+    C = ca - p_hi
+    sd = math.sqrt(abs(B * B - 4.0 * A * C))  # >= 0 where used: C < 0 < A
+    im_hi = -2.0 * C / (B + sd) if B >= 0.0 else (-B + sd) / (2.0 * A)
+    im_hi = 0.0 if C >= 0.0 else im_hi
+    im_hi = math.inf if abs(p_hi) > BIG else im_hi
+    B = kw - cb
+    C = ca - p_lo
+    dd = B * B - 4.0 * A * C
+    im_lo = -2.0 * C / (B + math.sqrt(abs(dd)))
+    im_lo = -math.inf if ((B <= 0.0) | (dd < 0.0)) else im_lo
+    im_lo = -math.inf if p_lo < -BIG else im_lo
+    # 3. current reference (torque mode)
+    i_unsat = torque / k
+    ipk = K[K_IPEAK, j]
+    ppk = K[K_PPEAK, j]
+    ipk = min(ipk, ppk / (k * abs(omega))) if omega != 0.0 else ipk
+    m_hi = min(im_hi, ipk) if limits else im_hi
+    m_lo = max(im_lo, -ipk) if limits else im_lo
+    i_ref = m_hi if i_unsat > m_hi else (m_lo if i_unsat < m_lo else i_unsat)
+    # 4. friction brake
+    short_nm = torque - k * i_ref
+    fbm = min(-short_nm * K[K_GEAR, j] / K[K_RADIUS, j], K[K_BRAKEMAX, j])
+    fbm = fbm if ((blend > 0.5) & (short_nm < 0.0)) else 0.0
+
+    im_x = T[T_IM, j]
+    im = i_ref if qs else im_x
+    q0 = T[T_POS, j]
+    hh = 0.5 * hs
+    a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, a11, a12 = _stage(
+        soc, vts, vtl, im, omega, s, c_voc, c_dvoc, c_rs, c_drs, c_ats, c_dats, c_bts,
+        c_dbts, c_atl, c_datl, c_btl, c_dbtl, i_ref, i_lo, i_hi, fbm, K, j, sa1, ca1)
+    b1, b2, b3, b4, b5, b6, b7, b8, b9, b10, b11, b12 = _stage(
+        soc + hh * a1, vts + hh * a2, vtl + hh * a3, im + hh * a4, omega + hh * a5, s, c_voc,
+        c_dvoc, c_rs, c_drs, c_ats, c_dats, c_bts, c_dbts, c_atl, c_datl, c_btl, c_dbtl,
+        i_ref, i_lo, i_hi, fbm, K, j, sa2, ca2)
+    c1, c2, c3, c4, c5, c6, c7, c8, c9, c10, c11, c12 = _stage(
+        soc + hh * b1, vts + hh * b2, vtl + hh * b3, im + hh * b4, omega + hh * b5, s, c_voc,
+        c_dvoc, c_rs, c_drs, c_ats, c_dats, c_bts, c_dbts, c_atl, c_datl, c_btl, c_dbtl,
+        i_ref, i_lo, i_hi, fbm, K, j, sa2, ca2)
+    d1, d2, d3, d4, d5, d6, d7, d8, d9, d10, d11, d12 = _stage(
+        soc + hs * c1, vts + hs * c2, vtl + hs * c3, im + hs * c4, omega + hs * c5, s, c_voc,
+        c_dvoc, c_rs, c_drs, c_ats, c_dats, c_bts, c_dbts, c_atl, c_datl, c_btl, c_dbtl,
+        i_ref, i_lo, i_hi, fbm, K, j, sa4, ca4)
+    n1 = a1 + 2.0 * b1 + 2.0 * c1 + d1
+    n2 = a2 + 2.0 * b2 + 2.0 * c2 + d2
+    n3 = a3 + 2.0 * b3 + 2.0 * c3 + d3
+    n4 = a4 + 2.0 * b4 + 2.0 * c4 + d4
+    n5 = a5 + 2.0 * b5 + 2.0 * c5 + d5
+    n6 = a6 + 2.0 * b6 + 2.0 * c6 + d6
+    n7 = a7 + 2.0 * b7 + 2.0 * c7 + d7
+    n8 = a8 + 2.0 * b8 + 2.0 * c8 + d8
+    n9 = a9 + 2.0 * b9 + 2.0 * c9 + d9
+    n10 = a10 + 2.0 * b10 + 2.0 * c10 + d10
+    n11 = a11 + 2.0 * b11 + 2.0 * c11 + d11
+    n12 = a12 + 2.0 * b12 + 2.0 * c12 + d12
+    # x * 0 is 0 for finite x, NaN otherwise (math.isfinite becomes llvm.is.fpclass,
+    # which does not vectorize)
+    z = (n1 * 0.0 + n2 * 0.0 + n3 * 0.0 + n4 * 0.0 + n5 * 0.0 + n6 * 0.0 + n7 * 0.0
+         + n8 * 0.0 + n9 * 0.0 + n10 * 0.0 + n11 * 0.0 + n12 * 0.0)
+    finite = z == 0.0
+    alive = M[M_ALIVE, j] > 0.5
+    go = finite & alive
+    h6 = hs / 6.0
+    ep = T[T_EPACK, j]
+    ecu = T[T_ECU, j]
+    ecv = T[T_ECONV, j]
+    ebr = T[T_EBRAKE, j]
+    ers = T[T_ERES, j]
+    ech = T[T_ECHEM, j]
+    T[T_SOC, j] = soc + h6 * n1 if go else soc
+    T[T_VTS, j] = vts + h6 * n2 if go else vts
+    T[T_VTL, j] = vtl + h6 * n3 if go else vtl
+    T[T_IM, j] = im + h6 * n4 if go else im
+    T[T_OMEGA, j] = omega + h6 * n5 if go else omega
+    T[T_POS, j] = q0 + h6 * n6 if go else q0
+    T[T_EPACK, j] = ep + h6 * n7 if go else ep
+    T[T_ECU, j] = ecu + h6 * n8 if go else ecu
+    T[T_ECONV, j] = ecv + h6 * n9 if go else ecv
+    T[T_EBRAKE, j] = ebr + h6 * n10 if go else ebr
+    T[T_ERES, j] = ers + h6 * n11 if go else ers
+    T[T_ECHEM, j] = ech + h6 * n12 if go else ech
+    return finite
+
+
+@njit(inline="always")
+def _shared_grade(ts, hs, gx, gy, cg, const_grade):
+    """(sin, cos) of the grade at a substep's stage times ts, ts + hs/2, ts + hs: the
+    terrain table by time (prepare's segment cache in ``cg``), or ``const_grade`` if finite."""
+    if const_grade == const_grade:
+        sa = math.sin(const_grade)
+        ca = math.cos(const_grade)
+        return sa, ca, sa, ca, sa, ca
+    _grade_segment(ts, gx, gy, cg)
+    a1, sa1 = grade_at(ts, gx, gy, cg)
+    a2, sa2 = grade_at(ts + 0.5 * hs, gx, gy, cg)
+    a4, sa4 = grade_at(ts + hs, gx, gy, cg)
+    return sa1, math.cos(a1), sa2, math.cos(a2), sa4, math.cos(a4)
+
+
+@njit(inline="always")
+def _step(T, K, E, M, B, step, t, h, nsub, qs, gx, gy, cg, const_grade):
+    """One plant step of every lane: ``nsub`` RK4 substeps, roll-back of lanes whose
+    increment was not finite (``M_DONE`` = ``step``, lane dead), SOC clamp."""
+    if nsub > 1:
+        for r in range(NT):
+            for j in range(W):
+                B[r, j] = T[r, j]
+    hs = h / nsub
+    for sub in range(nsub):
+        ts = t + sub * hs
+        sa1, ca1, sa2, ca2, sa4, ca4 = _shared_grade(ts, hs, gx, gy, cg, const_grade)
+        _refresh_exps(T, E)
+        for j in range(W):
+            ok = _substep(T, K, E, M, j, hs, K[K_TORQUE, j], K[K_BLEND, j], qs, sa1, ca1,
+                          sa2, ca2, sa4, ca4)
+            alive = M[M_ALIVE, j]
+            done = M[M_DONE, j]
+            dead = (not ok) & (alive > 0.5)
+            M[M_DONE, j] = step if dead else done
+            M[M_ALIVE, j] = 0.0 if dead else alive
+    any_dead_now = False
+    for j in range(W):
+        any_dead_now |= M[M_DONE, j] == step and M[M_ALIVE, j] < 0.5
+        s = T[T_SOC, j]
+        T[T_SOC, j] = 0.0 if s < 0.0 else (1.0 if s > 1.0 else s)
+    if nsub > 1 and any_dead_now:
+        for j in range(W):
+            if M[M_DONE, j] == step and M[M_ALIVE, j] < 0.5:
+                for r in range(NT):
+                    T[r, j] = B[r, j]
+
+
+@njit
+def _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs,
+                CY):
+    """batch.cycle_one for configurations lo..lo+cnt-1 advanced together."""
+    T = np.empty((NT, W))
+    K = np.empty((NK, W))
+    E = np.empty((NE, W))
+    M = np.empty((NM, W))
+    B = np.empty((NT, W))
+    cg = np.zeros(NC)
+    _load_tile(lo, cnt, X0, P, np.zeros(X0.shape[0]), BLEND, T, K, E, M)
+    for j in range(W):
+        g = G[lo + min(j, cnt - 1)]
+        M[M_KP, j] = g[D_KP]
+        M[M_KI, j] = g[D_KI]
+        M[M_KD, j] = g[D_KD]
+        M[M_TMAX, j] = g[D_TMAX]
+        M[M_KAW, j] = g[D_KAW]
+        M[M_DT, j] = g[D_PERIOD]
+        M[M_DONE, j] = nsteps
+    soc0 = T[T_SOC].copy()
+    pos0 = T[T_POS].copy()
+    ep0 = T[T_EPACK].copy()
+    ec0 = T[T_ECHEM].copy()
+    for step in range(nsteps):
+        t = step * h
+        if step % drv_every == 0:
+            v_des = interp(t, ct, cv)
+            for j in range(W):  # sim.driver.driver_update, as selects
+                alive = M[M_ALIVE, j] > 0.5
+                v = T[T_OMEGA, j] * K[K_RG, j]
+                err = abs(v_des - v)
+                M[M_MAXERR, j] = err if (alive and err > M[M_MAXERR, j]) else M[M_MAXERR, j]
+                dt = M[M_DT, j]
+                e = v_des - v
+                deriv = -(v - M[M_PREV_V, j]) / dt if M[M_HAVE_PREV, j] > 0.5 else 0.0
+                M[M_PREV_V, j] = v
+                M[M_HAVE_PREV, j] = 1.0
+                u_unsat = M[M_KP, j] * e + M[M_INT, j] + M[M_KD, j] * deriv
+                tmax = M[M_TMAX, j]
+                u = min(max(u_unsat, -tmax), tmax)
+                M[M_INT, j] += dt * (M[M_KI, j] * e + M[M_KAW, j] * (u - u_unsat))
+                K[K_TORQUE, j] = u
+        _step(T, K, E, M, B, step, t, h, nsub, qs, gx, gy, cg, np.nan)
+        if step % 64 == 63:
+            n_alive = 0.0
+            for j in range(W):
+                n_alive += M[M_ALIVE, j]
+            if n_alive == 0.0:
+                break
+    for j in range(cnt):
+        cy = CY[lo + j]
+        cy[CY_STEPS] = M[M_DONE, j]
+        cy[CY_E_PACK] = T[T_EPACK, j] - ep0[j]
+        cy[CY_E_CHEM] = T[T_ECHEM, j] - ec0[j]
+        cy[CY_DIST] = T[T_POS, j] - pos0[j]
+        cy[CY_SOC0] = soc0[j]
+        cy[CY_SOC1] = T[T_SOC, j]
+        cy[CY_MAX_ERR] = M[M_MAXERR, j]
+        cy[CY_E_BRAKE] = T[T_EBRAKE, j]
+        cy[CY_E_RES] = T[T_ERES, j]
+        cy[CY_E_CU] = T[T_ECU, j]
+        cy[CY_E_CONV] = T[T_ECONV, j]
+
+
+@njit
+def _accel_tile(lo, cnt, X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC):
+    """batch.accel_one for configurations lo..lo+cnt-1 advanced together (flat, torque mode
+    at ``TORQUE``, no brake blending); a lane stops once it reached the last target."""
+    T = np.empty((NT, W))
+    K = np.empty((NK, W))
+    E = np.empty((NE, W))
+    M = np.empty((NM, W))
+    B = np.empty((NT, W))
+    cg = np.zeros(NC)
+    flat = np.zeros(1)  # no terrain table: the grade is 0 (const_grade)
+    _load_tile(lo, cnt, X0, P, TORQUE, np.zeros(X0.shape[0]), T, K, E, M)
+    m = targets.shape[0]
+    ta = np.full((m, W), np.nan)
+    for j in range(W):
+        M[M_DONE, j] = max_steps
+        M[M_VPREV, j] = T[T_OMEGA, j] * K[K_RG, j]
+    for step in range(max_steps):
+        _step(T, K, E, M, B, step, step * h, h, nsub, qs, flat, flat, cg, 0.0)
+        for k in range(m):
+            tk = targets[k]
+            for j in range(W):
+                v = T[T_OMEGA, j] * K[K_RG, j]
+                vp = M[M_VPREV, j]
+                frac = (tk - vp) / (v - vp) if v > vp else 1.0
+                hit = M[M_ALIVE, j] > 0.5 and v >= tk and ta[k, j] != ta[k, j]
+                ta[k, j] = (step + frac) * h if hit else ta[k, j]
+        n_alive = 0.0
+        for j in range(W):
+            alive = M[M_ALIVE, j] > 0.5
+            fin = alive and ta[m - 1, j] == ta[m - 1, j]
+            M[M_DONE, j] = step + 1 if fin else M[M_DONE, j]
+            M[M_ALIVE, j] = 0.0 if fin else M[M_ALIVE, j]
+            M[M_VPREV, j] = T[T_OMEGA, j] * K[K_RG, j] if alive and not fin else M[M_VPREV, j]
+            n_alive += M[M_ALIVE, j]
+        if n_alive == 0.0:
+            break
+    for j in range(cnt):
+        for k in range(m):
+            TA[lo + j, k] = ta[k, j]
+        AC[lo + j, AC_STEPS] = M[M_DONE, j]
+        AC[lo + j, AC_V_END] = T[T_OMEGA, j] * K[K_RG, j]
+
+
+# ---- drivers over tiles: prange (the CLI) or serial (a Dask task owns one core) ----------
+
+@njit(parallel=True)
+def cycle_parallel(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs, CY):
+    """:func:`_cycle_tile` over every tile of the rows of ``P``; one ``nsub`` for all."""
+    n = P.shape[0]
+    for b in prange((n + W - 1) // W):
+        lo = b * W
+        _cycle_tile(lo, min(W, n - lo), X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps,
+                    drv_every, qs, CY)
+
+
+@njit
+def cycle_serial(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs, CY):
+    n = P.shape[0]
+    for b in range((n + W - 1) // W):
+        lo = b * W
+        _cycle_tile(lo, min(W, n - lo), X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps,
+                    drv_every, qs, CY)
+
+
+@njit(parallel=True)
+def accel_parallel(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC):
+    """:func:`_accel_tile` over every tile of the rows of ``P``; one ``nsub`` for all."""
+    n = P.shape[0]
+    for b in prange((n + W - 1) // W):
+        lo = b * W
+        _accel_tile(lo, min(W, n - lo), X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA,
+                    AC)
+
+
+@njit
+def accel_serial(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC):
+    n = P.shape[0]
+    for b in range((n + W - 1) // W):
+        lo = b * W
+        _accel_tile(lo, min(W, n - lo), X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA,
+                    AC)
