@@ -61,10 +61,13 @@ def run(args) -> int:
     print(f"{n} configurations in {wall:.2f} s ({n / wall:.0f}/s) -> {csv_path}"
           + (f", {pq_path}" if pq_path else " (no pyarrow: no Parquet)"))
     if spec.metrics.plot and not args.no_plot:
+        from bevhil.config import Config
+        from bevhil.sweep.metrics import metrics_for
         from bevhil.sweep.plots import plot_pareto
 
+        paper = metrics_for(Config(), opt)  # the paper's car, marked on the figure
         fig = plot_pareto(res, out / "pareto.png",
-                          title=f"{Path(args.spec).name}: cycle {opt.cycle}")
+                          title=f"{Path(args.spec).name}: cycle {opt.cycle}", reference=paper)
         print(f"figure -> {fig}")
     bad = int((~res["cycle_completed"]).sum())
     if bad:

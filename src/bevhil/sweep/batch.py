@@ -270,3 +270,16 @@ def metrics_serial(X0, P, G, BLEND, NSUB, TORQUE, gx, gy, ct, cv, h, nsteps, drv
     for i in range(P.shape[0]):
         _metrics_row(i, X0, P, G, BLEND, NSUB, TORQUE, gx, gy, ct, cv, h, nsteps, drv_every,
                      qs, targets, accel_steps, v_grade, v_cap, alpha_max, CY, TA, AC, ST)
+
+
+@njit(parallel=True)
+def steady_parallel(X0, P, TORQUE, v_grade, v_cap, alpha_max, ST):
+    """``steady_one`` for every row (top speed and gradeability)."""
+    for i in prange(P.shape[0]):
+        steady_one(X0[i], P[i], TORQUE[i], v_grade, v_cap, alpha_max, ST[i])
+
+
+@njit
+def steady_serial(X0, P, TORQUE, v_grade, v_cap, alpha_max, ST):
+    for i in range(P.shape[0]):
+        steady_one(X0[i], P[i], TORQUE[i], v_grade, v_cap, alpha_max, ST[i])

@@ -4,7 +4,7 @@ A LocalCluster by default (``n_workers`` processes of one thread: each worker ow
 runs the serial kernel), or an existing cluster by scheduler address
 (``tcp://HOST:8786``). Tasks are submitted all at once and gathered with
 ``as_completed``, so progress moves as chunks finish, in any order; rows are put back in
-spec order at the end. Needs ``pip install "dask[distributed]"``.
+spec order at the end. Needs the ``[dask]`` extra (``pip install "bevhil[dask]"``).
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ def _import():
         from dask.distributed import Client, LocalCluster, as_completed  # noqa: PLC0415
     except ImportError:
         raise DaskUnavailableError(
-            'dask: expected dask.distributed (pip install "dask[distributed]"), '
+            'dask: expected dask.distributed (pip install "bevhil[dask]"), '
             "but it is not installed") from None
     return Client, LocalCluster, as_completed
 

@@ -40,6 +40,7 @@ from bevhil.plant import indices as ix
 from bevhil.plant.params import build_params, initial_state, substeps_for
 from bevhil.sim.driver import D_PERIOD, driver_gains
 from bevhil.sweep import batch as bk
+from bevhil.sweep import lanes
 from bevhil.sweep.cycles import Cycle, get_cycle
 
 PLANTS = ("quasi-static", "full")
@@ -113,10 +114,14 @@ class BatchInputs:
 
     def rows(self, lo: int, hi: int) -> "BatchInputs":
         """The same inputs for configurations lo..hi-1 (a chunk)."""
+        return self.take(np.arange(lo, hi))
+
+    def take(self, idx: np.ndarray) -> "BatchInputs":
+        """The same inputs for the configurations ``idx`` (row numbers), in that order."""
         kw = dict(self.__dict__)
         for k in ("X0", "P", "G", "BLEND", "NSUB", "TORQUE", "SOC_LO", "SOC_HI", "USABLE_J",
                   "v_motor_cap"):
-            kw[k] = np.ascontiguousarray(kw[k][lo:hi])
+            kw[k] = np.ascontiguousarray(kw[k][idx])
         return BatchInputs(**kw)
 
 
@@ -170,17 +175,46 @@ def prepare_batch(configs: list[Config], opt: MetricOptions = MetricOptions()) -
         opt.top_speed_cap_kmh / 3.6, math.atan(opt.max_grade_pct / 100.0), VMC)
 
 
-def run_kernels(b: BatchInputs, parallel: bool = True) -> dict[str, np.ndarray]:
-    """Run every experiment for every row of ``b``; raw kernel outputs."""
+KERNELS = ("lanes", "rows")
+
+
+def run_kernels(b: BatchInputs, parallel: bool = True,
+                kernel: str = "lanes") -> dict[str, np.ndarray]:
+    """Run every experiment for every row of ``b``; raw kernel outputs.
+
+    ``kernel="lanes"`` (default): the structure-of-arrays tiles of :mod:`bevhil.sweep.lanes`
+    for the cycle and the full-torque run, one call per substep count (the full plant's
+    substeps follow tau_c), equal to ``"rows"`` (:mod:`bevhil.sweep.batch`, one
+    configuration at a time, bit for bit the simulator) within docs/sweep.md's tolerance.
+    Terrain indexed by distance always takes ``"rows"``."""
+    if kernel not in KERNELS:
+        raise ValueError(f"run_kernels: expected kernel one of {', '.join(KERNELS)}, "
+                         f"but got {kernel!r}")
     n = b.n
     CY = np.zeros((n, bk.NCY))
     TA = np.zeros((n, b.targets.shape[0]))
     AC = np.zeros((n, bk.NAC))
     ST = np.zeros((n, bk.NST))
-    fn = bk.metrics_parallel if parallel else bk.metrics_serial
-    fn(b.X0, b.P, b.G, b.BLEND, b.NSUB, b.TORQUE, b.cycle.grade_x, b.cycle.grade_rad,
-       b.cycle.t, b.cycle.v, b.h, b.nsteps, b.drv_every, b.qs, b.targets, b.accel_steps,
-       b.v_grade, b.v_cap, b.alpha_max, CY, TA, AC, ST)
+    if kernel == "rows" or not lanes.supported(b.cycle.grade_by_distance):
+        fn = bk.metrics_parallel if parallel else bk.metrics_serial
+        fn(b.X0, b.P, b.G, b.BLEND, b.NSUB, b.TORQUE, b.cycle.grade_x, b.cycle.grade_rad,
+           b.cycle.t, b.cycle.v, b.h, b.nsteps, b.drv_every, b.qs, b.targets, b.accel_steps,
+           b.v_grade, b.v_cap, b.alpha_max, CY, TA, AC, ST)
+        return {"CY": CY, "TA": TA, "AC": AC, "ST": ST}
+    cyc = lanes.cycle_parallel if parallel else lanes.cycle_serial
+    acc = lanes.accel_parallel if parallel else lanes.accel_serial
+    for nsub in np.unique(b.NSUB):
+        rows = np.flatnonzero(b.NSUB == nsub)
+        g = b if rows.size == n else b.take(rows)
+        cy = np.zeros((g.n, bk.NCY))
+        ta = np.zeros((g.n, b.targets.shape[0]))
+        ac = np.zeros((g.n, bk.NAC))
+        cyc(g.X0, g.P, g.G, g.BLEND, int(nsub), g.cycle.grade_x, g.cycle.grade_rad, g.cycle.t,
+            g.cycle.v, g.h, g.nsteps, g.drv_every, g.qs, cy)
+        acc(g.X0, g.P, g.TORQUE, int(nsub), g.h, g.accel_steps, g.qs, g.targets, ta, ac)
+        CY[rows], TA[rows], AC[rows] = cy, ta, ac
+    st = bk.steady_parallel if parallel else bk.steady_serial
+    st(b.X0, b.P, b.TORQUE, b.v_grade, b.v_cap, b.alpha_max, ST)
     return {"CY": CY, "TA": TA, "AC": AC, "ST": ST}
 
 
@@ -192,6 +226,10 @@ def derive(b: BatchInputs, raw: dict[str, np.ndarray],
     for k, v in enumerate(opt.accel_targets_kmh):
         out[f"t_0_{v:g}_s"] = TA[:, k]
     out["full_torque_nm"] = b.TORQUE.copy()
+    # cost proxies and the plot's labels, from the parameters the plant ran with
+    out["gear_ratio"] = b.P[:, ix.P_GEAR].copy()
+    out["pack_cells"] = (b.P[:, ix.P_NS] * b.P[:, ix.P_NP]).astype(np.int64)
+    out["motor_peak_power_kw"] = b.P[:, ix.P_PPEAK] / 1e3
     top = np.minimum(ST[:, bk.ST_TOP], b.v_motor_cap)
     out["top_speed_kmh"] = top * 3.6
     alpha = ST[:, bk.ST_GRADE]

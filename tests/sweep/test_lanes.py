@@ -1,0 +1,86 @@
+"""The structure-of-arrays tiles (sweep/lanes.py) equal the row kernels (sweep/batch.py, bit
+for bit the simulator) within docs/sweep.md's tolerance, 1e-9 relative."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from bevhil.config import load_config, with_overrides
+from bevhil.sweep import lanes
+from bevhil.sweep.metrics import MetricOptions, prepare_batch, run_kernels
+
+RTOL = 1e-9  # docs/sweep.md, "Speed": lanes against the looped plant
+
+
+def _configs():
+    base = load_config("configs/bev-realistic.toml")
+    paper = load_config("configs/paper-2010.toml")
+    rng = np.random.default_rng(7)
+    out = [paper, base,
+           with_overrides(base, vehicle={"mass_kg": 1450.0, "gear_ratio": 10.5},
+                          battery={"cells_parallel": 12}),
+           with_overrides(paper, motor={"current_loop_time_constant_s": 0.004})]
+    for i in range(33):  # two tiles, the second one partly filled
+        cfg = base if i % 2 else paper
+        out.append(with_overrides(cfg, vehicle={"mass_kg": float(rng.uniform(1200, 2000)),
+                                                "gear_ratio": float(rng.uniform(6, 12))},
+                                  battery={"cells_parallel": int(rng.integers(4, 14))}))
+    return out
+
+
+def _close(a, b, what):
+    scale = np.maximum(np.abs(b), 1e-6)
+    with np.errstate(invalid="ignore"):  # inf - inf where both are inf: equal, caught below
+        bad = ~((np.abs(a - b) <= RTOL * scale) | ((a == b) | (np.isnan(a) & np.isnan(b))))
+    assert not bad.any(), f"{what}: rows {np.flatnonzero(bad.any(axis=-1))[:5]} differ"
+
+
+@pytest.mark.parametrize("plant,cycle", [("quasi-static", "hard"), ("quasi-static", "hill-up"),
+                                         ("full", "hard")])
+def test_lanes_equal_rows(plant, cycle):
+    cfgs = _configs() if plant == "quasi-static" else _configs()[:6]
+    b = prepare_batch(cfgs, MetricOptions(cycle=cycle, plant=plant, accel_time_limit_s=20.0))
+    assert lanes.supported(b.cycle.grade_by_distance)
+    ref = run_kernels(b, parallel=False, kernel="rows")
+    got = run_kernels(b, parallel=True, kernel="lanes")
+    for key in ("CY", "TA", "AC", "ST"):
+        _close(got[key], ref[key], key)
+    assert np.isfinite(got["TA"][:, 0]).mean() > 0.9  # most reached 50 km/h: times compared
+
+
+def test_lanes_rows_do_not_interact():
+    cfgs = _configs()[:5]
+    b = prepare_batch(cfgs, MetricOptions(cycle="hard", accel_time_limit_s=20.0))
+    allr = run_kernels(b, parallel=False)
+    for i in range(b.n):
+        one = run_kernels(b.rows(i, i + 1), parallel=False)
+        for key in allr:
+            np.testing.assert_array_equal(one[key][0], allr[key][i])
+
+
+def test_distance_terrain_takes_the_row_kernels():
+    cfgs = _configs()[:3]
+    opt = MetricOptions(cycle="hill-up", grade_index="distance", accel_time_limit_s=10.0)
+    b = prepare_batch(cfgs, opt)
+    assert not lanes.supported(b.cycle.grade_by_distance)
+    got = run_kernels(b, parallel=False, kernel="lanes")
+    ref = run_kernels(b, parallel=False, kernel="rows")
+    for key in got:
+        np.testing.assert_array_equal(got[key], ref[key])
+
+
+def test_unknown_kernel_is_one_line():
+    b = prepare_batch(_configs()[:1])
+    with pytest.raises(ValueError, match="expected kernel one of lanes, rows, but got 'simd'"):
+        run_kernels(b, kernel="simd")
+
+
+def test_branch_free_tanh_and_exp_match_libm():
+    for z in np.concatenate([np.linspace(-25, 25, 2001), [0.0, -0.0, 1e-300, 0.0624, 0.0626]]):
+        assert lanes._tanh(z) == pytest.approx(math.tanh(z), rel=4e-16, abs=1e-300)
+    for x in np.linspace(-50, 0, 1001):
+        assert lanes._exp_neg(x) == pytest.approx(math.exp(x), rel=4e-16)
+    assert lanes._tanh(19.5) == 1.0 and lanes._tanh(-30.0) == -1.0
