@@ -1,24 +1,38 @@
-"""Sweep throughput: batched kernels against looping the single-run API, in one run.
+"""Sweep throughput: the lane tiles against the row kernels, the loop and FASTSim, in one run.
 
-    .venv/bin/python bench/bench_sweep.py [--n 2000] [--loop 40] [--config configs/paper-2010.toml]
+    .venv/bin/python bench/bench_sweep.py [--n 2048] [--loop 20] [--udds-n 256]
+        [--vector-variants] [--config configs/paper-2010.toml]
 
-Prints full 30 s drive-cycle simulations per second (the paper's "hard" cycle, 10 ms steps):
+Prints, for the paper's "hard" cycle (30 s) at 10 ms steps, full drive-cycle simulations per
+second:
 
-- looped ``bevhil.simulate`` (the single-run API, full plant, 10 ms x substeps <= tau_c,
-  the same arithmetic as the batched full plant);
-- batched full plant, serial and ``prange`` over configurations;
-- batched quasi-static plant (current loop settled, one substep per 10 ms step);
-- the whole metric set (cycle + 0-100 run + steady state) per configuration, batched.
+- looped ``bevhil.simulate`` (the single-run API, full plant, one core): the baseline;
+- the row kernels (``sweep/batch.py``, one configuration after the other), serial and prange;
+- the lane tiles (``sweep/lanes.py``, 32 configurations a tile), serial and prange;
+  for the full plant (current loop, substeps <= tau_c) and the quasi-static one;
+- every metric per configuration (cycle + 0-100 run + steady state), lane tiles, prange;
 
-The configurations differ (mass and gear ratio spread) so nothing is cached between rows.
-Asserts nothing about time; compile time is excluded (one warm-up call each).
+then UDDS (1,369 s) at 0.1 s steps, quasi-static, every metric, configurations per second
+per core (serial) and on all cores (prange), beside FASTSim 3's Renault Zoe on UDDS at its
+1 s steps on one core (skipped with the reason when fastsim cannot be imported).
+
+``--vector-variants`` reruns the lane tiles (quasi-static, serial) in child processes with a
+fresh numba cache each: as built; ``NUMBA_LOOP_VECTORIZE=0``; ``NUMBA_CPU_NAME=generic``
+(x86-64 baseline, SSE2); the host CPU with 512-bit vectors preferred
+(``NUMBA_CPU_FEATURES=<host>,-prefer-256-bit``). Each compiles for a minute or two.
+
+The configurations differ (mass and gear ratio spread). Asserts nothing about time;
+compile time is excluded (one warm-up call each). Checks that lanes and rows agree.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import subprocess
 import sys
+import tempfile
 import time
 
 import numpy as np
@@ -28,67 +42,159 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
 from bevhil.config import load_config, with_overrides  # noqa: E402
 from bevhil.sim.offline import simulate  # noqa: E402
 from bevhil.sweep import batch as bk  # noqa: E402
+from bevhil.sweep import lanes  # noqa: E402
 from bevhil.sweep.metrics import MetricOptions, prepare_batch, run_kernels  # noqa: E402
 
 
 def configs(base, n, seed=1):
     rng = np.random.default_rng(seed)
-    out = []
-    for _ in range(n):
-        out.append(with_overrides(base, vehicle={"mass_kg": float(rng.uniform(1300, 1900)),
-                                                 "gear_ratio": float(rng.uniform(7, 11))}))
-    return out
+    return [with_overrides(base, vehicle={"mass_kg": float(rng.uniform(1300, 1900)),
+                                          "gear_ratio": float(rng.uniform(7, 11))})
+            for _ in range(n)]
 
 
-def cycle_rate(b, parallel):
+def cycle_rows(b, parallel):
     CY = np.zeros((b.n, bk.NCY))
     fn = bk.cycle_parallel if parallel else bk.cycle_serial
-    args = (b.X0, b.P, b.G, b.BLEND, b.NSUB, b.cycle.grade_x, b.cycle.grade_rad, b.cycle.t,
-            b.cycle.v, b.h, b.nsteps, b.drv_every, b.qs, CY)
-    small = b.rows(0, min(b.n, 4))
-    fn(small.X0, small.P, small.G, small.BLEND, small.NSUB, *args[5:13],
-       np.zeros((small.n, bk.NCY)))  # compile / load
+    fn(b.X0, b.P, b.G, b.BLEND, b.NSUB, b.cycle.grade_x, b.cycle.grade_rad, b.cycle.t,
+       b.cycle.v, b.h, b.nsteps, b.drv_every, b.qs, CY)
+    return CY
+
+
+def cycle_lanes(b, parallel):
+    CY = np.zeros((b.n, bk.NCY))
+    fn = lanes.cycle_parallel if parallel else lanes.cycle_serial
+    fn(b.X0, b.P, b.G, b.BLEND, int(b.NSUB[0]), b.cycle.grade_x, b.cycle.grade_rad, b.cycle.t,
+       b.cycle.v, b.h, b.nsteps, b.drv_every, b.qs, CY)
+    return CY
+
+
+def rate(fn, b, parallel, warm=4):
+    fn(b.rows(0, min(b.n, warm)), parallel)  # compile / load from the cache
     t0 = time.perf_counter()
-    fn(*args)
-    return b.n / (time.perf_counter() - t0), CY
+    out = fn(b, parallel)
+    return b.n / (time.perf_counter() - t0), out
+
+
+def fastsim_udds(runs: int) -> tuple[float | None, str]:
+    """FASTSim 3 Renault Zoe on UDDS (1 s steps): runs/s on one core, or None and why."""
+    try:
+        import fastsim  # noqa: PLC0415  (optional: the bench's comparison only)
+    except ImportError as exc:
+        return None, f"fastsim not importable ({exc})"
+    veh = fastsim.Vehicle.from_resource("2022_Renault_Zoe_ZE50_R135.yaml")
+    cyc = fastsim.Cycle.from_resource("udds.csv")
+    fastsim.SimDrive(veh, cyc).walk()  # warm-up
+    t0 = time.perf_counter()
+    for _ in range(runs):
+        fastsim.SimDrive(veh, cyc).walk()
+    return runs / (time.perf_counter() - t0), f"fastsim {fastsim.__version__}, Renault Zoe ZE50"
+
+
+def lane_rate_child(config: str, n: int) -> None:
+    """--child: print the lane tiles' quasi-static serial rate as JSON (one line)."""
+    import numba  # noqa: PLC0415
+
+    cfgs = configs(load_config(config), n)
+    b = prepare_batch(cfgs, MetricOptions(cycle="hard", step_s=0.01, plant="quasi-static"))
+    r, _ = rate(cycle_lanes, b, False)
+    print(json.dumps({"rate": r, "cpu": numba.config.CPU_NAME or "host",
+                      "vectorize": numba.config.LOOP_VECTORIZE}))
+
+
+def vector_variants(config: str, n: int) -> None:
+    import llvmlite.binding as llb  # noqa: PLC0415
+
+    feats = llb.get_host_cpu_features().flatten()
+    variants = [("as built (host CPU, LLVM's default 256-bit preference)", {}),
+                ("NUMBA_LOOP_VECTORIZE=0", {"NUMBA_LOOP_VECTORIZE": "0"}),
+                ("NUMBA_CPU_NAME=generic (SSE2)", {"NUMBA_CPU_NAME": "generic"}),
+                ("host, 512-bit vectors preferred", {"NUMBA_CPU_FEATURES":
+                                                     feats + ",-prefer-256-bit"})]
+    print("  lane tiles, quasi-static, serial, by code generation (fresh cache each):")
+    for label, env in variants:
+        with tempfile.TemporaryDirectory() as cache:
+            e = dict(os.environ, NUMBA_CACHE_DIR=cache, **env)
+            out = subprocess.run([sys.executable, __file__, "--child", "--config", config,
+                                  "--n", str(n)], env=e, capture_output=True, text=True)
+        if out.returncode != 0:
+            print(f"    {label:55s} failed: {out.stderr.strip().splitlines()[-1]}")
+            continue
+        r = json.loads(out.stdout.strip().splitlines()[-1])["rate"]
+        print(f"    {label:55s}{r:10.1f} sims/s")
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--n", type=int, default=2000, help="configurations per batched call")
-    ap.add_argument("--loop", type=int, default=40, help="simulate() calls in the loop")
+    ap.add_argument("--n", type=int, default=2048, help="configurations per batched call")
+    ap.add_argument("--loop", type=int, default=20, help="simulate() calls in the loop")
+    ap.add_argument("--udds-n", type=int, default=256, help="configurations on UDDS")
+    ap.add_argument("--fastsim-runs", type=int, default=20)
     ap.add_argument("--config", default="configs/paper-2010.toml")
-    ap.add_argument("--cycle", default="hard")
-    ap.add_argument("--step-ms", type=float, default=10.0)
+    ap.add_argument("--vector-variants", action="store_true")
+    ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
-    base = load_config(a.config)
-    h = a.step_ms / 1e3
-    cfgs = configs(base, a.n)
-    print(f"{a.config}, cycle {a.cycle!r}, step {a.step_ms:g} ms, {os.cpu_count()} CPUs, "
-          f"numba threads {__import__('numba').get_num_threads()}")
+    if a.child:
+        lane_rate_child(a.config, a.n)
+        return 0
+    import numba  # noqa: PLC0415
 
-    simulate(cfgs[0], a.cycle, step_s=h)  # warm-up
+    base = load_config(a.config)
+    cfgs = configs(base, a.n)
+    print(f"{a.config}, {os.cpu_count()} CPUs, numba threads {numba.get_num_threads()}, "
+          f"load average {os.getloadavg()[0]:.1f} at the start")
+    print("hard cycle (30 s), 10 ms steps, full 30 s simulations per second:")
+    simulate(cfgs[0], "hard", step_s=0.01)  # warm-up
     t0 = time.perf_counter()
     for cfg in cfgs[:a.loop]:
-        simulate(cfg, a.cycle, step_s=h)
-    loop_rate = a.loop / (time.perf_counter() - t0)
-    print(f"  looped simulate() (full plant)          {loop_rate:10.1f} sims/s")
-
-    rows = []
+        simulate(cfg, "hard", step_s=0.01)
+    loop = a.loop / (time.perf_counter() - t0)
+    print(f"  {'looped simulate() (full plant, 1 core)':44s}{loop:10.1f} sims/s")
     for plant in ("full", "quasi-static"):
-        opt = MetricOptions(cycle=a.cycle, step_s=h, plant=plant)
-        b = prepare_batch(cfgs, opt)
-        for parallel in (False, True):
-            rate, _ = cycle_rate(b, parallel)
-            label = f"batched {plant}, {'prange' if parallel else 'serial'}"
-            print(f"  {label:40s}{rate:10.1f} sims/s   x{rate / loop_rate:6.1f} vs loop")
-            rows.append((plant, parallel, rate))
-        sub = b.rows(0, min(b.n, 4))
-        run_kernels(sub, True)
+        b = prepare_batch(cfgs, MetricOptions(cycle="hard", step_s=0.01, plant=plant))
+        ref = None
+        for kname, fn in (("rows", cycle_rows), ("lanes", cycle_lanes)):
+            for parallel in (False, True):
+                r, cy = rate(fn, b, parallel)
+                label = f"{kname} {plant}, {'prange' if parallel else 'serial'}"
+                print(f"  {label:44s}{r:10.1f} sims/s   x{r / loop:6.1f} vs loop")
+                if ref is None:
+                    ref = cy
+                else:
+                    dev = np.max(np.abs(cy - ref) / np.maximum(np.abs(ref), 1e-6))
+                    assert dev < 1e-9, f"{label}: {dev:.2e} from rows serial"
+        run_kernels(b.rows(0, 4), True)
         t0 = time.perf_counter()
         run_kernels(b, True)
         mr = b.n / (time.perf_counter() - t0)
-        print(f"  {'all metrics, ' + plant + ', prange':40s}{mr:10.1f} configs/s")
+        print(f"  {'all metrics, lanes ' + plant + ', prange':44s}{mr:10.1f} configs/s")
+
+    print("UDDS (1369 s), quasi-static, every metric per configuration:")
+    try:
+        ub = prepare_batch(cfgs[:a.udds_n], MetricOptions(cycle="udds", step_s=0.1))
+    except Exception as exc:  # the cycle needs fastsim's data: say why and go on
+        print(f"  skipped: {exc}")
+        ub = None
+    if ub is not None:
+        run_kernels(ub.rows(0, 4), False)
+        t0 = time.perf_counter()
+        run_kernels(ub, False)
+        u1 = ub.n / (time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        run_kernels(ub, True)
+        u2 = ub.n / (time.perf_counter() - t0)
+        print(f"  {'bevhil, 0.1 s steps, serial (1 core)':44s}{u1:10.1f} configs/s")
+        print(f"  {'bevhil, 0.1 s steps, prange (all cores)':44s}{u2:10.1f} configs/s")
+        fs, why = fastsim_udds(a.fastsim_runs)
+        if fs is None:
+            print(f"  FASTSim skipped: {why}")
+        else:
+            print(f"  {'FASTSim, 1 s steps, 1 core':44s}{fs:10.1f} runs/s   ({why})")
+            print(f"  bevhil per core / FASTSim per core: x{u1 / fs:.1f} "
+                  f"(target x10), at 10x finer steps")
+    if a.vector_variants:
+        vector_variants(a.config, min(a.n, 512))
+    print(f"load average {os.getloadavg()[0]:.1f} at the end")
     return 0
 
 

@@ -80,7 +80,7 @@ def test_unknown_kernel_is_one_line():
 
 def test_branch_free_tanh_and_exp_match_libm():
     for z in np.concatenate([np.linspace(-25, 25, 2001), [0.0, -0.0, 1e-300, 0.0624, 0.0626]]):
-        assert lanes._tanh(z) == pytest.approx(math.tanh(z), rel=4e-16, abs=1e-300)
+        assert lanes._tanh(z) == pytest.approx(math.tanh(z), rel=1e-15, abs=1e-300)
     for x in np.linspace(-50, 0, 1001):
         assert lanes._exp_neg(x) == pytest.approx(math.exp(x), rel=4e-16)
     assert lanes._tanh(19.5) == 1.0 and lanes._tanh(-30.0) == -1.0

@@ -1,14 +1,21 @@
-"""Structure-of-arrays kernels: ``W`` configurations advanced together, one SIMD lane each.
+"""Structure-of-arrays kernels: ``W`` configurations advanced together, one lane each.
 
-The drive-cycle and full-torque runs of :mod:`bevhil.sweep.batch` rewritten so the compiler
-can use the vector units: a *tile* of ``W`` configurations keeps every per-configuration
-quantity as a row of ``W`` values (state, parameters, cell exponentials, driver state) in
-local arrays of constant shape, and each RK4 substep is one loop over the ``W`` lanes whose
-body is straight-line code (branches are selects). LLVM vectorizes that loop (4 doubles a
-vector with the host's default tuning, 8 with ``NUMBA_CPU_FEATURES=<host>,-prefer-256-bit``;
-docs/sweep.md has the measured effect). Local tiles matter: on argument arrays the loop
-needs a run-time alias check per row pair and LLVM gives up; on a tile of constant shape
+The drive-cycle and full-torque runs of :mod:`bevhil.sweep.batch` rewritten for the vector
+units: a *tile* of ``W`` configurations keeps every per-configuration quantity as a row of
+``W`` values (state, parameters, cell exponentials, driver state) in local arrays of
+constant shape, and each RK4 substep is one loop over the ``W`` lanes whose body is
+straight-line code: branches are selects with both arms computed first, no loads under a
+condition, no ``math.isinf``/``isfinite`` (they become ``llvm.is.fpclass``), no ``x**n``
+(numba's integer power is a loop), no libm ``tanh``. Local tiles matter: on argument arrays
+each row pair needs a run-time alias check and LLVM gives up; on a tile of constant shape
 every row offset is a compile-time constant.
+
+What the compiler makes of it (numba 0.68.1, its LLVM; docs/sweep.md): each piece of the
+substep (a dynamics stage, the current window, the limits, the cell functions, tanh)
+vectorizes on its own in a lane loop (4 doubles a vector), but the whole substep loop does
+not: LLVM's loop vectorizer reports "call instruction cannot be vectorized" for it, and
+we have not found which call. The tiles are faster than the row kernels anyway (fewer
+loads, the grade and cycle lookups done once per tile, the state in a small hot block).
 
 The arithmetic is :func:`bevhil.plant.model.prepare` / ``dynamics_at`` and
 :func:`bevhil.integrate.rk4.rk4_substep` operation for operation, for torque mode (the only
@@ -16,15 +23,16 @@ mode the sweep's experiments use), with three differences, all in the last bits:
 
 - ``tanh`` (the smoothed sign of rolling resistance and friction brake) is :func:`_tanh`
   below, branch-free and vectorizable (libm's is a call, which stops vectorization); it is
-  the same value to ~2 ulp and exactly +-1 beyond |z| = 19, where libm's is too.
+  the same value to 1e-15 relative and exactly +-1 beyond |z| = 19, where libm's is too.
 - the cell exponentials are refreshed in a scalar pass before the vector loop, with the same
   rule as :func:`bevhil.plant.battery.cell_params_cached` (bit-identical values);
 - the grade is a function of time only, so it is looked up once per stage for the whole
   tile (the terrain cache of ``prepare``, same values). Grade-by-distance terrain would need
   a table search per lane: :func:`supported` says so and the caller uses ``batch``.
 
-So a lane equals the looped plant to rounding: tests/sweep/test_lanes.py measures 1e-12
-relative on the paper car and bev-realistic; the documented tolerance is 1e-9.
+So a lane equals the looped plant to rounding: 1.2e-15 relative at most on 256 paper-car and
+bev-realistic configurations (the full plant on hill-up bit for bit); tested to 1e-9
+(tests/sweep/test_lanes.py).
 
 Units: SI throughout (s, m/s, rad/s, rad, N*m, J).
 """
@@ -37,11 +45,10 @@ import numpy as np
 from numba import prange
 
 from bevhil._jit import njit
-from bevhil.integrate.rk4 import STEP_OK
 from bevhil.plant.battery import EXP_CACHE_REACH, _cell_exps, _exp_small
 from bevhil.plant.indices import (
-    NP, NX, P_BRAKE_MAX, P_CAP_AS, P_CDA, P_CONV_A, P_CONV_B, P_CONV_C, P_CONV_IMAX,
-    P_CONV_PMAX, P_CRR, P_G, P_GEAR, P_GRADE_BY_DIST, P_ICHG_MAX, P_IDIS_MAX, P_IPEAK, P_JA,
+    P_BRAKE_MAX, P_CAP_AS, P_CDA, P_CONV_A, P_CONV_B, P_CONV_C, P_CONV_IMAX,
+    P_CONV_PMAX, P_CRR, P_G, P_GEAR, P_ICHG_MAX, P_IDIS_MAX, P_IPEAK, P_JA,
     P_K, P_LA, P_LIMITS_ON, P_MASS, P_NP, P_NS, P_PPEAK, P_RA, P_RADIUS, P_RHO_AIR,
     P_SOC_MAX, P_SOC_MIN, P_TAU_I, P_V_EPS, P_VCELL_MAX, P_VCELL_MIN, X_E_BRAKE, X_E_CHEM,
     X_E_CONV, X_E_CU, X_E_PACK, X_E_RES, X_IM, X_OMEGA, X_POS, X_SOC, X_VTL, X_VTS,
@@ -132,7 +139,8 @@ def _tanh(z):
     small = a * (1.0 + a2 * (-1.0 / 3 + a2 * (2.0 / 15 + a2 * (-17.0 / 315 + a2 * (
         62.0 / 2835 + a2 * (-1382.0 / 155925))))))
     t = small if a < 0.0625 else big
-    return -t if z < 0.0 else t
+    nt = -t
+    return nt if z < 0.0 else t
 
 
 def supported(grade_by_distance: bool) -> bool:
@@ -193,7 +201,7 @@ def _load_tile(lo, cnt, X0, P, TORQUE, BLEND, T, K, E, M):
 @njit
 def _refresh_exps(T, E):
     """Re-evaluate the six cell exponentials of lanes whose SOC left the cache's reach
-    (battery.cell_params_cached's rule; scalar: exp does not vectorize here)."""
+    (battery.cell_params_cached's rule), in its own loop: exp is a libm call here."""
     for j in range(W):
         s = min(max(T[T_SOC, j], 0.0), 1.0)
         if E[E_VALID, j] == 1.0 and abs(s - E[E_REF, j]) <= EXP_CACHE_REACH:
@@ -248,7 +256,8 @@ def _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0,
     # battery.pack_current_for_power as selects
     disc = e_th * e_th - 4.0 * r_s * p_pack
     ip = 2.0 * p_pack / (e_th + math.sqrt(abs(disc)))  # abs: lets LLVM vectorize sqrt
-    ip = e_th / (2.0 * r_s) if disc < 0.0 else ip
+    ip_mpp = e_th / (2.0 * r_s)
+    ip = ip_mpp if disc < 0.0 else ip
     ip = ip if e_th > 0.0 else 0.0
     ip = i_hi if ip > i_hi else (i_lo if ip < i_lo else ip)
     v_t = e_th - r_s * ip
@@ -258,7 +267,8 @@ def _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0,
     f_grav = mass * g * sin_a
     f_res = crr * mass * g * cos_a * th + 0.5 * rho * cda * v * abs(v)
     f_res = f_res if road else 0.0
-    f_brake = fbm * th if fbm > 0.0 else 0.0
+    f_brake = fbm * th
+    f_brake = f_brake if fbm > 0.0 else 0.0
     tau_load = (f_grav + f_res + f_brake) * r_g
     dvts = a_ts * ip - b_ts * vts
     dvtl = a_tl * ip - b_tl * vtl
@@ -287,8 +297,12 @@ def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4)
     e_cts = E[E_CTS, j] * _exp_small(-13.51 * d)
     e_rtl = E[E_RTL, j] * _exp_small(-155.2 * d)
     e_ctl = E[E_CTL, j] * _exp_small(-27.12 * d)
-    voc = -1.031 * e_voc + 3.685 + 0.2156 * s - 0.1178 * s**2 + 0.3201 * s**3
-    dvoc = 35.0 * 1.031 * e_voc + 0.2156 - 2.0 * 0.1178 * s + 3.0 * 0.3201 * s**2
+    # s**2 and s**3 as numba computes them (int_power: s*s and s*(s*s)) but without its
+    # loop, which would be a loop inside the lane loop and stop vectorization
+    s2 = s * s
+    s3 = s * s2
+    voc = -1.031 * e_voc + 3.685 + 0.2156 * s - 0.1178 * s2 + 0.3201 * s3
+    dvoc = 35.0 * 1.031 * e_voc + 0.2156 - 2.0 * 0.1178 * s + 3.0 * 0.3201 * s2
     rs = 0.1562 * e_rs + 0.07446
     drs = -24.37 * 0.1562 * e_rs
     rts = 0.3208 * e_rts + 0.04669
@@ -334,15 +348,22 @@ def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4)
     i_lo = 0.0 if soc >= soc_max else i_lo
     v_i_hi = (e_th - ns * K[K_VCMIN, j]) * inv_rs
     v_i_lo = (e_th - ns * K[K_VCMAX, j]) * inv_rs
-    i_hi = min(min(i_hi, v_i_hi), rate_hi) if limits else i_hi
-    i_lo = max(max(i_lo, v_i_lo), rate_lo) if limits else i_lo
+    # both arms of every select are computed first: an expression in an arm would be
+    # computed under a branch, which the vectorizer does not take
+    i_hi_l = min(min(i_hi, v_i_hi), rate_hi)
+    i_lo_l = max(max(i_lo, v_i_lo), rate_lo)
+    i_hi = i_hi_l if limits else i_hi
+    i_lo = i_lo_l if limits else i_lo
     i_hi = max(i_hi, 0.0)
     i_lo = min(i_lo, 0.0)
     p_hi = (e_th - c_rs * i_hi) * i_hi
-    p_lo = -math.inf if i_lo < -BIG else (e_th - c_rs * i_lo) * i_lo
+    p_lo = (e_th - c_rs * i_lo) * i_lo
+    p_lo = -INF if i_lo < -BIG else p_lo
     pmax = K[K_PMAX, j]
-    p_hi = min(p_hi, pmax) if limits else p_hi
-    p_lo = max(p_lo, -pmax) if limits else p_lo
+    p_hi_l = min(p_hi, pmax)
+    p_lo_l = max(p_lo, -pmax)
+    p_hi = p_hi_l if limits else p_hi
+    p_lo = p_lo_l if limits else p_lo
     # 2. converter.motor_current_window as selects
     k = K[K_K, j]
     ra = K[K_RA, j]
@@ -354,22 +375,27 @@ def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4)
     B = kw + cb
     C = ca - p_hi
     sd = math.sqrt(abs(B * B - 4.0 * A * C))  # >= 0 where used: C < 0 < A
-    im_hi = -2.0 * C / (B + sd) if B >= 0.0 else (-B + sd) / (2.0 * A)
+    im_hi_a = -2.0 * C / (B + sd)
+    im_hi_b = (-B + sd) / (2.0 * A)
+    im_hi = im_hi_a if B >= 0.0 else im_hi_b
     im_hi = 0.0 if C >= 0.0 else im_hi
-    im_hi = math.inf if abs(p_hi) > BIG else im_hi
+    im_hi = INF if abs(p_hi) > BIG else im_hi
     B = kw - cb
     C = ca - p_lo
     dd = B * B - 4.0 * A * C
     im_lo = -2.0 * C / (B + math.sqrt(abs(dd)))
-    im_lo = -math.inf if ((B <= 0.0) | (dd < 0.0)) else im_lo
-    im_lo = -math.inf if p_lo < -BIG else im_lo
+    im_lo = -INF if ((B <= 0.0) | (dd < 0.0)) else im_lo
+    im_lo = -INF if p_lo < -BIG else im_lo
     # 3. current reference (torque mode)
     i_unsat = torque / k
     ipk = K[K_IPEAK, j]
     ppk = K[K_PPEAK, j]
-    ipk = min(ipk, ppk / (k * abs(omega))) if omega != 0.0 else ipk
-    m_hi = min(im_hi, ipk) if limits else im_hi
-    m_lo = max(im_lo, -ipk) if limits else im_lo
+    ipk_w = min(ipk, ppk / (k * abs(omega)))
+    ipk = ipk_w if omega != 0.0 else ipk
+    m_hi_l = min(im_hi, ipk)
+    m_lo_l = max(im_lo, -ipk)
+    m_hi = m_hi_l if limits else im_hi
+    m_lo = m_lo_l if limits else im_lo
     i_ref = m_hi if i_unsat > m_hi else (m_lo if i_unsat < m_lo else i_unsat)
     # 4. friction brake
     short_nm = torque - k * i_ref
@@ -421,18 +447,30 @@ def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4)
     ebr = T[T_EBRAKE, j]
     ers = T[T_ERES, j]
     ech = T[T_ECHEM, j]
-    T[T_SOC, j] = soc + h6 * n1 if go else soc
-    T[T_VTS, j] = vts + h6 * n2 if go else vts
-    T[T_VTL, j] = vtl + h6 * n3 if go else vtl
-    T[T_IM, j] = im + h6 * n4 if go else im
-    T[T_OMEGA, j] = omega + h6 * n5 if go else omega
-    T[T_POS, j] = q0 + h6 * n6 if go else q0
-    T[T_EPACK, j] = ep + h6 * n7 if go else ep
-    T[T_ECU, j] = ecu + h6 * n8 if go else ecu
-    T[T_ECONV, j] = ecv + h6 * n9 if go else ecv
-    T[T_EBRAKE, j] = ebr + h6 * n10 if go else ebr
-    T[T_ERES, j] = ers + h6 * n11 if go else ers
-    T[T_ECHEM, j] = ech + h6 * n12 if go else ech
+    nw = soc + h6 * n1
+    T[T_SOC, j] = nw if go else soc
+    nw = vts + h6 * n2
+    T[T_VTS, j] = nw if go else vts
+    nw = vtl + h6 * n3
+    T[T_VTL, j] = nw if go else vtl
+    nw = im + h6 * n4
+    T[T_IM, j] = nw if go else im
+    nw = omega + h6 * n5
+    T[T_OMEGA, j] = nw if go else omega
+    nw = q0 + h6 * n6
+    T[T_POS, j] = nw if go else q0
+    nw = ep + h6 * n7
+    T[T_EPACK, j] = nw if go else ep
+    nw = ecu + h6 * n8
+    T[T_ECU, j] = nw if go else ecu
+    nw = ecv + h6 * n9
+    T[T_ECONV, j] = nw if go else ecv
+    nw = ebr + h6 * n10
+    T[T_EBRAKE, j] = nw if go else ebr
+    nw = ers + h6 * n11
+    T[T_ERES, j] = nw if go else ers
+    nw = ech + h6 * n12
+    T[T_ECHEM, j] = nw if go else ech
     return finite
 
 
@@ -516,10 +554,12 @@ def _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_e
                 alive = M[M_ALIVE, j] > 0.5
                 v = T[T_OMEGA, j] * K[K_RG, j]
                 err = abs(v_des - v)
-                M[M_MAXERR, j] = err if (alive and err > M[M_MAXERR, j]) else M[M_MAXERR, j]
+                mx = M[M_MAXERR, j]
+                M[M_MAXERR, j] = err if (alive & (err > mx)) else mx
                 dt = M[M_DT, j]
                 e = v_des - v
-                deriv = -(v - M[M_PREV_V, j]) / dt if M[M_HAVE_PREV, j] > 0.5 else 0.0
+                deriv = -(v - M[M_PREV_V, j]) / dt
+                deriv = deriv if M[M_HAVE_PREV, j] > 0.5 else 0.0
                 M[M_PREV_V, j] = v
                 M[M_HAVE_PREV, j] = 1.0
                 u_unsat = M[M_KP, j] * e + M[M_INT, j] + M[M_KD, j] * deriv
@@ -573,17 +613,25 @@ def _accel_tile(lo, cnt, X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC)
             for j in range(W):
                 v = T[T_OMEGA, j] * K[K_RG, j]
                 vp = M[M_VPREV, j]
-                frac = (tk - vp) / (v - vp) if v > vp else 1.0
-                hit = M[M_ALIVE, j] > 0.5 and v >= tk and ta[k, j] != ta[k, j]
-                ta[k, j] = (step + frac) * h if hit else ta[k, j]
+                frac = (tk - vp) / (v - vp)
+                frac = frac if v > vp else 1.0
+                old = ta[k, j]
+                hit = (M[M_ALIVE, j] > 0.5) & (v >= tk) & (old != old)
+                new = (step + frac) * h
+                ta[k, j] = new if hit else old
         n_alive = 0.0
         for j in range(W):
             alive = M[M_ALIVE, j] > 0.5
-            fin = alive and ta[m - 1, j] == ta[m - 1, j]
-            M[M_DONE, j] = step + 1 if fin else M[M_DONE, j]
-            M[M_ALIVE, j] = 0.0 if fin else M[M_ALIVE, j]
-            M[M_VPREV, j] = T[T_OMEGA, j] * K[K_RG, j] if alive and not fin else M[M_VPREV, j]
-            n_alive += M[M_ALIVE, j]
+            last = ta[m - 1, j]
+            fin = alive & (last == last)
+            done = M[M_DONE, j]
+            M[M_DONE, j] = step + 1 if fin else done
+            a_new = 0.0 if fin else M[M_ALIVE, j]
+            M[M_ALIVE, j] = a_new
+            v = T[T_OMEGA, j] * K[K_RG, j]
+            vp = M[M_VPREV, j]
+            M[M_VPREV, j] = v if (alive & (not fin)) else vp
+            n_alive += a_new
         if n_alive == 0.0:
             break
     for j in range(cnt):
