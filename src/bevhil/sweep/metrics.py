@@ -230,6 +230,7 @@ def derive(b: BatchInputs, raw: dict[str, np.ndarray],
     out["gear_ratio"] = b.P[:, ix.P_GEAR].copy()
     out["pack_cells"] = (b.P[:, ix.P_NS] * b.P[:, ix.P_NP]).astype(np.int64)
     out["motor_peak_power_kw"] = b.P[:, ix.P_PPEAK] / 1e3
+    out["motor_peak_torque_nm"] = b.P[:, ix.P_K] * b.P[:, ix.P_IPEAK]
     top = np.minimum(ST[:, bk.ST_TOP], b.v_motor_cap)
     out["top_speed_kmh"] = top * 3.6
     alpha = ST[:, bk.ST_GRADE]

@@ -1,10 +1,11 @@
 """Sweep figures: range against acceleration time, the Pareto front labelled, cost shown.
 
 One panel: every configuration a dot at (0-100 km/h time, range on the cycle), coloured by
-pack size (cells, N_s x N_p: the battery's cost proxy) and sized by motor peak power (the
-motor's); the Pareto front (configurations no other beats on both time and range) is a red
-line whose points say what they are (gear ratio, N_s x N_p, motor kW); the paper's car
-(Seaman & McPhee 2010, evaluated with the same metric options) is a black star.
+pack size (cells, N_s x N_p: the battery's cost proxy) and sized by motor peak torque
+k I_peak (the motor's); the Pareto front (configurations no other beats on both time and
+range) is a red line whose points say what they are (gear ratio, pack, motor torque and
+power, the other swept keys); the paper's car (Seaman & McPhee 2010, evaluated with the
+same metric options) is a black star.
 """
 
 from __future__ import annotations
@@ -26,8 +27,15 @@ def accel_column(res: Results) -> str:
     return "t_0_50_s"
 
 
+#: short names of swept keys in point labels (others: the key itself)
+SHORT = {"vehicle.gear_ratio": None, "battery.cells_series": None,
+         "battery.cells_parallel": None, "vehicle.mass_kg": "{:.0f} kg",
+         "motor.peak_current_a": "I_pk {:.0f} A", "motor.peak_power_w": "P_pk {:.0f} W"}
+
+
 def point_label(res: Results, i: int) -> str:
-    """What configuration ``i`` is: gear ratio, pack layout, motor peak power."""
+    """What configuration ``i`` is: gear ratio, pack layout, motor peak torque and power,
+    then the other swept keys."""
     parts = []
     if "gear_ratio" in res.columns:
         parts.append(f"{float(res['gear_ratio'][i]):.3g}:1")
@@ -35,9 +43,21 @@ def point_label(res: Results, i: int) -> str:
     if ns is not None and npar is not None:
         parts.append(f"{int(ns[i])}S{int(npar[i])}P")
     elif "pack_cells" in res.columns:
-        parts.append(f"{int(res['pack_cells'][i])} cells")
+        lay = f" ({int(npar[i])}P)" if npar is not None else (
+            f" ({int(ns[i])}S)" if ns is not None else "")
+        parts.append(f"{int(res['pack_cells'][i])} cells{lay}")
+    if "motor_peak_torque_nm" in res.columns:
+        parts.append(f"{float(res['motor_peak_torque_nm'][i]):.0f} N*m")
     if "motor_peak_power_kw" in res.columns:
         parts.append(f"{float(res['motor_peak_power_kw'][i]):.0f} kW")
+    for name in res.names:
+        if "." not in name or SHORT.get(name, "") is None:
+            continue
+        if name in ("motor.peak_current_a", "motor.peak_power_w") and \
+                "motor_peak_torque_nm" in res.columns:
+            continue  # shown as torque and power
+        fmt = SHORT.get(name) or (name.split(".", 1)[1] + " {:g}")
+        parts.append(fmt.format(float(res[name][i])))
     return ", ".join(parts)
 
 
@@ -65,9 +85,9 @@ def plot_pareto(res: Results, path: str | os.PathLike, title: str = "",
     ok = np.isfinite(x) & np.isfinite(y)
     fig, ax = plt.subplots(figsize=(8.5, 5.5), dpi=120)
     cells = res.columns.get("pack_cells")
-    kw = res.columns.get("motor_peak_power_kw")
-    if kw is not None and np.isfinite(kw[ok]).any() and np.ptp(kw[ok]) > 0:
-        size = 12 + 60 * (kw - np.nanmin(kw[ok])) / np.ptp(kw[ok])
+    kw = res.columns.get("motor_peak_torque_nm")
+    if kw is not None and ok.any() and np.isfinite(kw[ok]).all() and np.ptp(kw[ok]) > 0:
+        size = 12 + 60 * (kw - np.min(kw[ok])) / np.ptp(kw[ok])
     else:
         size = np.full(len(x), 18.0)
     if cells is not None and ok.any():
@@ -94,7 +114,8 @@ def plot_pareto(res: Results, path: str | os.PathLike, title: str = "",
     ax.set_xlabel(label + "  (lower is better)")
     ax.set_ylabel("range on the cycle, km  (higher is better)")
     if kw is not None:
-        ax.text(0.99, 0.01, "dot size: motor peak power", transform=ax.transAxes,
+        ax.text(0.99, 0.01, "dot size: motor peak torque k I_pk (motor cost proxy)",
+                transform=ax.transAxes,
                 ha="right", va="bottom", fontsize=7, color="0.4")
     n_bad = int((~ok).sum())
     ax.set_title(title + (f"  ({n_bad} not shown: target speed not reached)" if n_bad else ""),
