@@ -157,12 +157,13 @@ def main() -> int:
             for parallel in (False, True):
                 r, cy = rate(fn, b, parallel)
                 label = f"{kname} {plant}, {'prange' if parallel else 'serial'}"
-                print(f"  {label:44s}{r:10.1f} sims/s   x{r / loop:6.1f} vs loop")
                 if ref is None:
-                    ref = cy
+                    ref, dev = cy, 0.0
                 else:
-                    dev = np.max(np.abs(cy - ref) / np.maximum(np.abs(ref), 1e-6))
+                    dev = float(np.max(np.abs(cy - ref) / np.maximum(np.abs(ref), 1e-6)))
                     assert dev < 1e-9, f"{label}: {dev:.2e} from rows serial"
+                print(f"  {label:44s}{r:10.1f} sims/s   x{r / loop:6.1f} vs loop"
+                      f"   (max rel. dev. from rows serial {dev:.1e})")
         run_kernels(b.rows(0, 4), True)
         t0 = time.perf_counter()
         run_kernels(b, True)

@@ -3,8 +3,6 @@ for bit the simulator) within docs/sweep.md's tolerance, 1e-9 relative."""
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 
@@ -76,11 +74,3 @@ def test_unknown_kernel_is_one_line():
     b = prepare_batch(_configs()[:1])
     with pytest.raises(ValueError, match="expected kernel one of lanes, rows, but got 'simd'"):
         run_kernels(b, kernel="simd")
-
-
-def test_branch_free_tanh_and_exp_match_libm():
-    for z in np.concatenate([np.linspace(-25, 25, 2001), [0.0, -0.0, 1e-300, 0.0624, 0.0626]]):
-        assert lanes._tanh(z) == pytest.approx(math.tanh(z), rel=1e-15, abs=1e-300)
-    for x in np.linspace(-50, 0, 1001):
-        assert lanes._exp_neg(x) == pytest.approx(math.exp(x), rel=4e-16)
-    assert lanes._tanh(19.5) == 1.0 and lanes._tanh(-30.0) == -1.0

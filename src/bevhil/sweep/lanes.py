@@ -6,33 +6,33 @@ units: a *tile* of ``W`` configurations keeps every per-configuration quantity a
 constant shape, and each RK4 substep is one loop over the ``W`` lanes whose body is
 straight-line code: branches are selects with both arms computed first, no loads under a
 condition, no ``math.isinf``/``isfinite`` (they become ``llvm.is.fpclass``), no ``x**n``
-(numba's integer power is a loop), no libm ``tanh``. Local tiles matter: on argument arrays
+(numba's integer power is a loop). Local tiles matter: on argument arrays
 each row pair needs a run-time alias check and LLVM gives up; on a tile of constant shape
 every row offset is a compile-time constant.
 
 What the compiler makes of it (numba 0.68.1, its LLVM; docs/sweep.md): each piece of the
-substep (a dynamics stage, the current window, the limits, the cell functions, tanh)
-vectorizes on its own in a lane loop (4 doubles a vector), but the whole substep loop does
-not: LLVM's loop vectorizer reports "call instruction cannot be vectorized" for it, and
-we have not found which call. The tiles are faster than the row kernels anyway (fewer
-loads, the grade and cycle lookups done once per tile, the state in a small hot block).
+substep (a dynamics stage, the current window, the limits, the cell functions) vectorizes
+on its own in a lane loop (4 doubles a vector), but the whole substep loop does not: LLVM's
+loop vectorizer reports "call instruction cannot be vectorized" for it, and we have not
+found which call. The tiles are still faster than the row kernels (docs/performance.md):
+the grade and the cycle are looked up once per tile, and no per-configuration scratch.
 
 The arithmetic is :func:`bevhil.plant.model.prepare` / ``dynamics_at`` and
 :func:`bevhil.integrate.rk4.rk4_substep` operation for operation, for torque mode (the only
-mode the sweep's experiments use), with three differences, all in the last bits:
+mode the sweep's experiments use), with these differences in how, not what, it computes:
 
-- ``tanh`` (the smoothed sign of rolling resistance and friction brake) is :func:`_tanh`
-  below, branch-free and vectorizable (libm's is a call, which stops vectorization); it is
-  the same value to 1e-15 relative and exactly +-1 beyond |z| = 19, where libm's is too.
+- ``tanh`` (the smoothed sign of rolling resistance and friction brake) is libm's under a
+  branch, only where the plant calls it (a branch-free polynomial version was used while
+  trying for the vector units; since the fused loop does not vectorize, skipping the work
+  as the plant does is the better trade);
 - the cell exponentials are refreshed in a scalar pass before the vector loop, with the same
   rule as :func:`bevhil.plant.battery.cell_params_cached` (bit-identical values);
 - the grade is a function of time only, so it is looked up once per stage for the whole
   tile (the terrain cache of ``prepare``, same values). Grade-by-distance terrain would need
   a table search per lane: :func:`supported` says so and the caller uses ``batch``.
 
-So a lane equals the looped plant to rounding: 1.2e-15 relative at most on 256 paper-car and
-bev-realistic configurations (the full plant on hill-up bit for bit); tested to 1e-9
-(tests/sweep/test_lanes.py).
+So a lane equals the looped plant to rounding (bench/bench_sweep.py prints the largest
+deviation; tests/sweep/test_lanes.py holds it to 1e-9 relative).
 
 Units: SI throughout (s, m/s, rad/s, rad, N*m, J).
 """
@@ -92,56 +92,6 @@ INF = math.inf
 #: |x| > BIG stands for isinf(x): a comparison LLVM does not turn into llvm.is.fpclass (which
 #: does not vectorize); no physical quantity here comes near 1e308
 BIG = 1e308
-LN2_HI = 6.93147180369123816490e-01  # Cody-Waite split of ln 2: k * LN2_HI is exact
-LN2_LO = 1.90821492927058770002e-10
-
-
-@njit(inline="always")
-def _exp_neg(x):
-    """exp(x) for -50 <= x <= 0 to ~1 ulp, branch-free: x = k ln2 + r, |r| <= ln2/2,
-    degree-13 Taylor series of exp(r), times 2^k built from the bits of -k (exact)."""
-    kf = math.floor(x * 1.4426950408889634 + 0.5)
-    r = (x - kf * LN2_HI) - kf * LN2_LO
-    p = 1.0 / 6227020800.0
-    p = 1.0 / 479001600.0 + r * p
-    p = 1.0 / 39916800.0 + r * p
-    p = 1.0 / 3628800.0 + r * p
-    p = 1.0 / 362880.0 + r * p
-    p = 1.0 / 40320.0 + r * p
-    p = 1.0 / 5040.0 + r * p
-    p = 1.0 / 720.0 + r * p
-    p = 1.0 / 120.0 + r * p
-    p = 1.0 / 24.0 + r * p
-    p = 1.0 / 6.0 + r * p
-    p = 0.5 + r * p
-    p = 1.0 + r * p
-    p = 1.0 + r * p
-    n = int(-kf)
-    s = 1.0
-    s *= 0.5 if n & 1 else 1.0
-    s *= 0.25 if n & 2 else 1.0
-    s *= 0.0625 if n & 4 else 1.0
-    s *= 2.0**-8 if n & 8 else 1.0
-    s *= 2.0**-16 if n & 16 else 1.0
-    s *= 2.0**-32 if n & 32 else 1.0
-    s *= 2.0**-64 if n & 64 else 1.0
-    return p * s
-
-
-@njit(inline="always")
-def _tanh(z):
-    """tanh(z), branch-free: odd series below |z| = 1/16, (1 - e)/(1 + e) with
-    e = exp(-2|z|) above (|z| clamped at 22, where both round to exactly 1)."""
-    a = min(abs(z), 22.0)
-    e = _exp_neg(-2.0 * a)
-    big = (1.0 - e) / (1.0 + e)
-    a2 = a * a
-    small = a * (1.0 + a2 * (-1.0 / 3 + a2 * (2.0 / 15 + a2 * (-17.0 / 315 + a2 * (
-        62.0 / 2835 + a2 * (-1382.0 / 155925))))))
-    t = small if a < 0.0625 else big
-    nt = -t
-    return nt if z < 0.0 else t
-
 
 def supported(grade_by_distance: bool) -> bool:
     """Whether the lane kernels run this cycle: terrain indexed by time (or flat)."""
@@ -263,12 +213,17 @@ def _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0,
     v_t = e_th - r_s * ip
     dsoc = ip * dsoc_k
     v = omega * r_g
-    th = _tanh(v / veps)
     f_grav = mass * g * sin_a
-    f_res = crr * mass * g * cos_a * th + 0.5 * rho * cda * v * abs(v)
-    f_res = f_res if road else 0.0
-    f_brake = fbm * th
-    f_brake = f_brake if fbm > 0.0 else 0.0
+    f_res = 0.0
+    f_brake = 0.0
+    # a branch, as in the plant: the fused loop does not vectorize (module docstring), and
+    # libm's tanh where the plant calls it is both exact and cheaper than computing always
+    if road or fbm > 0.0:
+        th = math.tanh(v / veps)
+        if road:
+            f_res = crr * mass * g * cos_a * th + 0.5 * rho * cda * v * abs(v)
+        if fbm > 0.0:
+            f_brake = fbm * th
     tau_load = (f_grav + f_res + f_brake) * r_g
     dvts = a_ts * ip - b_ts * vts
     dvtl = a_tl * ip - b_tl * vtl
