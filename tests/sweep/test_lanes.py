@@ -1,5 +1,5 @@
 """The structure-of-arrays tiles (sweep/lanes.py) equal the row kernels (sweep/batch.py, bit
-for bit the simulator) within docs/sweep.md's tolerance, 1e-9 relative."""
+for bit the simulator): bit for bit too (docs/sweep.md)."""
 
 from __future__ import annotations
 
@@ -9,8 +9,6 @@ import pytest
 from bevhil.config import load_config, with_overrides
 from bevhil.sweep import lanes
 from bevhil.sweep.metrics import MetricOptions, prepare_batch, run_kernels
-
-RTOL = 1e-9  # docs/sweep.md, "Speed": lanes against the looped plant
 
 
 def _configs():
@@ -29,13 +27,6 @@ def _configs():
     return out
 
 
-def _close(a, b, what):
-    scale = np.maximum(np.abs(b), 1e-6)
-    with np.errstate(invalid="ignore"):  # inf - inf where both are inf: equal, caught below
-        bad = ~((np.abs(a - b) <= RTOL * scale) | ((a == b) | (np.isnan(a) & np.isnan(b))))
-    assert not bad.any(), f"{what}: rows {np.flatnonzero(bad.any(axis=-1))[:5]} differ"
-
-
 @pytest.mark.parametrize("plant,cycle", [("quasi-static", "hard"), ("quasi-static", "hill-up"),
                                          ("full", "hard")])
 def test_lanes_equal_rows(plant, cycle):
@@ -45,7 +36,7 @@ def test_lanes_equal_rows(plant, cycle):
     ref = run_kernels(b, parallel=False, kernel="rows")
     got = run_kernels(b, parallel=True, kernel="lanes")
     for key in ("CY", "TA", "AC", "ST"):
-        _close(got[key], ref[key], key)
+        np.testing.assert_array_equal(got[key], ref[key], err_msg=key)
     assert np.isfinite(got["TA"][:, 0]).mean() > 0.9  # most reached 50 km/h: times compared
 
 

@@ -31,8 +31,8 @@ mode the sweep's experiments use), with these differences in how, not what, it c
   tile (the terrain cache of ``prepare``, same values). Grade-by-distance terrain would need
   a table search per lane: :func:`supported` says so and the caller uses ``batch``.
 
-So a lane equals the looped plant to rounding (bench/bench_sweep.py prints the largest
-deviation; tests/sweep/test_lanes.py holds it to 1e-9 relative).
+So a lane equals the row kernels bit for bit (tests/sweep/test_lanes.py), and through them
+``simulate()`` for the full plant.
 
 Units: SI throughout (s, m/s, rad/s, rad, N*m, J).
 """
