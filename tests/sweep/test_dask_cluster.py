@@ -66,7 +66,9 @@ class KillAfterFirst(Progress):
 
 def test_cluster_with_a_killed_worker_matches_in_process_run(tmp_path):
     spec = spec_from_dict(SPEC, "s.toml", root="configs")
-    ref = run_local(spec)  # also compiles the kernels into the on-disk cache the workers load
+    # serial, as a Dask task runs: also puts those kernels into the disk cache the workers
+    # load (prange and serial agree bit for bit: test_batch.py, test_lanes.py)
+    ref = run_local(spec, parallel=False)
     sched_file = tmp_path / "scheduler.json"
     logs = [open(tmp_path / f"{name}.log", "w") for name in ("scheduler", "w1", "w2")]
     env = dict(os.environ, DASK_DISTRIBUTED__WORKER__DAEMON="False")
