@@ -26,3 +26,7 @@ class DeadlineError(BevhilError):
 
 class ScenarioError(BevhilError):
     """An unknown scenario name, or a scenario that does not fit the configuration."""
+
+
+class FmuError(BevhilError):
+    """An FMU cannot be loaded, is not what bevhil can run, or one of its calls failed."""

@@ -31,6 +31,7 @@ SUBCOMMANDS = {
     "report": "report",
     "jitter": "jitter",
     "sweep": "sweep",
+    "fmu": "fmu",
     "install-systemd": "install_systemd",
     "vcan-run": "vcan_run",
 }

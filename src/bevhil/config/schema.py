@@ -134,6 +134,15 @@ class Control:
     plant_control_enabled: bool = boolean(False, doc="accept PlantControl frames")
 
 
+@dataclass(frozen=True)
+class PlantSource:
+    fmu: str | None = string(None, doc="an FMI 2.0 co-simulation FMU to run instead of the "
+                             "built-in plant, relative to the config's folder or cwd "
+                             "(docs/fmi.md)")
+    fmu_mapping: str | None = string(None, doc="TOML naming the FMU variables of the plant's "
+                                     "inputs and outputs; default: by name (bevhil's FMU)")
+
+
 SECTIONS: dict[str, type] = {
     "battery": Battery,
     "converter": Converter,
@@ -147,6 +156,7 @@ SECTIONS: dict[str, type] = {
     "loop": Loop,
     "recording": Recording,
     "control": Control,
+    "plant": PlantSource,
 }
 
 
@@ -166,4 +176,5 @@ class Config:
     loop: Loop = Loop()
     recording: Recording = Recording()
     control: Control = Control()
+    plant: PlantSource = PlantSource()
     source: str = "<defaults>"

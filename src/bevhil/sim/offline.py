@@ -206,6 +206,13 @@ def simulate(config: Config | str | os.PathLike | None = None, scenario: str | S
     """
     cfg, sc = prepare(config, scenario, grade_index)
     h, rec_every, drv_every = step_plan(cfg, sc, step_s, record_every_s, driver_period_s)
+    if cfg.plant.fmu is not None:  # an FMU plant (docs/fmi.md); fmpy only when asked for
+        if initial_soc is not None:
+            raise ConfigError(f"{cfg.source}: plant.fmu: expected no initial_soc with an FMU "
+                              f"plant (its SOC is its own), but got {initial_soc}")
+        from bevhil.fmi.simulate import simulate_fmu
+
+        return simulate_fmu(cfg, sc, h, rec_every, drv_every)
     nsteps = int(round(sc.duration_s / h))
     g = driver_gains(cfg)
     g[5] = drv_every * h  # the PID's own dt is the real sample period
