@@ -1,0 +1,26 @@
+"""Fixtures of the FMI tests: bevhil's plant exported once per session (``bevhil fmu``
+takes a few seconds), and a config that runs it as the plant."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from bevhil.fmi.export import build_fmu
+
+REPO = Path(__file__).resolve().parents[2]
+PAPER = REPO / "configs" / "paper-2010.toml"
+
+
+@pytest.fixture(scope="session")
+def bevhil_fmu(tmp_path_factory) -> Path:
+    """The FMU of configs/paper-2010.toml (terrain parameter: hard, i.e. flat)."""
+    return build_fmu(PAPER, tmp_path_factory.mktemp("fmu") / "bevhil_bev.fmu")
+
+
+def fmu_config(tmp_path: Path, fmu: Path, extra: str = "") -> Path:
+    """paper-2010.toml with ``[plant] fmu`` (and ``extra`` lines in that table)."""
+    cfg = tmp_path / "fmu-plant.toml"
+    cfg.write_text(PAPER.read_text() + f'\n[plant]\nfmu = "{fmu}"\n{extra}')
+    return cfg
