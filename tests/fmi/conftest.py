@@ -3,6 +3,8 @@ takes a few seconds), and a config that runs it as the plant."""
 
 from __future__ import annotations
 
+import importlib.util
+import sys
 from pathlib import Path
 
 import pytest
@@ -24,3 +26,13 @@ def fmu_config(tmp_path: Path, fmu: Path, extra: str = "") -> Path:
     cfg = tmp_path / "fmu-plant.toml"
     cfg.write_text(PAPER.read_text() + f'\n[plant]\nfmu = "{fmu}"\n{extra}')
     return cfg
+
+
+# the loop tests' in-memory bus and scripted ECU encoder (tests/rt/conftest.py), reused
+_spec = importlib.util.spec_from_file_location(
+    "bevhil_tests_rt_conftest", Path(__file__).resolve().parents[1] / "rt" / "conftest.py")
+_rt = importlib.util.module_from_spec(_spec)
+sys.modules[_spec.name] = _rt
+_spec.loader.exec_module(_rt)
+FakeBus, Ecu, DBC_PATH = _rt.FakeBus, _rt.Ecu, _rt.DBC_PATH
+codec = _rt.codec  # the session fixture

@@ -3,8 +3,6 @@ hill-up through it against `bevhil simulate` of the built-in plant."""
 
 from __future__ import annotations
 
-import sys
-
 import fmpy
 import numpy as np
 import pytest
@@ -14,18 +12,20 @@ from bevhil import simulate
 from bevhil.cli import main
 from bevhil.config import load_config
 from bevhil.fmi import variables as fv
-from bevhil.fmi.plant import FmuPlant
+from bevhil.fmi.plant import FmuPlant, prepare_python_slave
 from bevhil.plant import indices as ix
 from bevhil.plant.plant import Plant
 
 from .conftest import PAPER, fmu_config
 
 
-def fmpy_simulate(path, **kw):
-    """fmpy.simulate_fmu; a pythonfmu FMU runs in this interpreter, so the slave module of
-    the previous instance is dropped first (bevhil's FmuPlant does the same)."""
-    sys.modules.pop("bevhil_bev", None)
-    return fmpy.simulate_fmu(str(path), **kw)
+def fmpy_simulate(path, tmp_path, **kw):
+    """fmpy.simulate_fmu on the FMU extracted into ``tmp_path``; a pythonfmu FMU runs in this
+    interpreter, so its module is prepared as FmuPlant does (prepare_python_slave)."""
+    where = tmp_path / f"x{len(list(tmp_path.iterdir()))}"
+    fmpy.extract(str(path), str(where))
+    prepare_python_slave(where)
+    return fmpy.simulate_fmu(str(where), **kw)
 
 
 def test_fmpy_validates_the_fmu(bevhil_fmu):
@@ -55,9 +55,9 @@ def test_interface_inputs_outputs_parameters_with_units(bevhil_fmu):
     assert all(x.description for x in params)
 
 
-def test_fmpy_simulate_matches_the_plant_at_constant_torque(bevhil_fmu):
+def test_fmpy_simulate_matches_the_plant_at_constant_torque(bevhil_fmu, tmp_path):
     """fmpy's own driver (no bevhil import code): 1 s at 40 N*m against Plant.step."""
-    res = fmpy_simulate(bevhil_fmu, stop_time=1.0, step_size=1e-3,
+    res = fmpy_simulate(bevhil_fmu, tmp_path, stop_time=1.0, step_size=1e-3,
                             output_interval=1e-3,
                             start_values={"mode": 1, "torque_request_nm": 40.0},
                             output=["soc", "vehicle_speed_m_s", "pack_current_a"])
@@ -95,12 +95,12 @@ def test_communication_step_not_a_whole_number_of_steps_is_discarded(bevhil_fmu)
         plant.close()
 
 
-def test_parameters_set_through_fmi_change_the_plant(bevhil_fmu):
-    heavy = fmpy_simulate(bevhil_fmu, stop_time=0.5, step_size=1e-3,
+def test_parameters_set_through_fmi_change_the_plant(bevhil_fmu, tmp_path):
+    heavy = fmpy_simulate(bevhil_fmu, tmp_path, stop_time=0.5, step_size=1e-3,
                               start_values={"mode": 1, "torque_request_nm": 40.0,
                                             "vehicle.mass_kg": 3226.0},
                               output=["vehicle_speed_m_s"])
-    light = fmpy_simulate(bevhil_fmu, stop_time=0.5, step_size=1e-3,
+    light = fmpy_simulate(bevhil_fmu, tmp_path, stop_time=0.5, step_size=1e-3,
                               start_values={"mode": 1, "torque_request_nm": 40.0},
                               output=["vehicle_speed_m_s"])
     ratio = light["vehicle_speed_m_s"][-1] / heavy["vehicle_speed_m_s"][-1]

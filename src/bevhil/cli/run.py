@@ -166,7 +166,15 @@ def run(args) -> int:
         tables = build_tables(mapping, 1.0 / rate)
         dbc_path = mapping.dbc_path
         plant = None
-        if args.scenario:
+        fmu = cfg.plant.fmu is not None  # an FMU plant steps from Python: python-can path
+        if fmu:
+            from bevhil.fmi.plant import open_fmu_plant
+            from bevhil.sim.scenarios import get_scenario
+
+            road = (get_scenario(args.scenario, args.grade_index or cfg.terrain.grade_index)
+                    if args.scenario else None)
+            plant = open_fmu_plant(cfg, 1.0 / rate, road)
+        elif args.scenario:
             from bevhil.plant.plant import Plant
             from bevhil.sim.scenarios import get_scenario
 
@@ -181,7 +189,7 @@ def run(args) -> int:
 
         def open_one(s, name):
             fd = bool(mapping.buses[name].get("fd", tables.bus_has_fd(name)))
-            if s.interface == "socketcan" and not args.python_can:
+            if s.interface == "socketcan" and not args.python_can and not fmu:
                 from bevhil.rt.rawio import RawSocket
 
                 return RawSocket.open_can(s.channel, tables.rx_filters(name), fd)
@@ -222,6 +230,8 @@ def run(args) -> int:
             bus.shutdown()
         for b in extra.values():
             b.shutdown()
+        if plant is not None and hasattr(plant, "close"):
+            plant.close()  # an FMU plant's instance
         notifier.close()
         if run_dir is not None and (recorder is None or not recorder.started):
             from bevhil.rundir import release_if_unused

@@ -12,6 +12,7 @@ step, one ``fmi2GetReal``/``GetInteger``: ctypes calls on arrays made once (fmpy
 from __future__ import annotations
 
 import ctypes
+import importlib
 import math
 import os
 import shutil
@@ -23,7 +24,7 @@ import numpy as np
 from bevhil.config import Config
 from bevhil.errors import FmuError
 from bevhil.fmi import variables as fv
-from bevhil.fmi.mapping import FmuMapping, load_fmu_mapping
+from bevhil.fmi.mapping import FmuMapping, load_fmu_mapping, resolve_near_config
 from bevhil.plant import indices as ix
 from bevhil.plant.plant import Plant
 from bevhil.sim.scenarios import Scenario
@@ -32,6 +33,23 @@ _OK_STATUS = 1  # fmi2OK, fmi2Warning
 _STATUS = {2: "fmi2Discard", 3: "fmi2Error", 4: "fmi2Fatal", 5: "fmi2Pending"}
 _KIND = {"Real": "real", "Integer": "integer", "Enumeration": "integer", "Boolean": "boolean",
          "String": "string"}
+
+
+def open_fmu_plant(cfg: Config, step_s: float, scenario: Scenario | None = None) -> "FmuPlant":
+    """The FMU of ``cfg.plant.fmu`` (relative to the config's folder, then cwd) with its
+    ``plant.fmu_mapping``. An FMU with a String parameter ``terrain`` (bevhil's own) and no
+    mapped value for it gets ``scenario``'s name: its grade table."""
+    path = resolve_near_config(cfg.plant.fmu, cfg.source, "plant.fmu")
+    mapping = load_fmu_mapping(cfg, path)
+    extra = {}
+    if scenario is not None:
+        var = {v.name: v for v in mapping.model_description.modelVariables}.get("terrain")
+        set_by_mapping = var is not None and any(
+            vr == var.valueReference for vr, _, _ in mapping.parameters)
+        if var is not None and var.causality == "parameter" and var.type == "String" \
+                and not set_by_mapping:
+            extra["terrain"] = scenario.name
+    return FmuPlant(cfg, step_s, path, mapping, terrain=scenario, parameters=extra)
 
 
 class FmuPlant(Plant):
@@ -118,7 +136,7 @@ class FmuPlant(Plant):
         if self._instantiated:
             self._call_checked("fmi2Reset", fmu.component)
         else:
-            _forget_python_slave(self._dir)
+            prepare_python_slave(self._dir)
             try:
                 fmu.instantiate(loggingOn=False)
             except Exception:  # fmpy raises a bare Exception when fmi2Instantiate fails
@@ -213,16 +231,36 @@ class FmuPlant(Plant):
         self.engage()
 
     def close(self) -> None:
-        """Terminate and free the FMU instance and remove its extracted files."""
+        """Terminate and free the FMU instance and remove its extracted files (the library
+        stays loaded until the process ends)."""
         if self._closed:
             return
         self._closed = True
         try:
-            self.fmu.terminate()
+            self._fn["fmi2Terminate"](self.fmu.component)
         finally:
-            self.fmu.freeInstance()
+            # fmi2FreeInstance, but the shared library stays loaded: unloading it under a
+            # running interpreter (a pythonfmu FMU's objects live in it) crashes the GC later
+            self._fn["fmi2FreeInstance"](self.fmu.component)
             _forget_python_slave(self._dir)
             shutil.rmtree(self._dir, ignore_errors=True)
+
+
+def prepare_python_slave(unzipped: str | os.PathLike) -> None:
+    """Before fmi2Instantiate of a pythonfmu FMU (extracted at ``unzipped``): import its
+    slave module afresh and add the one reference to the module's dict that pythonfmu's
+    instantiate (findClass, pythonfmu 0.7) releases without having taken it. Without it
+    the dict is freed under the live module and the garbage collector crashes later. No
+    effect on other FMUs."""
+    res = Path(unzipped) / "resources"
+    name_file = res / "slavemodule.txt"
+    if not name_file.is_file():
+        return
+    _forget_python_slave(unzipped)
+    name = name_file.read_text().strip()
+    sys.path.insert(0, str(res))
+    module = importlib.import_module(name)
+    ctypes.pythonapi.Py_IncRef(ctypes.py_object(module.__dict__))  # the one it will drop
 
 
 def _forget_python_slave(unzipped: str) -> None:

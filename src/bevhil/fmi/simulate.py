@@ -14,18 +14,12 @@ import numpy as np
 
 from bevhil.config import Config
 from bevhil.errors import ConfigError
-from bevhil.fmi.mapping import resolve_near_config
-from bevhil.fmi.plant import FmuPlant
+from bevhil.fmi.plant import FmuPlant, open_fmu_plant
 from bevhil.plant import indices as ix
 from bevhil.plant.tables import interp
 from bevhil.sim.driver import NS, driver_gains, driver_update
 from bevhil.sim.scenarios import KIND_PACK_CURRENT, Scenario
 from bevhil.sim.trace import NCOL, fill_trace_row
-
-
-def fmu_path(cfg: Config):
-    """``plant.fmu`` of ``cfg``, resolved like ``bus.dbc`` (config's folder, then cwd)."""
-    return resolve_near_config(cfg.plant.fmu, cfg.source, "plant.fmu")
 
 
 def simulate_fmu(cfg: Config, sc: Scenario, h: float, rec_every: int, drv_every: int):
@@ -40,16 +34,7 @@ def simulate_fmu(cfg: Config, sc: Scenario, h: float, rec_every: int, drv_every:
         raise ConfigError(f"{cfg.source}: plant.fmu: expected a scenario that keeps the "
                           f"configuration, but {sc.name} changes it (one cell, limits or its "
                           f"own SOC): run it on the built-in plant")
-    path = fmu_path(cfg)
-    from bevhil.fmi.mapping import load_fmu_mapping
-
-    mapping = load_fmu_mapping(cfg, path)
-    names = {v.name: v for v in mapping.model_description.modelVariables}
-    extra = {}
-    t_var = names.get("terrain")
-    if t_var is not None and t_var.causality == "parameter" and t_var.type == "String":
-        extra["terrain"] = sc.name
-    plant = FmuPlant(cfg, h, path, mapping, terrain=sc, parameters=extra)
+    plant = open_fmu_plant(cfg, h, sc)
     try:
         return _run(plant, cfg, sc, h, rec_every, drv_every, Trace)
     finally:

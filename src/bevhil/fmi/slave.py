@@ -11,6 +11,7 @@ embed a Python interpreter call, not the model's code): the slave steps the same
 from __future__ import annotations
 
 import json
+import logging
 import math
 from pathlib import Path
 from xml.etree.ElementTree import Element, SubElement
@@ -18,7 +19,6 @@ from xml.etree.ElementTree import Element, SubElement
 from pythonfmu import Boolean, Fmi2Causality, Fmi2Initial, Fmi2Slave, Fmi2Variability, Integer
 from pythonfmu import Real, String
 from pythonfmu.default_experiment import DefaultExperiment
-from pythonfmu.enums import Fmi2Status
 
 from bevhil.config import config_from_dict
 from bevhil.fmi import TERRAINS
@@ -28,6 +28,11 @@ from bevhil.plant import indices as ix
 from bevhil.plant.plant import Plant
 from bevhil.sim.scenarios import get_scenario
 
+
+#: Messages go to Python's logging, not pythonfmu's FMI logger: pythonfmu 0.7's log path
+#: corrupts the interpreter's memory when the FMU runs inside a Python importer (fmpy,
+#: bevhil's FmuPlant) and the garbage collector crashes later.
+log = logging.getLogger(__name__)
 
 _KINDS = {"real": Real, "integer": Integer, "boolean": Boolean, "string": String}
 _FIXED = Fmi2Variability.fixed
@@ -126,8 +131,8 @@ class PlantSlave(Fmi2Slave):
         h = plant.step_s
         n = round(step_size / h)
         if n < 1 or abs(n * h - step_size) > 1e-9 * max(1.0, step_size):
-            self.log(f"doStep: expected a communication step that is a whole number of the "
-                     f"fixed step {h:g} s, but got {step_size:g} s", Fmi2Status.error)
+            log.error("doStep: expected a communication step that is a whole number of the "
+                      "fixed step %g s, but got %g s", h, step_size)
             return False
         # fmi2Reset builds a new instance (pythonfmu), so no reset hook is needed here
         u = plant.u
@@ -142,8 +147,7 @@ class PlantSlave(Fmi2Slave):
             self._clock_started = True
         for _ in range(n):
             if not plant.step():
-                self.log(f"doStep at t = {plant.t:.6f} s: non-finite plant state (rolled back)",
-                         Fmi2Status.error)
+                log.error("doStep at t = %.6f s: non-finite plant state (rolled back)", plant.t)
                 return False
         return True
 

@@ -67,6 +67,7 @@ from bevhil.node import kernel as kn
 from bevhil.node.quantities import ControlCommand, PlantState
 from bevhil.node.mapping import Mapping, mapping_for
 from bevhil.node.node import PlantNode
+from bevhil.node.phases import ExternalPlantCycle
 from bevhil.node.tables import FL_BRS, FL_ERR, FL_EXT, FL_FD, FL_RTR, build_tables
 from bevhil.plant import indices as ix
 from bevhil.plant.plant import Plant
@@ -228,7 +229,11 @@ class HilLoop:
                               f"{', '.join(missing)}, but none was given")
         #: the buses in the mapping's order (index = the frame records' bus column)
         self.bus_list = [bus] + [extra[n] for n in names[1:]]
-        self.plant = plant if plant is not None else Plant(cfg, self.period)
+        self._own_plant = plant is None
+        self.plant = plant if plant is not None else _default_plant(cfg, self.period)
+        #: a plant stepped from Python (an FMU plant, docs/fmi.md): the node's phases run
+        #: around its step (bevhil.node.phases), on the python-can path only
+        self.external = bool(getattr(self.plant, "external", False))
         self.recorder = recorder
         self.notifier = notifier if notifier is not None else Notifier.disabled()
         self.realtime_request = realtime if realtime is not None else RealtimeRequest(
@@ -241,6 +246,7 @@ class HilLoop:
         self.node = PlantNode(self.tables, self.plant, cfg, max_rx=lp.max_rx_per_cycle,
                               max_catchup_steps=MAX_CATCHUP_STEPS, status_window_cycles=w)
         self.monitor = _MonitorView(self.node, float(self.node.par[kn.P_TIMEOUT]))
+        self._node_cycle = ExternalPlantCycle(self.node) if self.external else self.node.cycle
         self.sched = Scheduler(self.clock, self.period, lp.spin_s, lp.overrun_policy)
         self.max_rx = self.node.max_rx
         cmd = self.mapping.command
@@ -271,6 +277,10 @@ class HilLoop:
         self.cycle_cpu: list | None = None
         #: the raw fast path: every bus is a raw socket (bevhil.rt.rawio)
         self.raw = all(isinstance(b, rawio.RawSocket) for b in self.bus_list)
+        if self.raw and self.external:
+            from bevhil.errors import ConfigError
+            raise ConfigError("plant.fmu: expected a python-can bus for an FMU plant (it steps "
+                              "from Python), but got raw SocketCAN sockets: use --python-can")
         if self.raw:
             self._raw_setup()
         #: frames the last cycle took in (their records: node.rx_meta[:last_nrx], with the
@@ -339,6 +349,8 @@ class HilLoop:
         self.notifier.extend_timeout(300.0)
         self.plant.warm_up()
         self.node.warm_up()
+        if self.external:
+            self._node_cycle.warm_up()
         if self.raw:
             self._raw_warm_up()
         fill_trace_row(np.zeros((1, NCOL)), 0, self.plant.t, self.plant.x, self.plant.u,
@@ -443,6 +455,8 @@ class HilLoop:
         res.sim_time_s = self.plant.t
         res.tx_frames = self._tx_sent
         self.link.finish(self.clock.now())
+        if self._own_plant and self.external:
+            self.plant.close()  # the FMU instance this loop opened
         if self.recorder is not None:
             self.recorder.stop({"loop": res.to_dict()})
 
@@ -516,7 +530,7 @@ class HilLoop:
         if self.link.lost:
             self.link.tick(now)
         # 2. the compiled cycle: checks, monitor, PlantControl, plant, tx encoding
-        ntx = node.cycle(nrx, now, k, sched.skipped_now, late, sched.overran)
+        ntx = self._node_cycle(nrx, now, k, sched.skipped_now, late, sched.overran)
         self.state = _STATES[node.state]
         if node.s[kn.S_EVENTS] != 0.0:
             self._log_events(now)
@@ -769,6 +783,15 @@ class HilLoop:
                 "speed_kmh": float(y[ix.Y_SPEED]) * 3.6,
                 "late_max_s": self.node.late_window_max,
                 "overruns": self.sched.overruns, "k": self.sched.k}
+
+
+def _default_plant(cfg: Config, period: float) -> Plant:
+    """The built-in plant, or the FMU of ``plant.fmu`` (fmpy is imported only then)."""
+    if cfg.plant.fmu is None:
+        return Plant(cfg, period)
+    from bevhil.fmi.plant import open_fmu_plant
+
+    return open_fmu_plant(cfg, period)
 
 
 def _version() -> str:
