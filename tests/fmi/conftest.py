@@ -21,10 +21,14 @@ def bevhil_fmu(tmp_path_factory) -> Path:
     return build_fmu(PAPER, tmp_path_factory.mktemp("fmu") / "bevhil_bev.fmu")
 
 
-def fmu_config(tmp_path: Path, fmu: Path, extra: str = "") -> Path:
-    """paper-2010.toml with ``[plant] fmu`` (and ``extra`` lines in that table)."""
+def fmu_config(tmp_path: Path, fmu: Path, extra: str = "", loop: str = "") -> Path:
+    """paper-2010.toml with ``[plant] fmu`` (and ``extra`` lines in that table, ``loop``
+    lines in a ``[loop]`` table)."""
     cfg = tmp_path / "fmu-plant.toml"
-    cfg.write_text(PAPER.read_text() + f'\n[plant]\nfmu = "{fmu}"\n{extra}')
+    text = PAPER.read_text() + f'\n[plant]\nfmu = "{fmu}"\n{extra}'
+    if loop:
+        text += f"\n[loop]\n{loop}"
+    cfg.write_text(text)
     return cfg
 
 
