@@ -54,7 +54,7 @@ def subparsers() -> dict[str, argparse.ArgumentParser]:
 
 def test_subcommands_in_a_sensible_order():
     assert list(subparsers()) == ["demo", "simulate", "run", "ecu", "check-config", "mapping",
-                                  "report", "jitter", "sweep", "install-systemd", "vcan-run"]
+                                  "report", "jitter", "sweep", "fmu", "install-systemd", "vcan-run"]
 
 
 @pytest.mark.parametrize("command", list(SUBCOMMANDS))
