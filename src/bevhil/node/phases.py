@@ -106,7 +106,7 @@ def node_tx(msg, bind, bindf, enum, muxv, reserved, e2e_rows, par, s, n, ms, rin
     m): the odometer and battery-limit latch, the lateness window, and the tx messages due
     on *k* or the deadlines dropped before it. Returns the frames written to ``tx_*``."""
     if stepped:
-        s[kn.S_ODO] += abs(buf[OFF_X + ix.X_POS] - pos0)
+        s[S_ODO] += abs(buf[OFF_X + ix.X_POS] - pos0)
         if int(buf[OFF_Y + ix.Y_FLAGS]) & ix.FLAG_BATTERY_ANY:
             s[S_BATT_LATCH] = 1.0
     w = ring.shape[0]
