@@ -154,6 +154,7 @@ def run(args) -> int:
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT,
                                                     signal.SIGHUP)}
     bus = None
+    plant = None
     extra: dict = {}
     try:
         # Build everything (mapping, DBC, tables) before opening the bus: errors come early.
@@ -165,7 +166,6 @@ def run(args) -> int:
         mapping = mapping_for(cfg)
         tables = build_tables(mapping, 1.0 / rate)
         dbc_path = mapping.dbc_path
-        plant = None
         fmu = cfg.plant.fmu is not None  # an FMU plant steps from Python: python-can path
         if fmu:
             from bevhil.fmi.plant import open_fmu_plant
