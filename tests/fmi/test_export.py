@@ -76,6 +76,7 @@ def test_hill_up_through_the_fmu_matches_bevhil_simulate(bevhil_fmu, tmp_path):
     ref = simulate(PAPER, "hill-up")
     tr = simulate(fmu_config(tmp_path, bevhil_fmu), "hill-up")
     assert tr.completed and len(tr) == len(ref)
+    assert tr.fmu_steps == len(ref) - 1  # every step was the FMU's
     # the same RK4 steps with the same held driver torque: equal to round-off growth
     assert tr["soc"][-1] == pytest.approx(ref["soc"][-1], abs=1e-6)
     assert tr["vehicle_speed_m_s"][-1] == pytest.approx(ref["vehicle_speed_m_s"][-1], abs=1e-6)

@@ -80,6 +80,9 @@ def test_bevhil_fmu_as_the_plant_gives_the_built_in_plants_frames(codec, bevhil_
         loop, res, bus, states = run_script(codec, plant)
     finally:
         plant.close()
+    assert loop.external
+    # the FMU did every step (700 cycles, less the 20 paused ones), nothing else did
+    assert plant.steps == res.cycles - 20
     got, want = frames(bus), frames(ref_bus)
     assert [f[:2] for f in got] == [f[:2] for f in want]  # the same frames on the same cycles
     same = sum(a == b for a, b in zip(got, want))

@@ -61,6 +61,10 @@ class FmuPlant(Plant):
     the values (``x``, ``u``, ``y``, SI); its own kernels never step it.
     """
 
+    #: stepped from Python: the loop runs the node's phases around :meth:`step`
+    #: (:class:`bevhil.node.phases.ExternalPlantCycle`), on the python-can path
+    external = True
+
     def __init__(self, cfg: Config, step_s: float, path: str | os.PathLike,
                  mapping: FmuMapping | None = None, terrain: Scenario | None = None,
                  parameters: dict | None = None):
@@ -85,6 +89,8 @@ class FmuPlant(Plant):
                              modelIdentifier=md.coSimulation.modelIdentifier,
                              instanceName="bevhil_plant")
         self._fn = self.fmu._functions
+        #: fmi2DoStep calls made (accepted or not)
+        self.steps = 0
         self.x[:] = 0.0
         self.y[:] = 0.0
         self._build_io()
@@ -201,6 +207,7 @@ class FmuPlant(Plant):
         FMU refused it (discard, error): the outputs then stay as they were."""
         self._write_inputs()
         st = self._fn["fmi2DoStep"](self.fmu.component, self.t, self.step_s, 1)
+        self.steps += 1
         self.t += self.step_s
         if st > _OK_STATUS:
             self.nonfinite_steps += 1

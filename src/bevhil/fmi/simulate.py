@@ -80,4 +80,5 @@ def _run(plant: FmuPlant, cfg: Config, sc: Scenario, h, rec_every, drv_every, Tr
             fill_trace_row(out, rows, nsteps * h, x, u, interp(nsteps * h, ct, cv), y)
             rows += 1
     wall = time.perf_counter() - t0
-    return Trace(out[:rows], cfg, sc, h, 1, wall, plant.p.copy(), completed=(done == nsteps))
+    return Trace(out[:rows], cfg, sc, h, 1, wall, plant.p.copy(), completed=(done == nsteps),
+                 fmu_steps=plant.steps)

@@ -39,6 +39,8 @@ class Trace:
     params: np.ndarray
     completed: bool = True
     columns: tuple[str, ...] = field(default=TRACE_COLUMNS)
+    #: fmi2DoStep calls of an FMU plant (``plant.fmu``); 0 for the built-in plant
+    fmu_steps: int = 0
 
     def __getitem__(self, name: str) -> np.ndarray:
         return self.data[:, COL[name]]
