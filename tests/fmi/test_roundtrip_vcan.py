@@ -66,6 +66,7 @@ def test_exported_fmu_on_vcan_reproduces_the_built_in_closed_loop(bevhil_fmu, tm
     meta = json.loads((run_dir / "meta.json").read_text())
     assert meta["loop"]["command_reasons"]["OK"] == s.commands_sent
     assert meta["config"]["plant"]["fmu"] == str(bevhil_fmu)
+    assert meta["plant"] == {"fmu": str(bevhil_fmu), "stepped_from_python": True}
     assert (run_dir / "trace.csv").stat().st_size > 0
     print(f"FMU round trip: final SOC {s.final_soc_pct:.4f} % vs built-in offline "
           f"{soc_off:.4f} %; speed RMS {rms:.4f} m/s; overruns "

@@ -204,7 +204,9 @@ def run(args) -> int:
         loop = HilLoop(cfg, bus, mapping=mapping, plant=plant, buses=extra, recorder=recorder,
                        notifier=notifier, realtime=req, rate_hz=rate, duration_s=args.duration,
                        meta={"bus_settings": settings.to_dict(), "dbc": str(dbc_path),
-                             "argv": sys.argv})
+                             "argv": sys.argv,
+                             "plant": {"fmu": str(plant.path) if fmu else None,
+                                       "stepped_from_python": loop_external(plant)}})
         loop_box.append(loop)
         if stop_evt.is_set():
             loop.request_stop("signal before start")
@@ -251,6 +253,11 @@ def run(args) -> int:
     if run_dir is not None:
         _say(f"run directory: {run_dir}")
     return 0
+
+
+def loop_external(plant) -> bool:
+    """True for a plant the loop steps from Python (an FMU plant, bevhil.node.phases)."""
+    return bool(getattr(plant, "external", False))
 
 
 def _say(line: str) -> None:
