@@ -120,4 +120,5 @@ def test_cli_fmu_writes_a_valid_fmu(tmp_path, capsys):
 def test_cli_fmu_bad_output_is_one_line(tmp_path, capsys):
     assert main(["fmu", "-o", str(tmp_path / "car.zip")]) == 2
     err = capsys.readouterr().err.strip()
-    assert err == f"error: -o {tmp_path / 'car.zip'}: expected a file ending in .fmu, but got '.zip'"
+    bad = tmp_path / "car.zip"
+    assert err == f"error: -o {bad}: expected a file ending in .fmu, but got '.zip'"

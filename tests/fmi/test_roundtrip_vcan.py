@@ -60,7 +60,8 @@ def test_exported_fmu_on_vcan_reproduces_the_built_in_closed_loop(bevhil_fmu, tm
     t = node.column("t_s")
     run = node.column("enable") == 1
     v = node.column("measured_speed_m_s")[run]
-    rms = float(np.sqrt(np.mean((v - np.interp(t[run], off["t_s"], off["vehicle_speed_m_s"])) ** 2)))
+    v_off = np.interp(t[run], off["t_s"], off["vehicle_speed_m_s"])
+    rms = float(np.sqrt(np.mean((v - v_off) ** 2)))
     assert rms < 0.2, rms
     # the same recording and counters as with the built-in plant
     meta = json.loads((run_dir / "meta.json").read_text())

@@ -98,15 +98,17 @@ def _variables(md) -> dict[str, Any]:
     return {v.name: v for v in md.modelVariables}
 
 
-def _check(src: str, key: str, var, want_causality: tuple[str, ...], slot: fv.Slot) -> tuple[int, str]:
+def _check(src: str, key: str, var, want_causality: tuple[str, ...],
+           slot: fv.Slot) -> tuple[int, str]:
     kind = _TYPES.get(var.type, var.type)
     if var.causality not in want_causality:
         raise ConfigError(f"{src}: {key}: expected an FMU variable of causality "
                           f"{' or '.join(want_causality)}, but {var.name!r} is {var.causality}")
     ok = kind == "real" or (slot.kind != "real" and kind in ("integer", "boolean"))
     if not ok:
-        raise ConfigError(f"{src}: {key}: expected a {'Real' if slot.kind == 'real' else 'Real, Integer or Boolean'} "
-                          f"FMU variable, but {var.name!r} is {var.type}")
+        want = "Real" if slot.kind == "real" else "Real, Integer or Boolean"
+        raise ConfigError(f"{src}: {key}: expected a {want} FMU variable, but {var.name!r} is "
+                          f"{var.type}")
     return int(var.valueReference), kind
 
 
@@ -149,7 +151,8 @@ def mapping_from_dict(data: dict, md, src: str) -> FmuMapping:
                 "boolean": isinstance(value, bool), "string": isinstance(value, str)}[kind]
         if not good:
             raise ConfigError(f"{src}: {key}: expected a {v.type} value, but got {show(value)}")
-        m.parameters.append((int(v.valueReference), kind, float(value) if kind == "real" else value))
+        m.parameters.append((int(v.valueReference), kind,
+                             float(value) if kind == "real" else value))
     _require(m, src)
     return m
 

@@ -44,7 +44,8 @@ OUTPUTS: tuple[Slot, ...] = (
     Slot("brake_force_n", "y", ix.Y_BRAKE_F, "N", "friction-brake force at the wheels"),
     Slot("cell_voltage_v", "y", ix.Y_VCELL, "V", "cell terminal voltage"),
     Slot("open_circuit_voltage_v", "y", ix.Y_VOC, "V", "pack open-circuit voltage"),
-    Slot("max_discharge_current_a", "y", ix.Y_IDIS_LIM, "A", "pack discharge current available now"),
+    Slot("max_discharge_current_a", "y", ix.Y_IDIS_LIM, "A",
+         "pack discharge current available now"),
     Slot("max_charge_current_a", "y", ix.Y_ICHG_LIM, "A", "pack charge current accepted now"),
     Slot("pack_power_demand_w", "y", ix.Y_P_PACK, "W", "power asked of the pack by the converter"),
     Slot("converter_loss_w", "y", ix.Y_P_CONV, "W", "converter loss"),
@@ -107,7 +108,8 @@ def unit_of(key: str) -> str | None:
 
 @dataclass(frozen=True)
 class Param:
-    """One config value as an FMU parameter ``section.key``; ``kind`` real/integer/boolean/string."""
+    """One config value as the FMU parameter ``section.key``; ``kind``: real, integer,
+    boolean or string."""
 
     name: str
     section: str
