@@ -53,8 +53,8 @@ def subparsers() -> dict[str, argparse.ArgumentParser]:
 
 def test_subcommands_in_a_sensible_order():
     assert list(subparsers()) == ["demo", "simulate", "run", "ecu", "check-config", "config",
-                                  "mapping", "report", "jitter", "sweep", "install-systemd",
-                                  "vcan-run", "completion"]
+                                  "mapping", "report", "jitter", "sweep", "fmu",
+                                  "install-systemd", "vcan-run", "completion"]
 
 
 @pytest.mark.parametrize("command", list(SUBCOMMANDS))

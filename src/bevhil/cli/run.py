@@ -218,6 +218,7 @@ def run(args) -> int:
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT,
                                                     signal.SIGHUP)}
     bus = None
+    plant = None
     extra: dict = {}
     try:
         # Build everything (mapping, DBC, tables) before opening the bus: errors come early.
@@ -232,7 +233,15 @@ def run(args) -> int:
         if notifier.enabled:
             _startup(f"DBC checked against the mapping: {dbc_path}")
         plant = None
-        if args.scenario:
+        fmu = cfg.plant.fmu is not None  # an FMU plant steps from Python: python-can path
+        if fmu:
+            from bevhil.fmi.plant import open_fmu_plant
+            from bevhil.sim.scenarios import get_scenario
+
+            road = (get_scenario(args.scenario, args.grade_index or cfg.terrain.grade_index)
+                    if args.scenario else None)
+            plant = open_fmu_plant(cfg, 1.0 / rate, road)
+        elif args.scenario:
             from bevhil.plant.plant import Plant
             from bevhil.sim.scenarios import get_scenario
 
@@ -247,7 +256,7 @@ def run(args) -> int:
 
         def open_one(s, name):
             fd = bool(mapping.buses[name].get("fd", tables.bus_has_fd(name)))
-            if s.interface == "socketcan" and not args.python_can:
+            if s.interface == "socketcan" and not args.python_can and not fmu:
                 from bevhil.rt.rawio import RawSocket
 
                 return RawSocket.open_can(s.channel, tables.rx_filters(name), fd)
@@ -265,7 +274,9 @@ def run(args) -> int:
         loop = HilLoop(cfg, bus, mapping=mapping, plant=plant, buses=extra, recorder=recorder,
                        notifier=notifier, realtime=req, rate_hz=rate, duration_s=args.duration,
                        meta={"bus_settings": settings.to_dict(), "dbc": str(dbc_path),
-                             "argv": sys.argv})
+                             "argv": sys.argv,
+                             "plant": {"fmu": str(plant.path) if fmu else None,
+                                       "stepped_from_python": loop_external(plant)}})
         loop_box.append(loop)
         if stop_evt.is_set():
             loop.request_stop("signal before start")
@@ -291,6 +302,8 @@ def run(args) -> int:
             bus.shutdown()
         for b in extra.values():
             b.shutdown()
+        if plant is not None and hasattr(plant, "close"):
+            plant.close()  # an FMU plant's instance
         notifier.close()
         if run_dir is not None and (recorder is None or not recorder.started):
             from bevhil.rundir import release_if_unused
@@ -310,6 +323,11 @@ def run(args) -> int:
     if run_dir is not None:
         _say(f"run directory: {run_dir}")
     return 0
+
+
+def loop_external(plant) -> bool:
+    """True for a plant the loop steps from Python (an FMU plant, bevhil.node.phases)."""
+    return bool(getattr(plant, "external", False))
 
 
 def _say(line: str) -> None:
