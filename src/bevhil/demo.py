@@ -62,16 +62,26 @@ def _read_trace(path: Path) -> dict[str, np.ndarray]:
     return {n: arr[:, i] for i, n in enumerate(head)}
 
 
+def _has_sys_nice() -> bool:
+    """CAP_SYS_NICE in this process's effective set (root in a container may lack it)."""
+    try:
+        for line in open("/proc/self/status"):
+            if line.startswith("CapEff:"):
+                return bool(int(line.split()[1], 16) >> 23 & 1)
+    except (OSError, ValueError):
+        pass
+    return False
+
+
 #: the demo's loop priority where it may have one and the config asks for none
 DEMO_FIFO_PRIORITY = 80
 
 
 def _demo_scheduling(cfg):
     """The config, with SCHED_FIFO :data:`DEMO_FIFO_PRIORITY` for the loop where this
-    process may have it (root, CAP_SYS_NICE shown by an RLIMIT_RTPRIO that allows it) and
+    process may have it (CAP_SYS_NICE, or an RLIMIT_RTPRIO that allows it) and
     the config leaves the loop on normal scheduling: the demo shows the loop as a bench
     runs it. Elsewhere the config as it is, without a warning."""
-    import os
     import resource
 
     from bevhil.config import with_overrides
@@ -79,7 +89,7 @@ def _demo_scheduling(cfg):
     if cfg.loop.sched_fifo_priority:
         return cfg
     soft = resource.getrlimit(resource.RLIMIT_RTPRIO)[0]
-    allowed = os.geteuid() == 0 or soft == resource.RLIM_INFINITY or soft >= DEMO_FIFO_PRIORITY
+    allowed = soft == resource.RLIM_INFINITY or soft >= DEMO_FIFO_PRIORITY or _has_sys_nice()
     if not allowed:
         return cfg
     return with_overrides(cfg, loop={"sched_fifo_priority": DEMO_FIFO_PRIORITY})

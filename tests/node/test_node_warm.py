@@ -13,14 +13,19 @@ def test_warm_caches_changes_nothing_and_the_next_cycle_is_the_same():
 
     a = HilLoop(Config(), can.Bus(interface="virtual", channel="warm-a"), duration_s=0.01)
     b = HilLoop(Config(), can.Bus(interface="virtual", channel="warm-b"), duration_s=0.01)
-    for lp in (a, b):
-        lp.node.s[:] = a.node.s
+    from bevhil.node import kernel as kn
+    from bevhil.plant import indices as ix
+
+    for lp in (a, b):  # a torque request: a step moves the state
+        lp.plant.buf[kn.OFF_U + ix.U_MODE] = ix.MODE_TORQUE
+        lp.plant.buf[kn.OFF_U + ix.U_TORQUE] = 200.0
     before = [x.copy() for x in (a.node.s, a.node.n, a.plant.buf)]
     for _ in range(3):
         a.node.warm_caches()
     for x, y in zip(before, (a.node.s, a.node.n, a.plant.buf)):
         assert np.array_equal(x, y, equal_nan=True)
-    assert not np.array_equal(a.node._scratch, np.zeros_like(a.node._scratch))  # it did step
+    x = slice(kn.OFF_X, kn.OFF_X + ix.NX)
+    assert not np.array_equal(a.node._scratch[x], a.plant.buf[x])  # it did step, on the copy
     for lp in (a, b):
         lp.node.cycle(0, 0.0, 0, 0, 0.0, False)
     assert np.array_equal(a.plant.buf, b.plant.buf, equal_nan=True)

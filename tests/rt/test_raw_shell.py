@@ -6,6 +6,7 @@ the loop thread keeps the real-time scheduling, the shell does not."""
 from __future__ import annotations
 
 import os
+import signal
 import socket
 import threading
 import time
@@ -118,3 +119,44 @@ def test_request_stop_from_the_shell_ends_the_compiled_loop_within_a_cycle(pair)
     res = loop.run()
     assert time.monotonic() - t0 < 10.0
     assert res.stop_reason == "test stop" and 300 < res.cycles + res.skipped < 5000
+
+
+def test_sigterm_stops_the_compiled_loop_promptly(pair):
+    a, b = pair
+    loop = HilLoop(Config(), rawio.RawSocket.from_socket(a, "pair0"), duration_s=30.0,
+                   realtime=RealtimeRequest(freeze_gc=False))
+    loop.prepare()
+    old = signal.signal(signal.SIGTERM, lambda *_: loop.request_stop("SIGTERM"))
+    try:
+        threading.Timer(0.5, os.kill, args=(os.getpid(), signal.SIGTERM)).start()
+        res = loop.run()
+    finally:
+        signal.signal(signal.SIGTERM, old)
+    assert res.stop_reason == "SIGTERM"
+    assert res.cycles + res.skipped < 2500  # stopped within ~2 s of the signal, not at 30 s
+
+
+def test_a_shell_that_fails_with_both_sets_full_ends_the_run(pair, monkeypatch):
+    a, b = pair
+    monkeypatch.setattr(rawio, "TIMING_RING", 32)
+    loop = HilLoop(Config(), rawio.RawSocket.from_socket(a, "pair0"), duration_s=30.0,
+                   realtime=RealtimeRequest(freeze_gc=False))
+
+    def fail(lp):  # stall until the loop waits for a free set, then fail
+        time.sleep(0.3)
+        raise RuntimeError("shell broke")
+
+    loop.on_cycle = fail
+    box = {}
+
+    def body():
+        try:
+            loop.run()
+        except RuntimeError as exc:
+            box["exc"] = exc
+
+    t = threading.Thread(target=body)
+    t.start()
+    t.join(60.0)
+    assert not t.is_alive(), "run() hung after the shell failed"
+    assert str(box.get("exc")) == "shell broke"

@@ -143,8 +143,11 @@ def test_send_errors_are_counted_and_never_stop_the_loop(pair):
     a.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4096)
     loop = HilLoop(Config(), rawio.RawSocket.from_socket(a, "pair0"), duration_s=1.0,
                    realtime=RealtimeRequest(freeze_gc=False))
+    loop.shell_cpu = []
     res = loop.run()
     assert res.cycles + res.skipped >= 999  # every deadline of the second, run or dropped
+    # a send error every cycle still hands a ring set to the shell every ~10 cycles
+    assert len(loop.shell_cpu) >= res.cycles // loop.raw_chunk - 2
     assert res.tx_errors > 0 and res.tx_errors == res.tx_errors_by_errno.get("EAGAIN", 0)
     assert res.tx_frames + res.tx_errors == sum(
         1000 // e for e in (10, 10, 20, 100, 100)) or res.skipped > 0

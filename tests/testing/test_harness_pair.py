@@ -3,11 +3,10 @@ AF_UNIX pair, its test and client buses python-can virtual buses bridged to the 
 
 from __future__ import annotations
 
-import os
 import time
 
 from bevhil.config import Config
-from bevhil.demo import DEMO_FIFO_PRIORITY, _demo_scheduling
+from bevhil.demo import DEMO_FIFO_PRIORITY, _demo_scheduling, _has_sys_nice
 from bevhil.testing.harness import PlantHarness
 
 
@@ -28,11 +27,12 @@ def test_pair_harness_runs_the_raw_path_and_bridges_every_client():
         res = h.stop()
     assert {0x200, 0x210} <= got
     assert res.command_reasons["OK"] >= 50 and res.final_state == "RUNNING"
+    assert res.bus_faults == 0 and res.tx_errors == 0
 
 
 def test_the_demo_asks_for_fifo_only_where_it_may():
     cfg = _demo_scheduling(Config())
-    want = DEMO_FIFO_PRIORITY if os.geteuid() == 0 else None
+    want = DEMO_FIFO_PRIORITY if _has_sys_nice() else None
     if want is not None:
         assert cfg.loop.sched_fifo_priority == want
     from bevhil.config import with_overrides

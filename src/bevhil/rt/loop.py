@@ -190,9 +190,10 @@ class HilLoop:
     ``recorder`` (a :class:`bevhil.rt.recorder.Recorder`, or None for no recording),
     ``notifier`` (default disabled), ``realtime`` (:class:`RealtimeRequest`; default from
     ``cfg.loop``), ``rate_hz`` (overrides ``loop.rate_hz``), ``duration_s`` (None: until
-    :meth:`request_stop`), ``on_cycle`` (called as ``on_cycle(loop)`` at the end of each
-    cycle's work, before its compute time is measured: tests use it to advance a manual
-    clock or to inject frames), ``meta`` (extra entries for meta.json), ``reopen`` (a
+    :meth:`request_stop`), ``on_cycle`` (called as ``on_cycle(loop)``: on the python-can
+    path at the end of each cycle's work, before its compute time is measured (tests use
+    it to advance a manual clock or to inject frames); on the raw path once per drained ring
+    set (~10 ms), on the shell thread while the loop runs on), ``meta`` (extra entries for meta.json), ``reopen`` (a
     zero-argument callable that opens the bus again after a bus fault; default
     :func:`bevhil.canio.bus.reopener` of ``bus``, None for a bus ``open_bus`` did not open:
     then the loop waits for the same bus to work again).
@@ -324,7 +325,7 @@ class HilLoop:
             self._hdrs[0] = new.hdr_addr
 
     def _loss_text(self) -> str:
-        return (f" at t = {self.plant.t:.3f} s: the plant keeps integrating, safe state after "
+        return (f" at t = {self.node.s[kn.S_T]:.3f} s: the plant keeps integrating, safe state after "
                 f"the command timeout ({self.monitor.timeout_s:g} s)")
 
     @property
@@ -396,6 +397,7 @@ class HilLoop:
         """Init, then cycles until the duration is over or a stop is requested."""
         self.prepare()
         res = self.result
+        self._caller_cpus = os.sched_getaffinity(0)  # before the loop's pinning
         self.rt = apply_realtime(self.realtime_request)
         res.realtime = self.rt.to_dict()
         rec = self.recorder
@@ -464,6 +466,7 @@ class HilLoop:
         self.plant.nonfinite_steps = res.nonfinite_steps
         res.sim_time_lost_s = float(node.s[kn.S_LOST_T])
         res.final_state = self.state.name
+        self.plant.t = float(node.s[kn.S_T])
         res.sim_time_s = self.plant.t
         res.tx_frames = self._tx_sent
         self.link.finish(self.clock.now())
@@ -637,24 +640,36 @@ class HilLoop:
         self._rt_wake = threading.Event()
         thread = threading.Thread(target=self._raw_loop_body, name="bevhil-loop", daemon=True)
         thread.start()
-        if rec is not None:
-            rec.watch_thread(thread.ident)
         self.result.realtime["loop_thread"] = thread.native_id
         self._shell_scheduling()
+        clean = False
         try:
             poll = min(0.005, max(0.0005, 0.5 * self.raw_chunk * self.period))
             while not self._rt_done:
                 self._rt_wake.wait(poll)
                 self._rt_wake.clear()
                 self._raw_drain_ready()
+            clean = True
         finally:
             ctl[rawio.C_STOP] = 1
-            thread.join()
+            while thread.is_alive():  # a second Ctrl-C must not leave it running
+                try:
+                    thread.join()
+                except KeyboardInterrupt:
+                    continue
+            if self._rt_exc is None:
+                # what the loop filled last, all rows; also after a Ctrl-C in the shell
+                try:
+                    self._raw_drain_ready()
+                    if rawio.hand_over(ctl, self._hand, self._rings[3], True):
+                        self._raw_drain_ready()
+                except Exception as exc:
+                    if clean:
+                        raise
+                    log.error("loop shell: the last ring sets were not drained: %s: %s",
+                              type(exc).__name__, exc)
         if self._rt_exc is not None:
             raise self._rt_exc
-        self._raw_drain_ready()
-        if rawio.hand_over(ctl, self._hand, self._rings[3], True):  # the last set, all rows
-            self._raw_drain_ready()
 
     def _shell_scheduling(self) -> None:
         """The shell thread (this one) leaves SCHED_FIFO and the loop's CPUs to the loop."""
@@ -667,10 +682,8 @@ class HilLoop:
             except OSError as exc:  # pragma: no cover - lowering is always allowed
                 log.warning("loop shell: normal scheduling: %s", exc)
         if self.realtime_request.cpus:
-            try:
-                others = set(os.sched_getaffinity(0)) - set(rt.cpus)
-                if not others:
-                    others = set(range(os.cpu_count() or 1)) - set(rt.cpus)
+            try:  # of the CPUs the process was given (before the loop's pinning)
+                others = set(self._caller_cpus) - set(rt.cpus)
                 if others:
                     os.sched_setaffinity(0, others)
                     self.result.realtime["shell_cpus"] = sorted(others)
@@ -678,6 +691,8 @@ class HilLoop:
                 log.debug("loop shell: CPU affinity: %s", exc)
 
     def _raw_loop_body(self) -> None:
+        if self.recorder is not None:  # the loop thread's log lines are run events too
+            self.recorder.watch_thread(threading.get_ident())
         try:
             self._raw_loop()
         except BaseException as exc:  # pragma: no cover - reported by run()
@@ -697,14 +712,18 @@ class HilLoop:
                 if not res.stop_reason:
                     res.stop_reason = "duration"
                 return
-            if code == rawio.EXIT_STOP or self._stop:
+            if code == rawio.EXIT_STOP:
                 return
             if code == rawio.EXIT_RING:  # both sets full: the shell was late
                 self._rt_wake.set()
                 while not rawio.hand_over(ctl, self._hand, self._rings[3], False):
+                    if ctl[rawio.C_STOP] or self._stop:  # the shell stopped, or failed
+                        return
                     time.sleep(0.0005)
                 continue
-            self._raw_exit(code)
+            self._raw_exit(code)  # also when a stop is pending: its errors and events count
+            if self._stop:
+                return
             ctl[rawio.C_EACH] = 1 if self.link.lost else 0
 
     def _raw_exit(self, code: int) -> None:
@@ -728,7 +747,7 @@ class HilLoop:
 
     def _raw_drain_ready(self) -> None:
         hand = self._hand
-        while hand[self._drain_si, rawio.H_SEQ] == self._drain_seq:
+        while rawio.seq_ready(hand, self._drain_si, self._drain_seq):
             si = self._drain_si
             if self.shell_cpu is not None:
                 c0 = time.thread_time()
@@ -736,7 +755,7 @@ class HilLoop:
                 self.shell_cpu.append(time.thread_time() - c0)
             else:
                 self._raw_drain(si)
-            hand[si, rawio.H_SEQ] = 0  # the loop may fill it again
+            rawio.release_set(hand, si)  # the loop may fill it again
             self._drain_si = 1 - si
             self._drain_seq += 1
 
@@ -830,10 +849,11 @@ class HilLoop:
                      self.cfg.loop.recover_count)
         if ev & kn.EV_NONFINITE:
             log.error("plant step at t = %.6f s was non-finite and rolled back: Fault (zero "
-                      "torque); PlantControl Reset leaves it", self.plant.t)
+                      "torque); PlantControl Reset leaves it", self.node.s[kn.S_T])
         if ev & kn.EV_CONTROL:
             action = int(node.s[kn.S_LAST_ACTION])
-            log.info("PlantControl %s applied at t = %.3f s", ControlCommand(action).name, self.plant.t)
+            log.info("PlantControl %s applied at t = %.3f s", ControlCommand(action).name,
+                     self.node.s[kn.S_T])
 
     @property
     def _wheel(self) -> float:

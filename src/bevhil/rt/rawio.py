@@ -108,10 +108,13 @@ T_CPU = 9
 # control / status words (int64 ctl[...])
 (C_STOP, C_K, C_NEXT, C_CYCLES, C_OVERRUNS, C_SKIPPED, C_FRAMES, C_TIMING, C_TRACE,
  C_EXIT, C_ERRNO, C_ERRBUS, C_RXFRAMES, C_TXFRAMES, C_LIMIT_HITS, C_END_K, C_TRACE_K,
- C_TRACE_EVERY, C_POLICY_SKIP, C_TXERR, C_SET, C_SEQ, C_EACH, C_TXSCAN, C_WARM) = range(25)
-NCTL = 25
+ C_TRACE_EVERY, C_POLICY_SKIP, C_TXERR, C_SET, C_SEQ, C_EACH, C_TXSCAN, C_WARM,
+ C_DONE) = range(26)
+NCTL = 26
 EXIT_CHUNK, EXIT_STOP, EXIT_END, EXIT_RXERR, EXIT_TXERR, EXIT_EVENT, EXIT_RING = range(7)
 TRACE_RING = 512
+# the pre-deadline warm-up runs only with at least this much of the spin left (s)
+WARM_MIN_S = 2e-5
 # the two ring sets: while the loop fills one, the shell drains the other (hand[set, H_*]:
 # H_SEQ 0 = free, else the hand-over's sequence number; the rest is what the set holds and
 # the loop's counters when it was handed over)
@@ -205,6 +208,18 @@ def set_free(hand, si):
 
 
 @njit(nogil=True)
+def seq_ready(hand, si, seq):
+    """Whether set *si* holds hand-over *seq* (acquire: its contents are then visible)."""
+    return _load_acquire_i64(np.uint64(hand.ctypes.data + (si * NH + H_SEQ) * 8)) == seq
+
+
+@njit(nogil=True)
+def release_set(hand, si):
+    """The shell is done with set *si* (release: its reads come before the loop's writes)."""
+    _store_release_i64(np.uint64(hand.ctypes.data + (si * NH + H_SEQ) * 8), np.int64(0))
+
+
+@njit(nogil=True)
 def hand_over(ctl, hand, timing2, final):
     """Hand the set being filled (``ctl[C_SET]``) to the shell and go on in the other one;
     False (nothing changed) while the other set is not drained yet.
@@ -236,6 +251,7 @@ def hand_over(ctl, hand, timing2, final):
     ctl[C_FRAMES] = 0
     ctl[C_TRACE] = 0
     ctl[C_TXSCAN] = 0
+    ctl[C_DONE] = 0
     ctl[C_SEQ] += 1
     _store_release_i64(np.uint64(hand.ctypes.data + (cur * NH + H_SEQ) * 8), ctl[C_SEQ])
     ctl[C_SET] = other
@@ -271,7 +287,6 @@ def raw_run(node_args, fds, nfds, hdr_addr, rxbuf, ctl_buf, txbuf, t0, period, s
     ntm = timing.shape[0]
     ntr = trace.shape[0]
     skip_policy = ctl[C_POLICY_SKIP] != 0
-    done = 0
     while True:
         if ctl[C_STOP] != 0:
             return EXIT_STOP
@@ -279,17 +294,18 @@ def raw_run(node_args, fds, nfds, hdr_addr, rxbuf, ctl_buf, txbuf, t0, period, s
         if k >= ctl[C_END_K]:
             return EXIT_END
         full = ctl[C_FRAMES] + max_rx + 256 > nf or ctl[C_TIMING] + 2 > ntm or ctl[C_TRACE] + 2 > ntr
-        if done >= chunk or full:
+        # cycles in this set so far: ctl[C_DONE] (kept across returns: a bus error every
+        # cycle must not keep the set from being handed over)
+        if ctl[C_DONE] >= chunk or full:
             if ctl[C_EACH] != 0 and not full:
                 return EXIT_CHUNK
             if hand_over(ctl, hand, timing2, False):
                 cur = ctl[C_SET]
                 frames, fdata, fts, timing, trace = (frames2[cur], fdata2[cur], fts2[cur],
                                                      timing2[cur], trace2[cur])
-                done = 0
             elif full:
                 return EXIT_RING
-        done += 1
+        ctl[C_DONE] += 1
         # ---- wait for the deadline (absolute; bevhil.rt.schedule's rules) ----
         due = t0 + k * period
         now = _now(ts)
@@ -315,7 +331,7 @@ def raw_run(node_args, fds, nfds, hdr_addr, rxbuf, ctl_buf, txbuf, t0, period, s
                 ts[1] = np.int64((wake_at - sec) * 1e9)
                 while c_clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, ts.ctypes.data, 0) == EINTR:
                     pass
-                if ctl[C_WARM] != 0:
+                if ctl[C_WARM] != 0 and due - _now(ts) > WARM_MIN_S:  # not on a late wake
                     kn.warm(s, par, buf, scratch)
             now = _now(ts)
             while now < due:

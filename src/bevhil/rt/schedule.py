@@ -117,7 +117,7 @@ class Scheduler:
             wake_at = due - self.spin_s
             if now < wake_at:
                 clock.sleep_until(wake_at)
-                if self.warm is not None:
+                if self.warm is not None and due - clock.now() > 5e-5:  # not on a late wake
                     self.warm()
             now = clock.spin_until(due)
         self.k = k

@@ -15,6 +15,7 @@ from __future__ import annotations
 import csv
 import itertools
 import logging
+import socket
 import tempfile
 import threading
 import time
@@ -50,6 +51,29 @@ _RAD_S_PER_RPM = 2.0 * math.pi / 60.0
 
 class HarnessError(BevhilError):
     """The harness's plant did not start, stopped with an error, or a wait timed out."""
+
+
+def _big_send_buffer(sock, size: int) -> None:
+    """SO_SNDBUFFORCE (root) or SO_SNDBUF up to the system's limit."""
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, 32, size)  # SO_SNDBUFFORCE
+    except OSError:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, size)
+
+
+class _Forward(can.Listener):
+    """A bridge direction: each frame to *bus*, never blocking longer than 50 ms (a side
+    that stopped reading); frames that cannot go are counted in :attr:`dropped`."""
+
+    def __init__(self, bus):
+        self.bus = bus
+        self.dropped = 0
+
+    def on_message_received(self, msg: can.Message) -> None:
+        try:
+            self.bus.send(msg, timeout=0.05)
+        except can.CanError:
+            self.dropped += 1
 
 
 class PlantHarness:
@@ -194,12 +218,14 @@ class PlantHarness:
         the virtual channel: frames the plant sends reach every client bus, and what a
         client sends reaches the plant."""
         a, b = socket_pair()
+        for sock in (a, b):  # seconds of frames queued, not 278 records, if a side lags
+            _big_send_buffer(sock, 1 << 22)
         name = self.settings.channel
         peer = SeqpacketBus(b, name)
         tap = can.Bus(interface="virtual", channel=name)
         self._bridge_buses = [peer, tap]
-        self._bridge = [can.Notifier(peer, [tap.send], timeout=0.05),
-                        can.Notifier(tap, [peer.send], timeout=0.05)]
+        self._bridge = [can.Notifier(peer, [_Forward(tap)], timeout=0.05),
+                        can.Notifier(tap, [_Forward(peer)], timeout=0.05)]
         return RawSocket.from_socket(a, name)
 
     def open_client_bus(self) -> can.BusABC:
