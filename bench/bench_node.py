@@ -358,7 +358,7 @@ def run_raw(tag, rate, seconds, prio, cpu, flood, two_bus, workdir: Path, spin_s
 
 
 def run_pycan(tag, rate, seconds, prio, cpu, flood, workdir: Path, spin_s=None,
-              warm=True) -> dict:
+              warm=False) -> dict:
     loop_cfg = {"rate_hz": rate}
     if spin_s is not None:
         loop_cfg["spin_s"] = spin_s
@@ -372,8 +372,8 @@ def run_pycan(tag, rate, seconds, prio, cpu, flood, workdir: Path, spin_s=None,
     rec = Recorder(run_dir, can_log="can.blf", period_s=1.0 / rate)
     loop = HilLoop(cfg, bus, codec=codec, recorder=rec, duration_s=seconds,
                    realtime=_realtime(prio, cpu))
-    if not warm:
-        loop.sched.warm = None  # no dry plant step in the spin window
+    if warm:
+        loop.sched.warm = loop.node.warm_caches  # a dry plant step in the spin window
     loop.cycle_cpu = []
     loop.prepare()
     ecu.start()
@@ -759,8 +759,7 @@ def main() -> None:
         phase(run_raw, "raw 1k two-bus (20 msg)", 1000.0, s, prio, cpu, 0.0, True, wd, spin,
               target=40.0)
         phase(run_pycan, "python-can 1k", 1000.0, s, prio, cpu, 0.0, wd, target=100.0)
-        phase(run_pycan, "python-can 1k, no warm-up", 1000.0, s, prio, cpu, 0.0, wd, None,
-              False)
+        phase(run_pycan, "python-can 1k, warm-up", 1000.0, s, prio, cpu, 0.0, wd, None, True)
         if args.spin_pycan is not None:
             phase(run_pycan, f"python-can 1k spin {args.spin_pycan * 1e3:g} ms", 1000.0, s,
                   prio, cpu, 0.0, wd, args.spin_pycan, target=100.0)
@@ -812,7 +811,8 @@ def main() -> None:
             print(f"bevhil demo ({label}): {dm['error']}")
             continue
         b = dm.get("battery", {})
-        print(f"bevhil demo ({label}; 30 s, python-can virtual, {dm['scheduler']}): overruns "
+        how = "python-can virtual" if label == args.old_rev else "in-process pair, raw path"
+        print(f"bevhil demo ({label}; 30 s, {how}, {dm['scheduler']}): overruns "
               f"{dm['overruns']} of {dm['deadlines']} deadlines "
               f"({100.0 * dm['overruns'] / max(1, dm['deadlines']):.3f} %), skipped "
               f"{dm['skipped']}; compute p99 {dm.get('compute_p99_us', math.nan):.0f} us; "

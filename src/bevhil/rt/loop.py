@@ -250,8 +250,9 @@ class HilLoop:
         self.monitor = _MonitorView(self.node, float(self.node.par[kn.P_TIMEOUT]))
         self._node_cycle = ExternalPlantCycle(self.node) if self.external else self.node.cycle
         self.sched = Scheduler(self.clock, self.period, lp.spin_s, lp.overrun_policy)
-        if lp.spin_s > 0.0:  # a dry plant step in the spin window: warm caches at the deadline
-            self.sched.warm = self.node.warm_caches
+        # Scheduler.warm (a dry plant step in the spin window) stays off on the python-can
+        # path: its cold start is Python's own state, and the A/B in bench/bench_node.py
+        # showed no gain for ~5,000 more instructions a cycle (docs/performance.md)
         self.max_rx = self.node.max_rx
         cmd = self.mapping.command
         self.cmd_id = cmd.frame_id
