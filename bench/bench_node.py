@@ -54,7 +54,7 @@ typical jitter, without the machine's rare multi-millisecond stalls).
 
 Usage: ``.venv/bin/python bench/bench_node.py [--seconds 20] [--fifo 80] [--cpu 1]
 [--flood 5000] [--spin-1k S] [--spin-10k S] [--spin-pycan S] [--skip-callgrind] [--skip-demo] [--skip-10k]
-[--skip-old]`` (``--fifo 0`` for normal scheduling;
+[--skip-old] [--ab-warm N]`` (``--fifo 0`` for normal scheduling;
 the default is 80 as root, else 0). Numbers go into docs/performance.md by hand.
 """
 
@@ -355,6 +355,25 @@ def run_raw(tag, rate, seconds, prio, cpu, flood, two_bus, workdir: Path, spin_s
                          {"shell_cpu": np.array(loop.shell_cpu) * 1e6,
                           "chunk": loop.raw_chunk, "flood_sent": peer_res["flood"],
                           "commands": peer_res["commands"], "spin_s": spin_s})
+
+
+def ab_warm(n: int, seconds: float, prio: int, cpu, spin) -> None:
+    """The pre-deadline warm-up, A/B: *n* pairs of raw 1 kHz phases, on then off, so both
+    see the same machine; prints each phase's cycle CPU p50/p99 and the medians."""
+    spin = Config().loop.spin_s if spin is None else spin
+    p99 = {True: [], False: []}
+    with tempfile.TemporaryDirectory(prefix="bench-node-ab-") as tmp:
+        for r in range(n):
+            for warm in (True, False):
+                p = run_raw(f"ab {r} {'on' if warm else 'off'}", 1000.0, seconds, prio, cpu,
+                            0.0, False, Path(tmp), spin, warm)
+                c50, c99 = pct(p["cpu"], (50, 99))
+                p99[warm].append(c99)
+                print(f"pair {r}: warm-up {'on ' if warm else 'off'}: cycle CPU p50 {c50:.1f} "
+                      f"us, p99 {c99:.1f} us", flush=True)
+    for warm in (True, False):
+        print(f"warm-up {'on ' if warm else 'off'}: p99 median {np.median(p99[warm]):.1f} us "
+              f"({', '.join(f'{x:.1f}' for x in p99[warm])})")
 
 
 def run_pycan(tag, rate, seconds, prio, cpu, flood, workdir: Path, spin_s=None,
@@ -708,6 +727,9 @@ def main() -> None:
     ap.add_argument("--skip-10k", action="store_true")
     ap.add_argument("--skip-old", action="store_true",
                     help="no python-can phases and demo on the --old-rev code")
+    ap.add_argument("--ab-warm", type=int, default=0, metavar="N",
+                    help="only N interleaved pairs of raw 1 kHz phases, warm-up on and off "
+                         "(--seconds each), and their p50/p99")
     ap.add_argument("--role", choices=("raw-peer", "hilspy", "pycan"), help=argparse.SUPPRESS)
     ap.add_argument("--spec", help=argparse.SUPPRESS)
     ap.add_argument("--port", type=int, help=argparse.SUPPRESS)
@@ -729,6 +751,9 @@ def main() -> None:
           f"{args.fifo or 'off'}, CPU {args.cpu if args.cpu is not None else 'any'}; "
           f"flood {args.flood:g} frames/s; {time.strftime('%Y-%m-%d %H:%M:%S UTC', time.gmtime())}")
     sys.stdout.flush()
+    if args.ab_warm:
+        ab_warm(args.ab_warm, args.seconds, args.fifo, args.cpu, args.spin_1k)
+        return
     steal_start = steal_s()
     t_start = time.monotonic()
     s, prio, cpu = args.seconds, args.fifo, args.cpu
