@@ -27,10 +27,13 @@ sysdeps:
 # pytest exits 5 when it collects nothing: only for the vcan group is that a pass.
 # Where vcan cannot be brought up at all (vcan-run exits 125 and says why), the vcan group
 # is skipped with that reason on a developer's machine and fails under CI=true; the systemd
-# group does the same by itself (not root, no debootstrap, the archive unreachable).
+# group does the same by itself (not root, no debootstrap, the archive unreachable). Its
+# guest root (debootstrap, cached) is built in the background while the vcan group runs.
 test: $(STAMP) sysdeps
 	$(PY) -m pytest -m "not vcan and not systemd"
-	@rc=0; scripts/vcan-run -- $(PY) -m pytest -m vcan || rc=$$?; \
+	@$(PY) -m bevhil.vcan.sdroot . > .systemd-root-prebuild.log 2>&1 & pre=$$!; \
+	rc=0; scripts/vcan-run -- $(PY) -m pytest -m vcan || rc=$$?; \
+	wait $$pre || echo "make test: systemd root prebuild failed (.systemd-root-prebuild.log)"; \
 	if [ $$rc -eq 5 ]; then rc=0; fi; \
 	if [ $$rc -eq 125 ] && [ "$${CI:-}" != "true" ]; then \
 	    echo "make test: vcan group SKIPPED: vcan0 cannot be brought up here (see above)"; rc=0; fi; \

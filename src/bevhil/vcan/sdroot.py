@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import fcntl
 import hashlib
 import json
 import logging
@@ -195,13 +196,25 @@ def copy_modules(modules: Path, releases: Sequence[str], root: Path) -> None:
 
 
 def build(spec: RootSpec, cache: Path | None = None, python: str = sys.executable) -> Path:
-    """Build the root for *spec* into the cache (or return the cached one)."""
+    """Build the root for *spec* into the cache (or return the cached one). A second caller
+    for the same inputs (``make test``'s prebuild beside the test group) waits for the
+    first one's build instead of running its own."""
     reason = unavailable_reason()
     if reason:
         raise SystemdRootError(reason)
     cache = cache or default_cache()
     found = cached_root(spec, cache)
     if found:
+        return found
+    cache.mkdir(parents=True, exist_ok=True)
+    with open(cache / f".lock-{spec.digest()}", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        return _build_locked(spec, cache, python)
+
+
+def _build_locked(spec: RootSpec, cache: Path, python: str) -> Path:
+    found = cached_root(spec, cache)
+    if found:  # built by the caller we waited for
         return found
     final = cache / spec.digest()
     work = cache / f".build-{spec.digest()}-{os.getpid()}"
@@ -258,3 +271,28 @@ def build(spec: RootSpec, cache: Path | None = None, python: str = sys.executabl
         shutil.rmtree(wheels, ignore_errors=True)
     log.info("systemd guest root built in %.0f s: %s", time.monotonic() - t0, final)
     return final
+
+
+def prebuild(checkout: Path) -> int:
+    """Build the root for *checkout* with the provisioned kernel's modules, if the systemd
+    group can run here at all (else nothing: the group itself says why). ``make test``
+    runs it in the background during the vcan group, so the group does not wait for
+    debootstrap."""
+    from bevhil.vcan import harness, provision
+
+    if unavailable_reason():
+        return 0
+    try:
+        kernel = harness.find_linux_uml()
+        spec = RootSpec(checkout=checkout, modules=provision.modules_dir_for(kernel))
+        if cached_root(spec) is None:
+            build(spec)
+    except (BevhilError, OSError) as exc:  # the group reports it again, with the reason
+        log.warning("systemd guest root prebuild: %s", exc)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":  # python -m bevhil.vcan.sdroot CHECKOUT
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    sys.exit(prebuild(Path(sys.argv[1] if len(sys.argv) > 1 else ".").resolve()))
