@@ -88,8 +88,11 @@ def _overlay(root: Path, base: Path) -> tuple[Path, Path]:
     return upper, merged
 
 
-def write_job_files(upper: Path, command: Sequence[str], tmpfs: Sequence[str] = ()) -> Path:
-    """Put the job unit, its script, its wants link and an fstab of *tmpfs* into *upper*."""
+def write_job_files(upper: Path, command: Sequence[str], tmpfs: Sequence[str] = (),
+                    rebinds: Sequence[tuple[str, str]] = ()) -> Path:
+    """Put the job unit, its script, its wants link and an fstab of *tmpfs* into *upper*;
+    *rebinds* are (guest source, guest target) read-only binds mounted after the tmpfs
+    (systemd orders a mount after the one its path is under)."""
     job = upper / GUEST_JOB.lstrip("/")
     job.mkdir(parents=True, exist_ok=True)
     system = upper / "etc" / "systemd" / "system"
@@ -99,15 +102,16 @@ def write_job_files(upper: Path, command: Sequence[str], tmpfs: Sequence[str] = 
                                 f"2> {GUEST_JOB}/stderr\n")
     (system / "multi-user.target.wants" / JOB_UNIT).symlink_to(f"../{JOB_UNIT}")
     (upper / "etc" / "hostname").write_text("bench\n")
-    (upper / "etc" / "fstab").write_text("".join(f"tmpfs {d} tmpfs mode=0755 0 0\n"
-                                                 for d in tmpfs))
+    (upper / "etc" / "fstab").write_text(
+        "".join(f"tmpfs {d} tmpfs mode=0755 0 0\n" for d in tmpfs)
+        + "".join(f"{src} {dst} none bind,ro 0 0\n" for src, dst in rebinds))
     for d in tmpfs:
         (upper / d.lstrip("/")).mkdir(parents=True, exist_ok=True)
     return job
 
 
-def _bind_read_only(source: Path, merged: Path) -> Path:
-    target = merged / source.relative_to("/")
+def _bind_read_only(source: Path, merged: Path, at: Path | None = None) -> Path:
+    target = merged / (at or source).relative_to("/")
     target.mkdir(parents=True, exist_ok=True)
     for argv in (["mount", "--bind", str(source), str(target)],
                  ["mount", "-o", "remount,bind,ro", str(target)]):
@@ -150,10 +154,18 @@ def boot(root: Path, command: Sequence[str], *, mounts: Sequence[Path] = (),
     base = Path(base) if base else Path(tempfile.mkdtemp(prefix="bevhil-sd-"))
     upper, merged = _overlay(root, base)
     binds: list[Path] = []
+    rebinds: list[tuple[str, str]] = []
     try:
         for m in mounts:
-            binds.append(_bind_read_only(Path(m).resolve(), merged))
-        job = write_job_files(upper, command, tmpfs)
+            m = Path(m).resolve()
+            binds.append(_bind_read_only(m, merged))
+            if any(m.is_relative_to(d) for d in tmpfs):
+                # a checkout under /tmp: the guest's tmpfs on /tmp hides it, so it is bound
+                # a second time outside and again onto its own path after the tmpfs
+                alias = Path("/opt/bevhil-binds") / str(len(rebinds))
+                binds.append(_bind_read_only(m, merged, alias))
+                rebinds.append((str(alias), str(m)))
+        job = write_job_files(upper, command, tmpfs, rebinds)
         if prepare is not None:
             prepare(job)
         console = base / "console.log"
