@@ -96,11 +96,20 @@ def main(job: Path) -> int:
                   or os.path.exists("/sys/kernel/debug/sched")}
 
     # 1. The README's bench section: install-systemd into the booted system.
+    checkout = Path(__file__).resolve().parents[2]
+    if any(checkout.is_relative_to(p) for p in ("/tmp", "/var/tmp", "/home", "/root")):
+        # The test's own set-up, not the bench's: bevhil is installed editable from this
+        # checkout, which PrivateTmp=/ProtectHome= would hide from the unit (a bench
+        # installs it from a wheel into /opt). systemd mounts deeper binds after those.
+        d = Path(f"/etc/systemd/system/{UNIT}.d")
+        d.mkdir(parents=True, exist_ok=True)
+        (d / "checkout.conf").write_text(f"[Service]\nBindReadOnlyPaths={checkout}\n")
+        r["checkout_dropin"] = f"BindReadOnlyPaths={checkout}"
     if (os.cpu_count() or 1) < 2:
         # docs/deployment.md: "override the setting per bench in a drop-in". A
         # uniprocessor guest has no CPU 1. (install-systemd's daemon-reload reads it.)
         d = Path(f"/etc/systemd/system/{UNIT}.d")
-        d.mkdir(parents=True)
+        d.mkdir(parents=True, exist_ok=True)
         (d / "cpu.conf").write_text("[Service]\nCPUAffinity=0\n")
         r["cpu_dropin"] = "CPUAffinity=0"
     r["install"] = sh(f"{VENV}/bin/bevhil", "install-systemd", "--venv", VENV,
