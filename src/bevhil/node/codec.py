@@ -9,6 +9,7 @@ outputs are named as in :mod:`bevhil.node.quantities`; enumerations by member na
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Mapping as MappingABC
 
 import numpy as np
@@ -23,7 +24,10 @@ __all__ = ["TableCodec"]
 
 
 class TableCodec:
-    """Encode/decode for the messages of *tables* (or of *mapping* at *period_s*)."""
+    """Encode/decode for the messages of *tables* (or of *mapping* at *period_s*).
+
+    Thread-safe: encode and check share scratch arrays, so they hold a lock (the harness
+    encodes commands on the test's thread while its listener decodes statuses)."""
 
     def __init__(self, tables: NodeTables | Mapping, period_s: float = 1e-3):
         if isinstance(tables, Mapping):
@@ -32,6 +36,7 @@ class TableCodec:
         self._ms = np.zeros((tables.n_messages, kn.MSC), dtype=np.int64)
         self._vals = np.zeros(max(len(q.OUTPUTS), len(q.INPUTS)))
         self._data = np.zeros(MAX_DATA, dtype=np.uint8)
+        self._lock = threading.Lock()
         self._by_key = {}
         for m in range(tables.n_messages):
             if tables.names[m]:
@@ -77,13 +82,15 @@ class TableCodec:
         the codec's own, advancing per call)."""
         m = self.index(name)
         rx = self.tables.msg[m, 0] in (0, 1)
-        vec = self._vector(q.INPUTS if rx else q.OUTPUTS, values)
-        if counter is not None:
-            self._ms[m, kn.MS_COUNTER] = int(counter)
-        data = self._data
         t = self.tables
-        kn.encode_message(t.msg, t.bind, t.bindf, t.enum, t.muxv, t.e2e, self._ms, m, vec, data)
-        return data[: t.msg[m, M_LEN]].tobytes()
+        with self._lock:
+            vec = self._vector(q.INPUTS if rx else q.OUTPUTS, values)
+            if counter is not None:
+                self._ms[m, kn.MS_COUNTER] = int(counter)
+            data = self._data
+            kn.encode_message(t.msg, t.bind, t.bindf, t.enum, t.muxv, t.e2e, self._ms, m, vec,
+                              data)
+            return data[: t.msg[m, M_LEN]].tobytes()
 
     def check(self, frame_id: int, data: bytes, *, extended: bool = False, fd: bool = False,
               rtr: bool = False) -> tuple[str, str, dict[str, float]]:
@@ -95,14 +102,16 @@ class TableCodec:
         t = self.tables
         rx = t.msg[m, 0] in (0, 1)
         names = list(q.INPUTS if rx else q.OUTPUTS)
-        buf = self._data
         n = min(len(data), MAX_DATA)
-        buf[:n] = np.frombuffer(bytes(data[:n]), dtype=np.uint8)
-        self._vals[:] = math.nan
         flags = (FL_FD if fd else 0) | (kn.FL_RTR if rtr else 0) | (FL_EXT if extended else 0)
-        reason, _ = kn.check_frame(t.msg, t.bind, t.bindf, t.enum, t.reserved, t.e2e, m, flags, n, buf,
-                                   self._vals, -1)
-        out = {names[i]: float(self._vals[i]) for i in range(len(names)) if not math.isnan(self._vals[i])}
+        with self._lock:
+            buf = self._data
+            buf[:n] = np.frombuffer(bytes(data[:n]), dtype=np.uint8)
+            vals = self._vals
+            vals[:] = math.nan
+            reason, _ = kn.check_frame(t.msg, t.bind, t.bindf, t.enum, t.reserved, t.e2e, m, flags,
+                                       n, buf, vals, -1)
+            out = {names[i]: float(vals[i]) for i in range(len(names)) if not math.isnan(vals[i])}
         return t.names[m], kn.REASON_NAMES[reason], out
 
     def decode(self, frame_id: int, data: bytes, *, extended: bool = False) -> dict[str, float]:
