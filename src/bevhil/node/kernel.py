@@ -521,20 +521,12 @@ def _faults_window(s, out):
 
 
 @njit(nogil=True)
-def node_cycle(msg, bind, bindf, enum, muxv, reserved, e2e_rows, par, s, n, ms, ring, vals, out,
-               buf, init, rx_meta, rx_data, nrx, now, k, skipped, late, overran,
-               tx_meta, tx_data):
-    """One cycle of the plant node. Returns the number of frames written to ``tx_*``.
-
-    *now* is the wake time (s, the clock the monitor runs on), *k* the deadline index,
-    *skipped* the deadlines the scheduler dropped before it (each steps the plant once
-    more, at most ``par[P_MAX_CATCHUP]``), *late* the wake lateness (s), *overran* 1 when
-    the previous cycle overran.
-    """
+def node_rx(msg, bind, bindf, enum, muxv, reserved, e2e_rows, par, s, n, ms, ring, vals, out,
+            buf, init, rx_meta, rx_data, nrx, now, overran):
+    """Phases 1 and 2 of :func:`~bevhil.node.kernel.node_cycle`: every received frame
+    checked and applied, the monitor at *now*, the plant's inputs ``u`` in *buf* set."""
     if overran:
         s[S_OVR_LATCH] = 1.0
-    # 1. received frames
-    nmsg = msg.shape[0]
     for i in range(nrx):
         flags = rx_meta[i, R_FLAGS]
         rx_meta[i, R_MSG] = -1
@@ -564,7 +556,6 @@ def node_cycle(msg, bind, bindf, enum, muxv, reserved, e2e_rows, par, s, n, ms, 
                                                n, flags, rx_meta[i, R_LEN], rx_data[i], vals, now,
                                                buf, init)
     n[N_RX] += nrx
-    # 2. the command the plant gets
     monitor_update(s, par, now)
     u = OFF_U
     if s[S_FAULT] != 0.0:
@@ -578,14 +569,14 @@ def node_cycle(msg, bind, bindf, enum, muxv, reserved, e2e_rows, par, s, n, ms, 
         if s[S_MON] == RUNNING:
             if s[S_ENGAGED] == 0.0:
                 s[S_ENGAGED] = 1.0
-                p_grade_by_dist = buf[OFF_P + ix.P_GRADE_BY_DIST]
-                if p_grade_by_dist < 0.5:  # a time-indexed terrain starts when the ECU engages
+                if buf[OFF_P + ix.P_GRADE_BY_DIST] < 0.5:
                     ngrade = int(par[P_NGRADE])
                     for i in range(ngrade):
                         buf[OFF_GX + i] = init[NX + i] + s[S_T]
                     _forget_terrain(buf)
             mode = s[S_CMD_MODE]
-            buf[u + ix.U_MODE] = ix.MODE_SPEED if mode == 2.0 else (ix.MODE_TORQUE if mode == 1.0 else ix.MODE_OFF)
+            buf[u + ix.U_MODE] = ix.MODE_SPEED if mode == 2.0 else (
+                ix.MODE_TORQUE if mode == 1.0 else ix.MODE_OFF)
             buf[u + ix.U_TORQUE] = s[S_CMD_TORQUE]
             buf[u + ix.U_SPEED] = s[S_CMD_SPEED]
             s[S_DESIRED] = s[S_CMD_SPEED] * par[P_WHEEL] if mode == 2.0 else math.nan
@@ -594,9 +585,72 @@ def node_cycle(msg, bind, bindf, enum, muxv, reserved, e2e_rows, par, s, n, ms, 
             buf[u + ix.U_TORQUE] = 0.0
             buf[u + ix.U_SPEED] = 0.0
             s[S_DESIRED] = math.nan
+
+
+@njit(nogil=True)
+def node_tx(msg, bind, bindf, enum, muxv, reserved, e2e_rows, par, s, n, ms, ring, vals, out,
+            buf, init, k, skipped, late, stepped, pos0, tx_meta, tx_data):
+    """After the plant stepped (*stepped*: it was not paused; *pos0*: the position before,
+    m): the odometer and battery-limit latch, the lateness window, and the tx messages due
+    on *k* or the deadlines dropped before it. Returns the frames written to ``tx_*``."""
+    if stepped:
+        s[S_ODO] += abs(buf[OFF_X + ix.X_POS] - pos0)
+        if int(buf[OFF_Y + ix.Y_FLAGS]) & ix.FLAG_BATTERY_ANY:
+            s[S_BATT_LATCH] = 1.0
+    w = ring.shape[0]
+    ri = int(s[S_RI])
+    ring[ri] = late
+    s[S_RI] = float((ri + 1) % w)
+    ntx = 0
+    filled = False
+    for m in range(msg.shape[0]):
+        if msg[m, M_ROLE] != ROLE_TX:
+            continue
+        every = msg[m, M_EVERY]
+        ph = msg[m, M_PHASE]
+        if (k - ph) // every == (k - skipped - 1 - ph) // every:
+            continue
+        if not filled:
+            late_max = ring[0]
+            for j in range(1, w):
+                if ring[j] > late_max:
+                    late_max = ring[j]
+            s[S_LATE_MAX] = late_max
+            fill_outputs(s, buf, ring, out)
+            filled = True
+        if msg[m, M_FAULTS] != 0:
+            _faults_window(s, out)
+        n[N_TX_CLAMPED] += encode_message(msg, bind, bindf, enum, muxv, e2e_rows, ms, m, out,
+                                          tx_data[ntx])
+        tx_meta[ntx, R_BUS] = msg[m, M_BUS]
+        tx_meta[ntx, R_ID] = msg[m, M_ID]
+        tx_meta[ntx, R_FLAGS] = msg[m, M_FLAGS]
+        tx_meta[ntx, R_LEN] = msg[m, M_LEN]
+        tx_meta[ntx, R_MSG] = m
+        ms[m, MS_SENT] += 1
+        ntx += 1
+    return ntx
+
+
+@njit(nogil=True)
+def node_cycle(msg, bind, bindf, enum, muxv, reserved, e2e_rows, par, s, n, ms, ring, vals, out,
+               buf, init, rx_meta, rx_data, nrx, now, k, skipped, late, overran,
+               tx_meta, tx_data):
+    """One cycle of the plant node. Returns the number of frames written to ``tx_*``.
+
+    *now* is the wake time (s, the clock the monitor runs on), *k* the deadline index,
+    *skipped* the deadlines the scheduler dropped before it (each steps the plant once
+    more, at most ``par[P_MAX_CATCHUP]``), *late* the wake lateness (s), *overran* 1 when
+    the previous cycle overran. Phases 1-2 (:func:`node_rx`), the built-in plant's steps,
+    phases 3-4 (:func:`node_tx`); a plant stepped from Python runs the same two phases
+    around its own step (:mod:`bevhil.node.phases`).
+    """
+    node_rx(msg, bind, bindf, enum, muxv, reserved, e2e_rows, par, s, n, ms, ring, vals, out,
+            buf, init, rx_meta, rx_data, nrx, now, overran)
     # 3. the plant: once, plus once per dropped deadline (bounded)
-    if s[S_PAUSED] == 0.0:
-        pos0 = buf[OFF_X + ix.X_POS]
+    stepped = s[S_PAUSED] == 0.0
+    pos0 = buf[OFF_X + ix.X_POS]
+    if stepped:
         steps = skipped
         if steps > par[P_MAX_CATCHUP]:
             s[S_LOST_T] += (steps - par[P_MAX_CATCHUP]) * par[P_PERIOD]
@@ -614,44 +668,8 @@ def node_cycle(msg, bind, bindf, enum, muxv, reserved, e2e_rows, par, s, n, ms, 
                 s[S_FAULT] = 1.0
                 s[S_STATE] = FAULT
                 break
-        s[S_ODO] += abs(buf[OFF_X + ix.X_POS] - pos0)
-        if int(buf[OFF_Y + ix.Y_FLAGS]) & ix.FLAG_BATTERY_ANY:
-            s[S_BATT_LATCH] = 1.0
-    w = ring.shape[0]
-    ri = int(s[S_RI])
-    ring[ri] = late
-    s[S_RI] = float((ri + 1) % w)
-    # 4. the tx messages due on k (or on the deadlines dropped before it)
-    ntx = 0
-    filled = False
-    for m in range(nmsg):
-        if msg[m, M_ROLE] != ROLE_TX:
-            continue
-        every = msg[m, M_EVERY]
-        ph = msg[m, M_PHASE]
-        # due on k, or on a deadline the scheduler dropped since the last cycle: sent now
-        # (late, once), so no status frame goes missing
-        if (k - ph) // every == (k - skipped - 1 - ph) // every:
-            continue
-        if not filled:
-            late_max = ring[0]
-            for j in range(1, w):
-                if ring[j] > late_max:
-                    late_max = ring[j]
-            s[S_LATE_MAX] = late_max
-            fill_outputs(s, buf, ring, out)
-            filled = True
-        if msg[m, M_FAULTS] != 0:
-            _faults_window(s, out)
-        n[N_TX_CLAMPED] += encode_message(msg, bind, bindf, enum, muxv, e2e_rows, ms, m, out, tx_data[ntx])
-        tx_meta[ntx, R_BUS] = msg[m, M_BUS]
-        tx_meta[ntx, R_ID] = msg[m, M_ID]
-        tx_meta[ntx, R_FLAGS] = msg[m, M_FLAGS]
-        tx_meta[ntx, R_LEN] = msg[m, M_LEN]
-        tx_meta[ntx, R_MSG] = m
-        ms[m, MS_SENT] += 1
-        ntx += 1
-    return ntx
+    return node_tx(msg, bind, bindf, enum, muxv, reserved, e2e_rows, par, s, n, ms, ring,
+                   vals, out, buf, init, k, skipped, late, stepped, pos0, tx_meta, tx_data)
 
 
 @njit(nogil=True)
