@@ -136,7 +136,11 @@ def test_interface_down_and_deleted_while_the_plant_runs(
     # it first); either way the loss is seen and the sends fail with ENETDOWN meanwhile
     tx_down = loop["tx_errors_by_errno"].get("ENETDOWN", 0)
     assert loop["bus_errors"].get("ENETDOWN", 0) >= 1 or tx_down >= 1
-    assert loop["bus_errors"].get("ENODEV", 0) >= 1  # the receive after `del`
+    # `del` first takes the device down (NETDEV_DOWN: ENETDOWN), then unregisters it
+    # (NETDEV_UNREGISTER: ENODEV); the receive reports whichever error is pending when it
+    # runs, so the loss after `del` reads as either (seen: {'ENETDOWN': 2} once in CI)
+    rx_lost = loop["bus_errors"].get("ENODEV", 0) + loop["bus_errors"].get("ENETDOWN", 0)
+    assert rx_lost >= 1, loop["bus_errors"]
     tx = loop["tx_errors_by_errno"]
     assert tx.get("ENETDOWN", 0) > 0  # sends while down
     assert tx.get("ENXIO", 0) > 0  # sends on the unbound socket after `del`
