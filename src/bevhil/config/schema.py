@@ -135,6 +135,14 @@ class Control:
 
 
 @dataclass(frozen=True)
+class Faults:
+    scenario: str | None = string(None, doc="TOML timeline of faults to inject, relative to "
+                                  "the config's folder or cwd (docs/faults.md)")
+    control_socket: str | None = string(None, doc="a Unix socket path: faults applied and "
+                                        "cleared at run time (bevhil fault); unset: off")
+
+
+@dataclass(frozen=True)
 class PlantSource:
     fmu: str | None = string(None, doc="an FMI 2.0 co-simulation FMU to run instead of the "
                              "built-in plant, relative to the config's folder or cwd "
@@ -157,6 +165,7 @@ SECTIONS: dict[str, type] = {
     "recording": Recording,
     "control": Control,
     "plant": PlantSource,
+    "faults": Faults,
 }
 
 
@@ -177,4 +186,5 @@ class Config:
     recording: Recording = Recording()
     control: Control = Control()
     plant: PlantSource = PlantSource()
+    faults: Faults = Faults()
     source: str = "<defaults>"

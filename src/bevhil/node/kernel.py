@@ -34,6 +34,7 @@ import numpy as np
 from bevhil._jit import njit
 from bevhil.integrate.rk4 import STEP_OK, packed_layout, plant_step_packed
 from bevhil.node import e2e
+from bevhil.node import fault_kernels as fk
 from bevhil.node import quantities as q
 from bevhil.node.bits import from_signed, get_raw, set_raw, to_signed
 from bevhil.node.tables import (
@@ -49,6 +50,8 @@ from bevhil.plant.model import C_G_HI, C_G_LO, dynamics, prepare
 # ---- frame records (rx and tx): int64 columns of `meta`, bytes in `data` ----
 R_BUS, R_ID, R_FLAGS, R_LEN, R_MSG, R_REASON = range(6)
 RC = 6
+#: R_REASON of a received frame a fault hid (RX_IGNORE); -1: not a mapped message
+IGNORED = -2
 
 # ---- reasons (stable values; bevhil.canio.codec.Reason has the first eight) ----
 OK, WRONG_LENGTH, BAD_CHECKSUM, COUNTER_REPEAT, COUNTER_JUMP, OUT_OF_RANGE = range(6)
@@ -70,8 +73,8 @@ INIT, READY, RUNNING, SAFE_STATE, FAULT = (int(v) for v in q.PlantState)
  S_HASCMD, S_CMD_MODE, S_CMD_TORQUE, S_CMD_SPEED, S_CMD_ENABLE, S_CMD_COUNTER, S_FAULT,
  S_PAUSED, S_ENGAGED, S_ODO, S_OVR_LATCH, S_BATT_LATCH, S_CARRY_F, S_CARRY_OV, S_CARRY_BL,
  S_SENT_F, S_SENT_OV, S_SENT_BL, S_T, S_RI, S_DESIRED, S_EVENTS, S_LAST_ACTION,
- S_LOST_T, S_LATE_MAX) = range(34)
-NS = 34
+ S_LOST_T, S_LATE_MAX, S_NFACT, S_NDQ) = range(36)
+NS = 36
 # ---- node parameters (float64, fixed for a run) ----
 (P_TIMEOUT, P_RECOVER, P_TLIM, P_SLIM, P_CTRL_ON, P_SOC_MIN, P_SOC_MAX, P_WHEEL, P_STEP,
  P_NSUB, P_NGRADE, P_MAX_CATCHUP, P_PERIOD, P_NX0) = range(14)
@@ -82,12 +85,16 @@ EV_TIMEOUT_IDLE = 2  # ... before any command had arrived (the plant's idle stat
 EV_RECOVERED = 4
 EV_NONFINITE = 8  # a plant step was rolled back: Fault
 EV_CONTROL = 16  # a PlantControl action was applied (s[S_LAST_ACTION])
+EV_FAULT = 32  # a fault started or ended (the fault table's FT_EV_ON / FT_EV_OFF)
 # ---- counters (int64 array n) ----
 N_RX, N_OTHER, N_ERRFRAMES, N_CTRL_REJECTED, N_TX_CLAMPED, N_NONFINITE_STEPS = range(6)
 N_REASON0 = 6  # NREASON reason counts of the command message
 N_CTRL_REASON0 = N_REASON0 + NREASON  # NREASON reason counts of the control message
 N_ACTION0 = N_CTRL_REASON0 + NREASON  # applied PlantControl actions, then UNKNOWN
-NN = N_ACTION0 + len(q.CONTROL_ACTIONS) + 1
+N_FX0 = N_ACTION0 + len(q.CONTROL_ACTIONS) + 1  # what faults did (bevhil.node.fault_kernels)
+N_FX_DROPPED, N_FX_DELAYED, N_FX_DELAY_FULL, N_FX_DUPLICATED, N_FX_RX_IGNORED, N_FX_TX_FULL = (
+    N_FX0 + i for i in range(6))
+NN = N_FX0 + 6
 # ---- per-message state (int64 ms[m, :]) ----
 MS_COUNTER, MS_MUX, MS_SENT = range(3)
 MSC = 3
@@ -522,11 +529,16 @@ def _faults_window(s, out):
 
 @njit(nogil=True)
 def node_rx(msg, bind, bindf, enum, muxv, reserved, e2e_rows, par, s, n, ms, ring, vals, out,
-            buf, init, rx_meta, rx_data, nrx, now, overran):
-    """Phases 1 and 2 of :func:`~bevhil.node.kernel.node_cycle`: every received frame
-    checked and applied, the monitor at *now*, the plant's inputs ``u`` in *buf* set."""
+            buf, init, flt, dq_meta, dq_data, rx_meta, rx_data, nrx, now, k, overran):
+    """Phases 1 and 2 of :func:`~bevhil.node.kernel.node_cycle`: the faults due at *k*
+    started or ended, every received frame checked and applied, the monitor at *now*, the
+    plant's inputs ``u`` in *buf* set."""
     if overran:
         s[S_OVR_LATCH] = 1.0
+    nact, fev = fk.faults_tick(flt, buf, k)
+    s[S_NFACT] = nact
+    if fev:
+        s[S_EVENTS] = float(int(s[S_EVENTS]) | EV_FAULT)
     for i in range(nrx):
         flags = rx_meta[i, R_FLAGS]
         rx_meta[i, R_MSG] = -1
@@ -548,6 +560,10 @@ def node_rx(msg, bind, bindf, enum, muxv, reserved, e2e_rows, par, s, n, ms, rin
             n[N_OTHER] += 1
             continue
         rx_meta[i, R_MSG] = m
+        if nact > 0 and fk.rx_ignored(flt, m):
+            rx_meta[i, R_REASON] = IGNORED
+            n[N_FX_RX_IGNORED] += 1
+            continue
         if m == 0:
             rx_meta[i, R_REASON] = _on_command(msg, bind, bindf, enum, reserved, e2e_rows, s, par,
                                                n, flags, rx_meta[i, R_LEN], rx_data[i], vals, now)
@@ -589,7 +605,7 @@ def node_rx(msg, bind, bindf, enum, muxv, reserved, e2e_rows, par, s, n, ms, rin
 
 @njit(nogil=True)
 def node_tx(msg, bind, bindf, enum, muxv, reserved, e2e_rows, par, s, n, ms, ring, vals, out,
-            buf, init, k, skipped, late, stepped, pos0, tx_meta, tx_data):
+            buf, init, flt, dq_meta, dq_data, k, skipped, late, stepped, pos0, tx_meta, tx_data):
     """After the plant stepped (*stepped*: it was not paused; *pos0*: the position before,
     m): the odometer and battery-limit latch, the lateness window, and the tx messages due
     on *k* or the deadlines dropped before it. Returns the frames written to ``tx_*``."""
@@ -602,6 +618,10 @@ def node_tx(msg, bind, bindf, enum, muxv, reserved, e2e_rows, par, s, n, ms, rin
     ring[ri] = late
     s[S_RI] = float((ri + 1) % w)
     ntx = 0
+    if s[S_NDQ] > 0.0:  # delayed frames due now go first
+        ntx = _emit_delayed(s, n, ms, dq_meta, dq_data, k, tx_meta, tx_data)
+    faults = s[S_NFACT] > 0.0
+    cap = tx_meta.shape[0]
     filled = False
     for m in range(msg.shape[0]):
         if msg[m, M_ROLE] != ROLE_TX:
@@ -609,6 +629,11 @@ def node_tx(msg, bind, bindf, enum, muxv, reserved, e2e_rows, par, s, n, ms, rin
         every = msg[m, M_EVERY]
         ph = msg[m, M_PHASE]
         if (k - ph) // every == (k - skipped - 1 - ph) // every:
+            continue
+        if faults and fk.tx_stopped(flt, m):  # the sender is silent: no frame, no counter
+            continue
+        if ntx >= cap:
+            n[N_FX_TX_FULL] += 1
             continue
         if not filled:
             late_max = ring[0]
@@ -620,6 +645,8 @@ def node_tx(msg, bind, bindf, enum, muxv, reserved, e2e_rows, par, s, n, ms, rin
             filled = True
         if msg[m, M_FAULTS] != 0:
             _faults_window(s, out)
+        counter = ms[m, MS_COUNTER]
+        mux = muxv[msg[m, M_MUX0] + ms[m, MS_MUX]] if msg[m, M_NMUX] > 0 else -1
         n[N_TX_CLAMPED] += encode_message(msg, bind, bindf, enum, muxv, e2e_rows, ms, m, out,
                                           tx_data[ntx])
         tx_meta[ntx, R_BUS] = msg[m, M_BUS]
@@ -627,15 +654,214 @@ def node_tx(msg, bind, bindf, enum, muxv, reserved, e2e_rows, par, s, n, ms, rin
         tx_meta[ntx, R_FLAGS] = msg[m, M_FLAGS]
         tx_meta[ntx, R_LEN] = msg[m, M_LEN]
         tx_meta[ntx, R_MSG] = m
+        if faults:
+            n[N_TX_CLAMPED] += apply_tx_faults(flt, msg, bind, bindf, enum, e2e_rows, ms, m,
+                                               out, tx_data[ntx], counter, mux, k, par[P_PERIOD])
+            ntx = message_faults(flt, msg, e2e_rows, s, n, ms, m, k, tx_meta, tx_data, ntx,
+                                 dq_meta, dq_data)
+        else:
+            ms[m, MS_SENT] += 1
+            ntx += 1
+    return ntx
+
+
+# ---------------------------------------------------------------- faults in the tx phase
+
+
+@njit
+def apply_tx_faults(flt, msg, bind, bindf, enum, e2e_rows, ms, m, out, data, counter, mux, k,
+                    period):
+    """Signal and counter faults on the frame of tx message *m* just encoded into *data*
+    with alive counter *counter* and multiplexer value *mux* (-1: none); the counter and
+    checksum are written again over changed bytes. Returns the number of clamped signals.
+    Values are in the signal's physical unit (the DBC's), then clamped to its range."""
+    clamped = 0
+    touched = False
+    b0 = msg[m, M_B0]
+    nb = msg[m, M_NB]
+    for r in range(flt.shape[0]):
+        if flt[r, fk.FT_STATE] != fk.ST_ACTIVE or flt[r, fk.FT_MSG] != m:
+            continue
+        kind = int(flt[r, fk.FT_KIND])
+        if kind >= fk.MSG_DROP:
+            if kind == fk.MSG_COUNTER_FROZEN and msg[m, M_CTRB] >= 0:
+                ms[m, MS_COUNTER] = counter
+            elif kind == fk.MSG_COUNTER_SKIP and msg[m, M_CTRB] >= 0:
+                ms[m, MS_COUNTER] = (counter + 1 + np.int64(flt[r, fk.FT_A])) % msg[m, M_CTRMOD]
+            continue
+        b = int(flt[r, fk.FT_BIND])
+        if b < b0 or b >= b0 + nb:
+            continue
+        bm = bind[b, B_MUX]
+        if bm >= 0 and bm != mux:  # not in this frame's multiplexed page
+            continue
+        touched = True
+        if kind == fk.SIG_RAW:
+            raw = np.int64(flt[r, fk.FT_A])
+            if bind[b, B_SIGNED] != 0:
+                set_raw(data, bind[b, B_START], bind[b, B_LEN], bind[b, B_BE] != 0,
+                        from_signed(raw, bind[b, B_LEN]))
+            else:
+                set_raw(data, bind[b, B_START], bind[b, B_LEN], bind[b, B_BE] != 0,
+                        np.uint64(raw))
+            continue
+        if bind[b, B_KIND] != K_QTY:
+            continue
+        v = _to_phys(bind, bindf, b, out[bind[b, B_QTY]])
+        if kind == fk.SIG_STUCK:
+            v = flt[r, fk.FT_A]
+        elif kind == fk.SIG_HOLD:
+            if flt[r, fk.FT_HAVE] == 0.0:
+                flt[r, fk.FT_HOLD] = v
+                flt[r, fk.FT_HAVE] = 1.0
+            v = flt[r, fk.FT_HOLD]
+        elif kind == fk.SIG_OFFSET:
+            v = v + flt[r, fk.FT_A]
+        elif kind == fk.SIG_GAIN:
+            v = v * flt[r, fk.FT_A]
+        elif kind == fk.SIG_NOISE:
+            v = v + flt[r, fk.FT_A] * fk.gauss(np.int64(flt[r, fk.FT_B]), np.int64(flt[r, fk.FT_N]))
+            flt[r, fk.FT_N] += 1.0
+        elif kind == fk.SIG_RAMP:
+            v = v + flt[r, fk.FT_A] * (k - flt[r, fk.FT_KON]) * period
+        clamped += _encode(bind, bindf, enum, b, data, _from_phys(bind, bindf, b, v))
+    if touched:
+        r = msg[m, M_E2E]
+        if r >= 0:
+            e2e.protect(e2e_rows[r], data, msg[m, M_LEN], msg[m, M_ID], counter)
+    return clamped
+
+
+@njit(inline="always")
+def _to_phys(bind, bindf, b, si):
+    """The physical (DBC) value of SI value *si* of binding *b* (value tables: canonical)."""
+    if bind[b, B_NENUM] > 0:
+        return si
+    if bind[b, B_CONV] == q.CONV_TAN_PCT:
+        return 100.0 * math.tan(si)
+    return si * bindf[b, F_FACTOR] + bindf[b, F_ADD]
+
+
+@njit(inline="always")
+def _from_phys(bind, bindf, b, phys):
+    if bind[b, B_NENUM] > 0:
+        return phys
+    if bind[b, B_CONV] == q.CONV_TAN_PCT:
+        return math.atan(phys / 100.0)
+    return (phys - bindf[b, F_ADD]) / bindf[b, F_FACTOR]
+
+
+@njit
+def message_faults(flt, msg, e2e_rows, s, n, ms, m, k, tx_meta, tx_data, ntx, dq_meta, dq_data):
+    """What leaves the node of the frame of message *m* encoded in slot *ntx*: checksum,
+    length and id changed in place; lost, delayed or sent twice. Returns the new frame
+    count."""
+    data = tx_data[ntx]
+    emit = True
+    dup = False
+    delay = 0
+    for r in range(flt.shape[0]):
+        if flt[r, fk.FT_STATE] != fk.ST_ACTIVE or flt[r, fk.FT_MSG] != m:
+            continue
+        kind = int(flt[r, fk.FT_KIND])
+        if kind == fk.MSG_BAD_CHECKSUM:
+            fk.corrupt_checksum(msg, e2e_rows, m, data)
+        elif kind == fk.MSG_LENGTH:
+            ln = int(flt[r, fk.FT_A])
+            for i in range(tx_meta[ntx, R_LEN], ln):
+                data[i] = 0
+            tx_meta[ntx, R_LEN] = ln
+        elif kind == fk.MSG_ID:
+            tx_meta[ntx, R_ID] = np.int64(flt[r, fk.FT_A])
+            if flt[r, fk.FT_B] != 0.0:
+                tx_meta[ntx, R_FLAGS] |= FL_EXT
+            else:
+                tx_meta[ntx, R_FLAGS] &= ~FL_EXT
+        elif kind == fk.MSG_DROP:
+            emit = False
+        elif kind == fk.MSG_DROP_NTH:
+            flt[r, fk.FT_N] += 1.0
+            if flt[r, fk.FT_N] % flt[r, fk.FT_A] == 0.0:
+                emit = False
+        elif kind == fk.MSG_BURST:
+            flt[r, fk.FT_N] += 1.0
+            emit = False
+            if flt[r, fk.FT_N] >= flt[r, fk.FT_A]:
+                flt[r, fk.FT_K1] = k + 1  # ends at the next cycle
+        elif kind == fk.MSG_DELAY:
+            delay = int(flt[r, fk.FT_A])
+        elif kind == fk.MSG_DUPLICATE:
+            dup = True
+    if not emit:
+        n[N_FX_DROPPED] += 1
+        return ntx
+    copies = 2 if dup else 1
+    if dup:
+        n[N_FX_DUPLICATED] += 1
+    if delay > 0:
+        for _ in range(copies):
+            _delay(s, n, dq_meta, dq_data, tx_meta[ntx], data, k + delay)
+        return ntx
+    for c in range(copies):
+        if ntx >= tx_meta.shape[0]:
+            n[N_FX_TX_FULL] += 1
+            break
+        if c > 0:
+            for j in range(RC):
+                tx_meta[ntx, j] = tx_meta[ntx - 1, j]
+            tx_data[ntx, :] = tx_data[ntx - 1, :]
         ms[m, MS_SENT] += 1
         ntx += 1
     return ntx
 
 
+@njit(inline="always")
+def _delay(s, n, dq_meta, dq_data, meta, data, due):
+    for i in range(dq_meta.shape[0]):
+        if dq_meta[i, fk.DQ_DUE] < 0:
+            dq_meta[i, fk.DQ_BUS] = meta[R_BUS]
+            dq_meta[i, fk.DQ_ID] = meta[R_ID]
+            dq_meta[i, fk.DQ_FLAGS] = meta[R_FLAGS]
+            dq_meta[i, fk.DQ_LEN] = meta[R_LEN]
+            dq_meta[i, fk.DQ_MSG] = meta[R_MSG]
+            dq_meta[i, fk.DQ_DUE] = due
+            dq_data[i, :] = data
+            s[S_NDQ] += 1.0
+            n[N_FX_DELAYED] += 1
+            return
+    n[N_FX_DELAY_FULL] += 1  # the delay line is full: the frame is lost (counted)
+
+
+@njit
+def _emit_delayed(s, n, ms, dq_meta, dq_data, k, tx_meta, tx_data):
+    """The delayed frames due at *k*, oldest due first, into ``tx_*`` from slot 0."""
+    ntx = 0
+    cap = tx_meta.shape[0]
+    while True:
+        best = -1
+        for i in range(dq_meta.shape[0]):
+            due = dq_meta[i, fk.DQ_DUE]
+            if 0 <= due <= k and (best < 0 or due < dq_meta[best, fk.DQ_DUE]):
+                best = i
+        if best < 0 or ntx >= cap:
+            return ntx
+        tx_meta[ntx, R_BUS] = dq_meta[best, fk.DQ_BUS]
+        tx_meta[ntx, R_ID] = dq_meta[best, fk.DQ_ID]
+        tx_meta[ntx, R_FLAGS] = dq_meta[best, fk.DQ_FLAGS]
+        tx_meta[ntx, R_LEN] = dq_meta[best, fk.DQ_LEN]
+        tx_meta[ntx, R_MSG] = dq_meta[best, fk.DQ_MSG]
+        tx_meta[ntx, R_REASON] = 0
+        tx_data[ntx, :] = dq_data[best, :]
+        ms[dq_meta[best, fk.DQ_MSG], MS_SENT] += 1
+        dq_meta[best, fk.DQ_DUE] = -1
+        s[S_NDQ] -= 1.0
+        ntx += 1
+
+
 @njit(nogil=True)
 def node_cycle(msg, bind, bindf, enum, muxv, reserved, e2e_rows, par, s, n, ms, ring, vals, out,
-               buf, init, rx_meta, rx_data, nrx, now, k, skipped, late, overran,
-               tx_meta, tx_data):
+               buf, init, flt, dq_meta, dq_data, rx_meta, rx_data, nrx, now, k, skipped, late,
+               overran, tx_meta, tx_data):
     """One cycle of the plant node. Returns the number of frames written to ``tx_*``.
 
     *now* is the wake time (s, the clock the monitor runs on), *k* the deadline index,
@@ -646,7 +872,7 @@ def node_cycle(msg, bind, bindf, enum, muxv, reserved, e2e_rows, par, s, n, ms, 
     around its own step (:mod:`bevhil.node.phases`).
     """
     node_rx(msg, bind, bindf, enum, muxv, reserved, e2e_rows, par, s, n, ms, ring, vals, out,
-            buf, init, rx_meta, rx_data, nrx, now, overran)
+            buf, init, flt, dq_meta, dq_data, rx_meta, rx_data, nrx, now, k, overran)
     # 3. the plant: once, plus once per dropped deadline (bounded)
     stepped = s[S_PAUSED] == 0.0
     pos0 = buf[OFF_X + ix.X_POS]
@@ -669,7 +895,8 @@ def node_cycle(msg, bind, bindf, enum, muxv, reserved, e2e_rows, par, s, n, ms, 
                 s[S_STATE] = FAULT
                 break
     return node_tx(msg, bind, bindf, enum, muxv, reserved, e2e_rows, par, s, n, ms, ring,
-                   vals, out, buf, init, k, skipped, late, stepped, pos0, tx_meta, tx_data)
+                   vals, out, buf, init, flt, dq_meta, dq_data, k, skipped, late, stepped, pos0,
+                   tx_meta, tx_data)
 
 
 @njit(nogil=True)

@@ -15,6 +15,7 @@ import math
 import numpy as np
 
 from bevhil.config import Config
+from bevhil.node import fault_kernels as fk
 from bevhil.node import kernel as kn
 from bevhil.node import quantities as q
 from bevhil.node.tables import MAX_DATA, NodeTables
@@ -73,10 +74,15 @@ class PlantNode:
         self.tx_meta = np.zeros((MAX_TX, kn.RC), dtype=np.int64)
         self.tx_data = np.zeros((MAX_TX, MAX_DATA), dtype=np.uint8)
         self._scratch = np.zeros_like(plant.buf)
+        #: the fault table and the delay line (bevhil.node.fault_kernels; bevhil.faults
+        #: fills the table)
+        self.flt = fk.new_table()
+        self.dq_meta, self.dq_data = fk.new_delay_line()
         t = tables
         # the kernel's fixed arguments, in its order (one tuple: a cycle unpacks it once)
         self._args = (t.msg, t.bind, t.bindf, t.enum, t.muxv, t.reserved, t.e2e, par, self.s,
-                      self.n, self.ms, self.ring, self.vals, self.out, plant.buf, self.init)
+                      self.n, self.ms, self.ring, self.vals, self.out, plant.buf, self.init,
+                      self.flt, self.dq_meta, self.dq_data)
 
     # ---- the cycle ----
     def cycle(self, nrx: int, now: float, k: int, skipped: int, late: float, overran: bool) -> int:
@@ -99,10 +105,12 @@ class PlantNode:
 
     def warm_up(self) -> None:
         """Compile the cycle (or load it from the cache) without changing any state."""
-        saved = [a.copy() for a in (self.s, self.n, self.ms, self.ring, self.plant.buf)]
+        arrays = (self.s, self.n, self.ms, self.ring, self.plant.buf, self.flt, self.dq_meta,
+                  self.dq_data)
+        saved = [a.copy() for a in arrays]
         t = self.plant.t
         self.cycle(0, 0.0, 0, 0, 0.0, False)
-        for a, b in zip((self.s, self.n, self.ms, self.ring, self.plant.buf), saved):
+        for a, b in zip(arrays, saved):
             a[...] = b
         self.plant.t = t
         # the calls the loop makes once at its start or rarely: loaded now, not on a deadline

@@ -55,7 +55,7 @@ class ExternalPlantCycle:
         node = self.node
         s = self._s
         args = self._args
-        node_rx(*args, node.rx_meta, node.rx_data, nrx, now, overran)
+        node_rx(*args, node.rx_meta, node.rx_data, nrx, now, k, overran)
         plant = self.plant
         nn = self._n
         if nn[self._i_reset] != self._resets:  # Reset: the node set t = 0 and its own state
@@ -94,8 +94,9 @@ class ExternalPlantCycle:
     def warm_up(self) -> None:
         """Compile (or load) both phases without changing any state."""
         node = self.node
-        saved = [a.copy() for a in (node.s, node.n, node.ms, node.ring, self._buf)]
-        node_rx(*self._args, node.rx_meta, node.rx_data, 0, 0.0, False)
+        arrays = (node.s, node.n, node.ms, node.ring, self._buf, node.flt, node.dq_meta)
+        saved = [a.copy() for a in arrays]
+        node_rx(*self._args, node.rx_meta, node.rx_data, 0, 0.0, 0, False)
         node_tx(*self._args, 0, 0, 0.0, False, 0.0, node.tx_meta, node.tx_data)
-        for a, b in zip((node.s, node.n, node.ms, node.ring, self._buf), saved):
+        for a, b in zip(arrays, saved):
             a[...] = b

@@ -83,7 +83,14 @@ P_RHO_AIR = 30  # air density, kg/m^3
 P_V_EPS = 31  # speed that smooths sign(v) in friction forces, m/s
 P_BRAKE_MAX = 32  # friction-brake force limit at the wheels, N
 P_GRADE_BY_DIST = 33  # 1: terrain table indexed by position (m), 0: by time (s)
-NP = 34
+# plant faults (docs/faults.md): 0 is "no fault" for each, so a zeroed p is a healthy plant
+P_CONTACTOR_OPEN = 34  # 1: the main contactor is open, the pack current is 0
+P_CAP_FADE = 35  # capacity lost, fraction of the pack's capacity (weak cell string)
+P_R_RISE = 36  # series resistance added, fraction of the pack's R_s (weak cell string)
+P_IM_CAP = 37  # motor current cap, A (derated motor); 0: none
+P_IP_CAP = 38  # converter pack-side current cap, A (derated converter); 0: none
+P_BRAKE_STUCK = 39  # friction-brake force of a stuck brake, N (opposing motion); 0: none
+NP = 40
 
 # ---- outputs y -----------------------------------------------------------------------------
 Y_PACK_V = 0  # pack terminal voltage, V
@@ -116,5 +123,6 @@ FLAG_POWER_LIMIT = 32  # the pack cannot deliver the power asked: current limite
 FLAG_MOTOR_LIMIT = 64  # motor current or power limit active
 FLAG_CONV_LIMIT = 128  # converter current or power limit active
 FLAG_NONFINITE = 256  # a non-finite value was caught and the step rolled back
+FLAG_CONTACTOR_OPEN = 512  # the main contactor is open (a plant fault): no pack current
 FLAG_BATTERY_ANY = (FLAG_SOC_LOW | FLAG_SOC_HIGH | FLAG_VCELL_LOW | FLAG_VCELL_HIGH
                     | FLAG_PACK_I_LIMIT | FLAG_POWER_LIMIT)

@@ -197,6 +197,9 @@ def prepare(t, x, u, p, gx, gy, c):
     c[C_S0] = s
     cell_params_cached(s, c, C_TMP, c, C_EXP)
     g_ts, g_tl, dcts, dctl = _pack_coeffs(ns, npar, c, C_VOC)
+    if p[P_R_RISE] != 0.0:  # a weak cell string (docs/faults.md): the pack's R_s is higher
+        c[C_RS] *= 1.0 + p[P_R_RISE]
+        c[C_DRS] *= 1.0 + p[P_R_RISE]
     inv_sr = npar / ns
     c[C_GTS] = inv_sr * g_ts
     c[C_GTL] = inv_sr * g_tl
@@ -227,8 +230,16 @@ def prepare(t, x, u, p, gx, gy, c):
             flags |= FLAG_VCELL_HIGH
         i_hi = min(i_hi, v_i_hi, rate_hi)
         i_lo = max(i_lo, v_i_lo, rate_lo)
+    if p[P_IP_CAP] > 0.0:  # a derated converter: its pack-side current capped
+        i_hi = min(i_hi, p[P_IP_CAP])
+        i_lo = max(i_lo, -p[P_IP_CAP])
+        flags |= FLAG_CONV_LIMIT
     i_hi = max(i_hi, 0.0)
     i_lo = min(i_lo, 0.0)
+    if p[P_CONTACTOR_OPEN] != 0.0:  # the contactor is open: no pack current either way
+        i_hi = 0.0
+        i_lo = 0.0
+        flags |= FLAG_CONTACTOR_OPEN
     c[C_IHI] = i_hi
     c[C_ILO] = i_lo
     p_hi = (e_th - r_s * i_hi) * i_hi
@@ -255,6 +266,11 @@ def prepare(t, x, u, p, gx, gy, c):
         i_unsat = p[P_SPD_KP] * err_w + x[X_ZSPD]
     m_lo = im_lo
     m_hi = im_hi
+    if p[P_IM_CAP] > 0.0:  # a derated motor: its current capped
+        if m_hi > p[P_IM_CAP]:
+            m_hi = p[P_IM_CAP]
+        if m_lo < -p[P_IM_CAP]:
+            m_lo = -p[P_IM_CAP]
     if limits:
         ipk = p[P_IPEAK]
         if omega != 0.0:
@@ -281,12 +297,14 @@ def prepare(t, x, u, p, gx, gy, c):
         short_nm = u[U_TORQUE] - k * i_ref
         if short_nm < 0.0:
             f_brake = min(-short_nm * p[P_GEAR] / p[P_RADIUS], p[P_BRAKE_MAX])
+    if p[P_BRAKE_STUCK] > 0.0:  # a stuck (dragging) brake, on top of any blended braking
+        f_brake += p[P_BRAKE_STUCK]
     c[C_FBRAKE] = f_brake
     c[C_GRADE] = u[U_GRADE]
     c[C_PCUR] = u[U_PACK_CURRENT]
     c[C_INV_JEQ] = 1.0 / equivalent_inertia(p[P_JA], p[P_MASS], p[P_RADIUS], p[P_GEAR])
     c[C_INV_TAU] = 1.0 / p[P_TAU_I]
-    c[C_DSOC] = -1.0 / (npar * p[P_CAP_AS])
+    c[C_DSOC] = -1.0 / (npar * p[P_CAP_AS] * (1.0 - p[P_CAP_FADE]))
     c[C_R_G] = p[P_RADIUS] / p[P_GEAR]
     _grade_segment(x[X_POS] if p[P_GRADE_BY_DIST] > 0.5 else t, gx, gy, c)
     c[C_FLAGS] = float(flags)
@@ -327,7 +345,7 @@ def dynamics_at(t, soc, vts, vtl, im, omega, pos, c, p, gx, gy, dx, y, write_y, 
         cell_params_taylor(s, c, o)
         voc = ns * c[o]
         sr = ns / npar
-        r_s = sr * c[o + 2]
+        r_s = sr * c[o + 2] * (1.0 + p[P_R_RISE])
         a_ts = sr / c[o + 6]
         b_ts = 1.0 / (c[o + 4] * c[o + 6])
         a_tl = sr / c[o + 10]

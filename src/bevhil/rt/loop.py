@@ -64,6 +64,9 @@ import numpy as np
 
 from bevhil.canio.codec import Codec
 from bevhil.config import Config
+from bevhil.faults.engine import FaultEngine
+from bevhil.faults.scenario import read_scenario, resolve_scenario_path
+from bevhil.faults.server import FaultServer
 from bevhil.node import kernel as kn
 from bevhil.node.quantities import ControlCommand, PlantState
 from bevhil.node.mapping import Mapping, mapping_for
@@ -129,6 +132,10 @@ class LoopResult:
     sim_time_lost_s: float = 0.0
     stop_reason: str = ""
     realtime: dict = field(default_factory=dict)
+    #: every fault of the run (bevhil.faults): kind, target, parameters, start and end
+    faults: list = field(default_factory=list)
+    #: what the faults did to frames: dropped, delayed, duplicated, rx ignored, ...
+    fault_effects: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -248,6 +255,13 @@ class HilLoop:
         self.node = PlantNode(self.tables, self.plant, cfg, max_rx=lp.max_rx_per_cycle,
                               max_catchup_steps=MAX_CATCHUP_STEPS, status_window_cycles=w)
         self.monitor = _MonitorView(self.node, float(self.node.par[kn.P_TIMEOUT]))
+        #: the faults of this run (docs/faults.md): a scenario from the config is loaded
+        #: here, PlantHarness.fault and the control socket apply through it
+        self.faults = FaultEngine(self.node.flt, self.tables, self.mapping, self.period,
+                                  recorder=recorder, external_plant=self.external)
+        self._fault_server: FaultServer | None = None
+        if cfg.faults.scenario:
+            self._load_scenario(cfg.faults.scenario)
         self._node_cycle = ExternalPlantCycle(self.node) if self.external else self.node.cycle
         self.sched = Scheduler(self.clock, self.period, lp.spin_s, lp.overrun_policy)
         # Scheduler.warm (a dry plant step in the spin window) stays off on the python-can
@@ -291,6 +305,13 @@ class HilLoop:
         #: frames the last cycle took in (their records: node.rx_meta[:last_nrx], with the
         #: message index and the reason each got, bevhil.node.kernel.R_MSG / R_REASON)
         self.last_nrx = 0
+
+    def _load_scenario(self, name: str) -> None:
+        path = resolve_scenario_path(name, self.cfg.source)
+        specs = read_scenario(path)
+        defs = [self.faults.define(f, where=f"{path}: fault[{i}]") for i, f in enumerate(specs)]
+        self.faults.load_scenario(defs)
+        log.info("fault scenario %s: %d faults", path, len(defs))
 
     def _raw_setup(self) -> None:
         nb = len(self.bus_list)
@@ -419,6 +440,9 @@ class HilLoop:
         self._status = LoopStatus(self.notifier, period=1.0)
         if self.duration_s is not None:
             self._end_k = int(round(self.duration_s * self.rate_hz))
+        sock = self.cfg.faults.control_socket
+        if sock:
+            self._fault_server = FaultServer(self.faults, sock).start()
         self.notifier.ready("running")
         sched = self.sched
         try:
@@ -471,6 +495,15 @@ class HilLoop:
         res.sim_time_s = self.plant.t
         res.tx_frames = self._tx_sent
         self.link.finish(self.clock.now())
+        if self._fault_server is not None:
+            self._fault_server.stop()
+            self._fault_server = None
+        self.faults.service()
+        res.faults = self.faults.summary()
+        res.fault_effects = {name: int(nc[i]) for name, i in (
+            ("tx_dropped", kn.N_FX_DROPPED), ("tx_delayed", kn.N_FX_DELAYED),
+            ("tx_delay_line_full", kn.N_FX_DELAY_FULL), ("tx_duplicated", kn.N_FX_DUPLICATED),
+            ("rx_ignored", kn.N_FX_RX_IGNORED), ("tx_slots_full", kn.N_FX_TX_FULL))}
         if self._own_plant and self.external:
             self.plant.close()  # the FMU instance this loop opened
         if self.recorder is not None:
@@ -851,6 +884,8 @@ class HilLoop:
         if ev & kn.EV_NONFINITE:
             log.error("plant step at t = %.6f s was non-finite and rolled back: Fault (zero "
                       "torque); PlantControl Reset leaves it", self.node.s[kn.S_T])
+        if ev & kn.EV_FAULT:
+            self.faults.service()
         if ev & kn.EV_CONTROL:
             action = int(node.s[kn.S_LAST_ACTION])
             log.info("PlantControl %s applied at t = %.3f s", ControlCommand(action).name,

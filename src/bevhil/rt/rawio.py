@@ -280,7 +280,7 @@ def raw_run(node_args, fds, nfds, hdr_addr, rxbuf, ctl_buf, txbuf, t0, period, s
     spin, so the cycle after a long sleep does not start with cold caches.
     """
     (msg, bind, bindf, enum, muxv, reserved, e2e_rows, par, s, n, ms, ring, vals, out, buf,
-     init) = node_args
+     init, flt, dq_meta, dq_data) = node_args
     cur = ctl[C_SET]
     frames, fdata, fts, timing, trace = frames2[cur], fdata2[cur], fts2[cur], timing2[cur], trace2[cur]
     nf = frames.shape[0]
@@ -418,8 +418,8 @@ def raw_run(node_args, fds, nfds, hdr_addr, rxbuf, ctl_buf, txbuf, t0, period, s
         ctl[C_RXFRAMES] += nrx
         # ---- the node ----
         ntx = kn.node_cycle(msg, bind, bindf, enum, muxv, reserved, e2e_rows, par, s, n, ms, ring,
-                            vals, out, buf, init, rx_meta, rx_data, nrx, now, k, skipped, late,
-                            overran, tx_meta, tx_data)
+                            vals, out, buf, init, flt, dq_meta, dq_data, rx_meta, rx_data, nrx,
+                            now, k, skipped, late, overran, tx_meta, tx_data)
         # ---- send ----
         sent = 0
         for j in range(ntx):

@@ -146,6 +146,8 @@ class _EventHandler(logging.Handler):
     def emit(self, record: logging.LogRecord) -> None:
         if record.thread not in self.thread_ids and record.name != __name__:
             return
+        if getattr(record, "bevhil_recorded", False):  # written by Recorder.event already
+            return
         try:
             self.rec._add_event(record.levelname, record.name, record.getMessage(),
                                 record.created)
@@ -523,13 +525,24 @@ class Recorder:
                         self.max_buffer_bytes)
         return ok
 
-    def _add_event(self, level: str, source: str, message: str, t: float) -> None:
+    def _add_event(self, level: str, source: str, message: str, t: float,
+                   fields: dict | None = None) -> None:
         st = self._events_st
         st.offered += 1
         if len(self._events) >= self.max_events:
             st.dropped += 1
             return
-        self._events.append({"t": t, "level": level, "source": source, "message": message})
+        e = {"t": t, "level": level, "source": source, "message": message}
+        if fields:
+            e.update(fields)
+        self._events.append(e)
+
+    def event(self, message: str, *, level: str = "INFO", source: str = "bevhil",
+              t: float | None = None, **fields) -> None:
+        """A structured event for events.jsonl (any thread): *fields* (JSON values) go
+        beside t/level/source/message, e.g. ``fault={...}`` (docs/faults.md). Log the same
+        line with ``extra={"bevhil_recorded": True}`` so it is not recorded twice."""
+        self._add_event(level, source, message, time.time() if t is None else t, fields)
 
     def _move_events(self) -> None:
         ev = self._events

@@ -33,6 +33,7 @@ from bevhil.rt.rawio import RawSocket
 from bevhil.canio.dbc import load_dbc
 from bevhil.config import Config, as_config, with_overrides
 from bevhil.errors import BevhilError
+from bevhil.faults.engine import FaultHandle
 from bevhil.node import quantities as q
 from bevhil.node.bits import field_bytes
 from bevhil.node.codec import TableCodec
@@ -354,6 +355,33 @@ class PlantHarness:
         else:
             raise ValueError(f"fault kind: expected checksum, counter, length or range, "
                              f"but got {kind!r}")
+
+    def fault(self, kind: str, *, duration_s: float | None = None, at_s: float | None = None,
+              wait_s: float = 5.0, **params) -> FaultHandle:
+        """Apply a fault inside the plant's cycle (docs/faults.md): *kind* and its keys,
+        e.g. ``fault("stuck", message="BatteryStatus", signal="SOC", value=50.0)``.
+        Starts at the next cycle (or at *at_s*, s since the loop began), lasts *duration_s*
+        or until the handle's ``clear()`` (also on leaving ``with``). Waits up to *wait_s*
+        for the cycle to start it (0: no wait)."""
+        if self.loop is None:
+            raise HarnessError("fault: expected a started plant (start() first)")
+        spec = {"kind": kind, **params}
+        if duration_s is not None:
+            spec["duration"] = duration_s
+        if at_s is not None:
+            spec["at"] = at_s
+        h = self.loop.faults.apply(spec)
+        if wait_s > 0 and at_s is None:
+            h.wait_applied(wait_s)
+        return h
+
+    @property
+    def faults(self) -> list[dict]:
+        """Every fault of this run so far: kind, target, parameters, start and end (s)."""
+        if self.loop is None:
+            return []
+        self.loop.faults.service()
+        return self.loop.faults.summary()
 
     def _encode_next(self, torque_nm: float = 0.0, speed_rpm: float = 0.0, mode: str = "torque",
                      enable: bool = True, counter: int | None = None) -> bytes:
