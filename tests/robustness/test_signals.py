@@ -104,7 +104,11 @@ def test_sigterm_sigint_stop_cleanly_with_complete_files(tmp_path, sig, log):
     # trace.csv: ends with a full row; the last row is the plant time at the stop
     trace = check_trace(run_dir, complete=True)
     every = meta["loop_settings"]["trace_every_cycles"]
-    assert len(trace) == loop["last_cycle"] // every + 1
+    # one row per trace slot (k // every) an executed cycle fell in: a stall that made the
+    # loop drop deadlines across a slot leaves that slot out (seen once in CI: 168 of 172)
+    slots = np.unique(rows[:, 0].astype(np.int64) // every)
+    assert len(trace) == slots.size
+    assert slots[-1] == loop["last_cycle"] // every
     assert trace[-1][0] <= loop["sim_time_s"] + 1e-9
     assert loop["sim_time_s"] - trace[-1][0] < every * meta["loop_settings"]["period_s"] + 1e-9
     # CAN log: readable to the end, every sent frame in it
