@@ -27,3 +27,28 @@ class CruiseController:
         if limited == out or (out > limited) != (err > 0):  # integrate unless winding up
             self.integral += self.ki * err * self.dt
         return limited
+
+
+class BatteryGuard:
+    """What the controller does with BatteryStatus: derate the torque limit as the SOC falls
+    below ``derate_below_pct`` (to 0 at ``empty_pct``), and command no torque at all while
+    BatteryStatus is stale (older than ``stale_s``: a lost BMS is no permission to drive)."""
+
+    def __init__(self, derate_below_pct: float = 20.0, empty_pct: float = 10.0,
+                 stale_s: float = 0.05):
+        self.derate_below_pct = derate_below_pct
+        self.empty_pct = empty_pct
+        self.stale_s = stale_s
+        self.stale_events = 0
+        self._stale = False
+
+    def limit(self, max_nm: float, soc_pct: float | None, age_s: float | None) -> float:
+        stale = soc_pct is None or age_s is None or age_s > self.stale_s
+        if stale and not self._stale:
+            self.stale_events += 1
+        self._stale = stale
+        if stale:
+            return 0.0
+        span = self.derate_below_pct - self.empty_pct
+        share = min(1.0, max(0.0, (soc_pct - self.empty_pct) / span))
+        return max_nm * share

@@ -52,7 +52,7 @@ def subparsers() -> dict[str, argparse.ArgumentParser]:
 
 
 def test_subcommands_in_a_sensible_order():
-    assert list(subparsers()) == ["demo", "simulate", "run", "ecu", "check-config", "config",
+    assert list(subparsers()) == ["demo", "simulate", "run", "ecu", "fault", "check-config", "config",
                                   "mapping", "report", "jitter", "sweep", "fmu",
                                   "install-systemd", "vcan-run", "completion"]
 

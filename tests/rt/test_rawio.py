@@ -175,5 +175,9 @@ def test_ten_kilohertz_mode(pair):
     assert res.cycles + res.skipped >= 4900
     # every status frame of the 0.5 s, skipped deadlines or not (they go out late)
     assert got.count(0x200) == 50 and got.count(0x220) == 25 and got.count(0x310) == 5
-    # plant time keeps to the deadlines (dropped ones stepped in the next cycle)
-    assert loop.plant.t == pytest.approx(0.5 - res.sim_time_lost_s, abs=2e-4)
+    # plant time keeps to the deadlines (dropped ones stepped in the next cycle): after
+    # cycle k it has stepped k + 1 periods; deadlines a stall dropped at the very end have no
+    # next cycle (seen once under load: 0.499 s)
+    assert loop.plant.t == pytest.approx((res.last_cycle + 1) * 1e-4 - res.sim_time_lost_s,
+                                         abs=1e-9)
+    assert res.last_cycle >= 4900

@@ -26,6 +26,7 @@ SUBCOMMANDS = {
     "simulate": "simulate",
     "run": "run",
     "ecu": "ecu",
+    "fault": "fault",
     "check-config": "check_config",
     "config": "config",
     "mapping": "mapping",

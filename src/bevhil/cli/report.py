@@ -64,6 +64,15 @@ def run(args) -> int:
     lat = rep["loop"]["lateness_us"]
     print(f"{rep['loop']['cycles']} cycles; lateness p50 {lat['p50']} us, p99 {lat['p99']} us, "
           f"max {lat['max']} us; misses {rep['loop']['deadline_misses']['count']}")
+    faults = rep.get("faults") or []
+    if faults:
+        print(f"{len(faults)} faults injected:")
+    for f in faults:
+        on = "-" if f["applied_s"] is None else f"{f['applied_s']:.3f}"
+        off = "-" if f["ended_s"] is None else f"{f['ended_s']:.3f}"
+        params = ", ".join(f"{k}={v}" for k, v in f["params"].items())
+        print(f"  {f['id']:3d} {f['kind']} {f['target']}{f' ({params})' if params else ''}: "
+              f"{on} s .. {off} s, {f['end'] or 'active at the end'}")
     for kind in ("json", "png", "html"):
         print(f"{kind}: {out[kind]}")
     return 0

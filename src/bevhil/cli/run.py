@@ -64,6 +64,12 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--python-can", action="store_true",
                    help="with --interface socketcan: go through python-can instead of the raw "
                         "AF_CAN fast path (docs/hil-loop.md)")
+    p.add_argument("--faults", default=None, metavar="TOML",
+                   help="fault scenario: a timeline of faults to inject (docs/faults.md; "
+                        "default: the config's faults.scenario)")
+    p.add_argument("--fault-socket", default=None, metavar="PATH",
+                   help="serve the fault control socket on PATH for bevhil fault (default: "
+                        "the config's faults.control_socket, unset: off)")
     p.add_argument("--can-log", default=None, action="append", metavar="NAME",
                    help="CAN log file name in the run directory (suffix picks the format: "
                         ".asc .blf .csv .log .trc, .mf4 for ASAM MDF4 with the trace; "
@@ -190,6 +196,20 @@ def run(args) -> int:
         from bevhil.config.load import with_overrides
 
         cfg = with_overrides(cfg, bus={"mapping": str(Path(args.mapping).resolve())})
+    if args.faults or args.fault_socket:
+        from bevhil.config.load import with_overrides
+
+        faults = {}
+        if args.faults:
+            if not Path(args.faults).is_file():
+                from bevhil.errors import ConfigError
+
+                raise ConfigError(f"--faults {args.faults}: expected a fault scenario TOML "
+                                  f"file, but there is none")
+            faults["scenario"] = str(Path(args.faults).resolve())
+        if args.fault_socket:
+            faults["control_socket"] = str(Path(args.fault_socket).absolute())
+        cfg = with_overrides(cfg, faults=faults)
     settings = resolve_bus_settings({"interface": args.interface, "channel": args.channel,
                                      "bitrate": args.bitrate}, cfg.bus)
     cfg = _fit_spin_to_rate(cfg, args.rate_hz)

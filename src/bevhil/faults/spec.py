@@ -194,6 +194,8 @@ def resolve(spec: AbcMapping, tables: NodeTables, mapping: Mapping, period_s: fl
     if extra:
         raise FaultSpecError(f"{where}: unknown key {extra[0]!r}: expected "
                              f"{', '.join(sorted(allowed - {'kind'}))}")
+    if kind.target in ("signal", "message", "rx"):  # the target first: the likelier slip
+        _message(where, spec.get("message"), tables, kind.target)
     params: dict[str, Any] = {}
     vals: dict[str, float] = {}
     for prm in kind.params:

@@ -56,6 +56,21 @@ def _missed_section(messages: list[dict]) -> str:
     return "\n".join(out)
 
 
+def _faults_section(faults: list[dict]) -> str:
+    """The injected faults (docs/faults.md): what, on what, from when to when."""
+    if not faults:
+        return ""
+    rows = "".join(
+        f"<tr><td>{f['id']}</td><td>{html.escape(f['kind'])}</td>"
+        f"<td>{html.escape(f['target'])}</td>"
+        f"<td>{html.escape(', '.join(f'{k}={v}' for k, v in f['params'].items()))}</td>"
+        f"<td>{_fmt(f['applied_s'])}</td><td>{_fmt(f['ended_s'])}</td>"
+        f"<td>{html.escape(f['end'] or 'active at the end')}</td></tr>" for f in faults)
+    return ("<h2>Injected faults</h2><table><tr><th>id</th><th>kind</th><th>target</th>"
+            "<th>parameters</th><th>applied (s)</th><th>ended (s)</th><th>end</th></tr>"
+            f"{rows}</table>")
+
+
 def _recording_html(rec: dict) -> str:
     """The recording's state and losses: a red box at the top when anything was lost."""
     if not rec:
@@ -135,6 +150,7 @@ MotorStatus period); within bound at p99: {_fmt(cl["within_bound"])}.</p>
 {"".join(msg_rows)}</table>
 <h2>Missed frames</h2>
 {_missed_section(rep["messages"])}
+{_faults_section(rep.get("faults") or [])}
 <h2>Figures</h2>
 <img alt="loop lateness histogram and timeline, missed frames over time, lateness histogram \
 of every message" src="data:image/png;base64,{img}">

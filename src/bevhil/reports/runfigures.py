@@ -15,6 +15,7 @@ import numpy as np
 #: Per-message lateness histograms drawn (messages the DBC names first).
 MAX_MESSAGE_PANELS = 12
 _MISS_COLOR = "tab:red"
+_FAULT_COLOR = "tab:orange"
 
 
 def _label(m: dict) -> str:
@@ -122,6 +123,25 @@ def _missed_panel(ax, msgs: list[dict], duration_s: float) -> None:
                 transform=ax.transAxes, color="0.4")
 
 
+def _faults_panel(ax, faults: list[dict], duration_s: float) -> None:
+    """One row per fault, under the missed frames on the same time axis: a bar from its
+    start to its end (to the run's end while it was still active), labelled with what it
+    changed."""
+    for y, f in enumerate(faults):
+        t0 = f["applied_s"]
+        if t0 is None:
+            continue
+        t1 = f["ended_s"] if f["ended_s"] is not None else duration_s
+        w = max(t1 - t0, 0.002 * max(duration_s, 1e-3))
+        ax.broken_barh([(t0, w)], (y - 0.35, 0.7), color=_FAULT_COLOR)
+    ax.set_yticks(range(len(faults)),
+                  [f"{f['id']} {f['kind']} {f['target']}" for f in faults], fontsize=8)
+    ax.set_ylim(len(faults) - 0.5, -0.5)
+    ax.grid(True, axis="x", alpha=0.3)
+    ax.set(xlabel="time since the loop's start (s)")
+    ax.set_title(f"Injected faults: {len(faults)}", loc="left")
+
+
 def _message_panel(ax, m: dict) -> None:
     lat = m.get("lateness_us")
     mi = m["missed"]
@@ -161,14 +181,20 @@ def plot_report(report: dict, rows: np.ndarray, log_path: Path | None, path: Pat
     ncols = 3
     nmsg_rows = (len(panels) + ncols - 1) // ncols
     miss_h = 0.6 + 0.28 * max(1, len(msgs))
-    heights = [3.4, miss_h] + [3.0] * nmsg_rows
+    faults = report.get("faults") or []
+    heights = [3.4, miss_h] + ([0.8 + 0.28 * len(faults)] if faults else []) + [3.0] * nmsg_rows
     fig = plt.figure(figsize=(14, sum(heights) + 0.8))
     gs = fig.add_gridspec(len(heights), ncols, height_ratios=heights)
     _loop_panels(fig, gs, rows, report["loop"])
     duration = max((m["last_s"] for m in report["messages"]), default=0.0)
-    _missed_panel(fig.add_subplot(gs[1, :]), msgs, duration)
+    ax_miss = fig.add_subplot(gs[1, :])
+    _missed_panel(ax_miss, msgs, duration)
+    top = 2
+    if faults:
+        _faults_panel(fig.add_subplot(gs[2, :], sharex=ax_miss), faults, duration)
+        top = 3
     for i, m in enumerate(panels):
-        _message_panel(fig.add_subplot(gs[2 + i // ncols, i % ncols]), m)
+        _message_panel(fig.add_subplot(gs[top + i // ncols, i % ncols]), m)
     fig.suptitle(_title(report), fontsize=11)
     fig.tight_layout()
     fig.savefig(path, dpi=90)

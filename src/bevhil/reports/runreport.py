@@ -63,6 +63,10 @@ REPORT_SCHEMA: dict[str, Any] = _obj({
         "frames_in": _num(), "frames_out": _num(),
     }),
     "messages": {"type": "array", "items": {"type": "object"}},
+    "faults": {"type": "array", "items": _obj({
+        "id": _num(), "kind": {"type": "string"}, "target": {"type": "string"},
+        "params": {"type": "object"}, "applied_s": _num(True), "ended_s": _num(True),
+        "end": {"type": ["string", "null"]}})},
     "command_latency": _obj({
         "commands": _num(), "echoed": _num(), "bound_s": _num(True),
         "latency_ms": _DIST, "within_bound": {"type": ["boolean", "null"]},
@@ -253,9 +257,31 @@ def _build(run_dir: Path, dbc_path: str | None) -> tuple[dict, np.ndarray]:
         "loop": loop,
         "can_log": str(log_path) if log_path else None,
         "messages": messages,
+        "faults": faults_from_events(run.events()),
         "command_latency": latency.result(loop["period_s"]),
     }
     return rep, rows
+
+
+def faults_from_events(events: list[dict]) -> list[dict]:
+    """Every fault of the run from its start and end events (``"fault"`` entries of
+    events.jsonl, bevhil.faults.engine): one entry per fault id, times in s since the
+    loop's start; a fault still active when the run ended has ``ended_s`` None."""
+    out: dict[int, dict] = {}
+    for e in events:
+        f = e.get("fault")
+        if not isinstance(f, dict) or "id" not in f:
+            continue
+        d = out.setdefault(int(f["id"]), {"id": int(f["id"]), "kind": str(f.get("kind")),
+                                          "target": str(f.get("target")),
+                                          "params": dict(f.get("params") or {}),
+                                          "applied_s": None, "ended_s": None, "end": None})
+        if f.get("event") == "applied":
+            d["applied_s"] = f.get("t_s")
+        else:
+            d["ended_s"] = f.get("t_s")
+            d["end"] = f.get("event")
+    return [out[k] for k in sorted(out)]
 
 
 def validate(report: dict, schema: dict = REPORT_SCHEMA, path: str = "report") -> None:
