@@ -23,7 +23,7 @@ from bevhil.cli import main, state_name
 
 REPO = Path(__file__).resolve().parents[2]
 SECTIONS = ("battery, converter, motor, vehicle, limits, driver, terrain, simulation, bus, "
-            "loop, recording, control, plant")
+            "loop, recording, control, plant, faults")
 
 
 def cli(capsys, *argv) -> tuple[int, str, str]:

@@ -65,8 +65,9 @@ def test_scenario_and_control_socket_on_vcan(tmp_path, start_plant, start_ecu, o
     assert len(stuck) >= 80, soc[:5]  # 1 s of 10 ms frames (some at the edges)
     assert stuck[-1] - stuck[0] == pytest.approx(1.0, abs=0.1)
     assert soc[-1][1] > 75.0  # the true SOC again
-    listed = _bevhil("fault", "--socket", str(sock), "list", "--json")
+    listed = _bevhil("fault", "--socket", str(sock), "--json", "list")
     assert listed.returncode == 0, listed.stderr
+    assert [f["kind"] for f in json.loads(listed.stdout)] == ["stop", "stuck"]
     ecu.stop()
     assert plant.stop() == 0, plant.stderr()[-3000:]
     # the scenario's gap on the wire (the run's CAN log has it too)

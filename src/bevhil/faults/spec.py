@@ -231,9 +231,10 @@ def resolve(spec: AbcMapping, tables: NodeTables, mapping: Mapping, period_s: fl
         else:
             a, b = _message_args(where, kind, vals, mm, period_s, tables, msg_i)
     else:
-        if external_plant and name != "grade":
-            raise FaultSpecError(f"{where}: plant faults other than grade need the built-in "
-                                 f"plant, but this plant is an FMU (plant.fmu)")
+        if external_plant:
+            raise FaultSpecError(f"{where}: plant faults need the built-in plant, but this "
+                                 f"plant is an FMU (plant.fmu); signal, message and rx "
+                                 f"faults work with any plant")
         a, b = _plant_args(kind, vals)
     return FaultDef(name, kind.code, target, msg_i, bind_i, a, b, params, at_s, dur)
 
