@@ -9,13 +9,27 @@ Per cycle: the thread CPU time of the call (CLOCK_THREAD_CPUTIME_ID, ``time.thre
 around it: its own cost of about 0.1 us is in every figure alike). Per kind: the median
 over rounds of p50 and p99, and their differences to the baseline blocks next to them.
 
-Usage: ``.venv/bin/python bench/bench_faults.py [--cycles 5000] [--rounds 5]``
+``--callgrind N`` also counts instructions under valgrind's callgrind (they repeat
+exactly, whatever the machine does): this script as its own driver (``--driver KIND``:
+300 warm cycles, the fault, N or 2N cycles) for no fault and a few kinds; instructions per
+cycle = (I(2N) - I(N)) / N, compiled for ``NUMBA_CPU_NAME=generic`` (valgrind's CPU has no
+AVX-512) and warmed outside valgrind first.
+
+Usage: ``.venv/bin/python bench/bench_faults.py [--cycles 5000] [--rounds 5]
+[--callgrind 2000]``
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import can
 import numpy as np
@@ -90,11 +104,63 @@ class Driver:
         return out
 
 
+CALLGRIND_KINDS = ("none", "stuck", "noise", "delay", "duplicate", "ignore", "contactor_open")
+
+
+def driver(kind: str, n: int) -> None:
+    d = Driver()
+    d.run(300)
+    if kind != "none":
+        d.loop.faults.apply({"kind": kind, **dict(FAULTS)[kind]})
+        d.run(2)
+    d.run(n)
+    d.bus.shutdown()
+    print(json.dumps({"kind": kind, "cycles": n, "k": d.k}))
+
+
+def _total(path: Path) -> int:
+    for line in path.read_text(errors="replace").splitlines():
+        if line.startswith(("summary:", "totals:")):
+            return int(line.split()[1])
+    raise RuntimeError(f"{path}: no summary line")
+
+
+def callgrind(n: int) -> None:
+    vg = shutil.which("valgrind")
+    if vg is None:
+        print("callgrind: skipped: valgrind is not installed")
+        return
+    env = dict(os.environ, PYTHONHASHSEED="0", NUMBA_CPU_NAME="generic",
+               OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
+    me = [sys.executable, str(Path(__file__).resolve())]
+    subprocess.run(me + ["--driver", "none", "--driver-cycles", "10"], env=env, check=True,
+                   capture_output=True)  # fills numba's cache for the generic CPU
+    print(f"instructions per cycle (callgrind, marginal over {n} cycles)")
+    base = None
+    with tempfile.TemporaryDirectory() as tmp:
+        for kind in CALLGRIND_KINDS:
+            tot = {}
+            for m in (n, 2 * n):
+                f = Path(tmp) / f"cg.{kind}.{m}"
+                subprocess.run([vg, "--tool=callgrind", f"--callgrind-out-file={f}",
+                                "--dump-instr=no", *me, "--driver", kind, "--driver-cycles",
+                                str(m)], env=env, check=True, capture_output=True)
+                tot[m] = _total(f)
+            per = (tot[2 * n] - tot[n]) / n
+            base = per if base is None else base
+            print(f"{kind:18s} {per:10.0f}  {per - base:+8.0f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cycles", type=int, default=5000)
     ap.add_argument("--rounds", type=int, default=5)
+    ap.add_argument("--callgrind", type=int, default=0, metavar="N")
+    ap.add_argument("--driver", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--driver-cycles", type=int, default=0, help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.driver:
+        return driver(args.driver, args.driver_cycles)
     d = Driver()
     d.run(3000)  # warm: the plant rolling, caches and branch predictors
     eng = d.loop.faults
@@ -122,6 +188,8 @@ def main() -> None:
               f"{m[0] - m[2]:+7.2f} {m[1] - m[3]:+7.2f}")
     print(f"largest p99 increase: {worst:+.2f} us (target <= 2 us each)")
     d.bus.shutdown()
+    if args.callgrind:
+        callgrind(args.callgrind)
 
 
 if __name__ == "__main__":
