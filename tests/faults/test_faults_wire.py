@@ -133,20 +133,16 @@ def test_offset_and_gain(bench):
     assert bench.values(a, BATT, "PackVoltage").mean() == pytest.approx(vb.mean(), rel=0.01)
 
 
-def test_noise_is_seeded(bench):
-    runs = []
-    for _ in range(2):
-        b, d, a, _ = bench.phases("noise", message="VehicleStatus", signal="Grade", sigma=2.0,
-                                  seed=7, before=0.1, during=0.5, after=0.1)
-        runs.append(bench.values(d, VEH, "Grade"))
-        assert np.all(bench.values(a, VEH, "Grade") == 0.0)
-    x = runs[0]
-    assert x.size >= 15 and 1.0 < x.std() < 3.5 and abs(x.mean()) < 1.5
-    # the same seed draws the same sequence from the fault's first frame on
-    n = min(runs[0].size, runs[1].size) - 3
-    assert n > 10
-    first = [np.flatnonzero(np.isclose(r, runs[0][2]))[0] for r in runs]  # align windows
-    assert np.array_equal(runs[0][first[0]:first[0] + n - 2], runs[1][first[1]:first[1] + n - 2])
+def test_noise(bench):
+    """Gaussian on the wire (the same seed drawing the same values is checked cycle by cycle
+    in test_faults_cycle.py)."""
+    b, d, a, _ = bench.phases("noise", message="VehicleStatus", signal="Grade", sigma=2.0,
+                              seed=7, before=0.2, during=0.8, after=0.2)
+    x = bench.values(d, VEH, "Grade")
+    assert np.all(bench.values(b, VEH, "Grade") == 0.0)
+    assert x.size >= 30 and 1.2 < x.std() < 3.0 and abs(x.mean()) < 1.2
+    assert np.unique(x).size > 0.8 * x.size
+    assert np.all(bench.values(a, VEH, "Grade") == 0.0)
 
 
 def test_ramp_drifts_at_its_rate(bench):
@@ -154,8 +150,11 @@ def test_ramp_drifts_at_its_rate(bench):
                               during=0.5)
     frames = bench.tap.between(*d, VEH)
     g = np.array([DBC.decode_message(VEH, bytes(m.data))["Grade"] for m in frames])
-    # 20 ms frames, 10 %/s: +0.2 % a frame, exactly (the plant's clock, not the bus's)
-    assert np.allclose(np.diff(g), 0.2, atol=0.011)
+    # 20 ms frames, 10 %/s: +0.2 % a frame, on the plant's clock (not the bus's): a frame
+    # that went out a few cycles late after a stall carries the value of its own cycle
+    step = np.diff(g)
+    assert np.sum(np.isclose(step, 0.2, atol=0.011)) >= step.size - 2
+    assert g[-1] - g[0] == pytest.approx(0.2 * step.size, abs=0.011)
     assert np.all(bench.values(a, VEH, "Grade") == 0.0)
 
 
@@ -348,3 +347,25 @@ def test_the_run_lists_every_fault(bench):
     kinds = {f["kind"] for f in faults}
     assert {"stuck", "drop", "contactor_open", "ignore"} <= kinds
     assert all(f["applied_s"] is not None and f["ended_s"] is not None for f in faults)
+
+
+def test_sna_on_a_signal_with_one(tmp_path):
+    """bevhil's DBC has no SNA values; a mapping can give one (``sna``), and the fault
+    sends it."""
+    text = (ROOT / "src" / "bevhil" / "data" / "bevhil-mapping.toml").read_text()
+    text = text.replace('SOC = "soc"', 'SOC = { output = "soc", sna = 65535 }')
+    text = "\n".join(f'dbc = "{ROOT / "dbc" / "bevhil.dbc"}"' if line.startswith("dbc =")
+                     else line for line in text.splitlines())
+    path = tmp_path / "sna.mapping.toml"
+    path.write_text(text)
+    with PlantHarness(interface="pair", mapping=load_mapping(path)) as h:
+        b = Bench(h, DBC)
+        try:
+            b.hold(0.3)
+            before, during, after, _ = b.phases("sna", message="BatteryStatus", signal="SOC")
+            raw = [int.from_bytes(bytes(m.data[4:6]), "little")
+                   for m in b.tap.between(*during, BATT)]
+            assert len(raw) >= 20 and set(raw) == {0xFFFF}
+            assert np.all(b.values(after, BATT, "SOC") > 79.0)
+        finally:
+            b.close()
