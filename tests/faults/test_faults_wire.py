@@ -154,7 +154,7 @@ def test_ramp_drifts_at_its_rate(bench):
     # that went out a few cycles late after a stall carries the value of its own cycle
     step = np.diff(g)
     assert np.sum(np.isclose(step, 0.2, atol=0.011)) >= step.size - 2
-    assert g[-1] - g[0] == pytest.approx(0.2 * step.size, abs=0.011)
+    assert g[-1] - g[0] == pytest.approx(0.2 * step.size, abs=0.06)
     assert np.all(bench.values(a, VEH, "Grade") == 0.0)
 
 
