@@ -9,6 +9,7 @@ from pathlib import Path
 
 import can
 import numpy as np
+import jsonschema
 import pytest
 
 from bevhil.cli import jitter as jitter_cli
@@ -83,35 +84,11 @@ def by_hex(result):
 # --------------------------------------------------------------------------- schema
 
 
-def check(obj, schema, where="$"):
-    """Structural JSON Schema check (type, const, enum, required, properties,
-    additionalProperties false, items) without a schema library."""
-    types = schema.get("type")
-    types = [types] if isinstance(types, str) else types
-    py = {"object": dict, "array": list, "string": str, "boolean": bool, "null": type(None)}
-
-    def is_type(t):
-        if t == "integer":
-            return isinstance(obj, int) and not isinstance(obj, bool)
-        if t == "number":
-            return isinstance(obj, (int, float)) and not isinstance(obj, bool) and math.isfinite(obj)
-        return isinstance(obj, py[t])
-
-    assert any(is_type(t) for t in types), f"{where}: expected {types}, got {obj!r}"
-    if "const" in schema:
-        assert obj == schema["const"], where
-    if "enum" in schema:
-        assert obj in schema["enum"], f"{where}: {obj!r} not in {schema['enum']}"
-    if isinstance(obj, dict):
-        assert set(schema["required"]) <= set(obj), f"{where}: missing keys"
-        if schema.get("additionalProperties") is False:
-            assert set(obj) <= set(schema["properties"]), f"{where}: extra {set(obj) - set(schema['properties'])}"
-        for k, sub in schema["properties"].items():
-            if k in obj:
-                check(obj[k], sub, f"{where}.{k}")
-    if isinstance(obj, list) and "items" in schema:
-        for i, item in enumerate(obj):
-            check(item, schema["items"], f"{where}[{i}]")
+def check(obj, schema):
+    """JSON Schema validation by ``jsonschema`` (an independent checker of the schema the
+    code publishes); non-finite numbers are not JSON either."""
+    jsonschema.validate(obj, schema, cls=jsonschema.Draft202012Validator)
+    json.dumps(obj, allow_nan=False)
 
 
 def test_result_follows_schema_and_is_json(tmp_path, dbc):

@@ -30,6 +30,7 @@ from typing import NamedTuple
 
 from bevhil.canio.codec import Codec, Reason
 from bevhil.node.quantities import Fault, Mode
+from bevhil.units import RAD_S_PER_RPM
 
 __all__ = [
     "Reason",
@@ -44,7 +45,6 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-_RPM_TO_RAD_S = 2.0 * math.pi / 60.0
 _COUNTER_MOD = 16
 _TIME_EPS = 1e-9  # s; makes "now >= deadline" robust to float sums of the tick period
 
@@ -85,7 +85,7 @@ class MotorCommand(NamedTuple):
     @property
     def speed_rad_s(self) -> float:
         """SpeedRequest in rad/s (SI, what the plant kernels use)."""
-        return self.speed_rpm * _RPM_TO_RAD_S
+        return self.speed_rpm * RAD_S_PER_RPM
 
     @property
     def active(self) -> bool:

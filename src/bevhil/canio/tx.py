@@ -31,10 +31,10 @@ from collections.abc import Callable
 from bevhil.canio.dbc import SIGNAL_MAP
 from bevhil.errors import ConfigError
 from bevhil.plant import indices as ix
+from bevhil.units import RPM_PER_RAD_S
 
 __all__ = ["TX_SIGNALS", "TxStatus", "TxScheduler", "plant_providers", "tx_schedule"]
 
-RPM_PER_RAD_S = 60.0 / (2.0 * math.pi)
 
 #: Signal order of each status message's encoder (= the order providers return values in).
 TX_SIGNALS: dict[str, tuple[str, ...]] = {

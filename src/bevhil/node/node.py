@@ -10,7 +10,6 @@ hold. Readable views: :attr:`counts` (command frames by reason), :attr:`faults`,
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 
@@ -21,6 +20,7 @@ from bevhil.node import quantities as q
 from bevhil.node.tables import MAX_DATA, NodeTables
 from bevhil.plant import indices as ix
 from bevhil.plant.plant import Plant
+from bevhil.units import RAD_S_PER_RPM
 
 __all__ = ["PlantNode", "MAX_RX", "MAX_TX"]
 
@@ -44,7 +44,7 @@ class PlantNode:
         par[kn.P_TIMEOUT] = cmd.timeout_s if cmd.timeout_s is not None else lp.command_timeout_s
         par[kn.P_RECOVER] = lp.recover_count
         par[kn.P_TLIM] = lp.command_torque_limit_nm
-        par[kn.P_SLIM] = lp.command_speed_limit_rpm * 2.0 * math.pi / 60.0
+        par[kn.P_SLIM] = lp.command_speed_limit_rpm * RAD_S_PER_RPM
         par[kn.P_CTRL_ON] = 1.0 if cfg.control.plant_control_enabled else 0.0
         par[kn.P_SOC_MIN] = cfg.battery.soc_min
         par[kn.P_SOC_MAX] = cfg.battery.soc_max

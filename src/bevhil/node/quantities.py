@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import enum
 import math
+from bevhil.units import RPM_PER_RAD_S
 
 __all__ = [
     "UNITS", "OUTPUTS", "INPUTS", "ENUMS", "CONV_LINEAR", "CONV_TAN_PCT", "conversion",
@@ -18,7 +19,7 @@ __all__ = [
     "PlantState", "Mode", "ControlCommand", "Fault",
 ]
 
-_RPM = 60.0 / (2.0 * math.pi)
+_RPM = RPM_PER_RAD_S
 #: Conversion kinds (tables.SG_CONV).
 CONV_LINEAR = 0
 CONV_TAN_PCT = 1  # grade angle (rad) <-> 100 * tan(angle) (%)

@@ -16,8 +16,8 @@ from bevhil.plant import indices as ix
 from bevhil.plant.model import forget_terrain
 from bevhil.plant.params import build_params, initial_state, substeps_for
 from bevhil.sim.scenarios import Scenario, get_scenario
+from bevhil.units import RPM_PER_RAD_S
 
-RPM_PER_RAD_S = 60.0 / (2.0 * math.pi)
 
 
 class Plant:

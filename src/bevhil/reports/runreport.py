@@ -24,6 +24,7 @@ import os
 from pathlib import Path
 from typing import Any
 
+import jsonschema
 import numpy as np
 
 from bevhil.errors import BevhilError
@@ -285,25 +286,25 @@ def faults_from_events(events: list[dict]) -> list[dict]:
 
 
 def validate(report: dict, schema: dict = REPORT_SCHEMA, path: str = "report") -> None:
-    """Structural check against :data:`REPORT_SCHEMA` (raises ReportError)."""
-    types = schema.get("type")
-    if types is not None:
-        allowed = types if isinstance(types, list) else [types]
-        pytypes = {"object": dict, "array": list, "string": str, "number": (int, float),
-                   "null": type(None), "boolean": bool}
-        if not any(isinstance(report, pytypes[t]) and not (t == "number" and
-                                                          isinstance(report, bool))
-                   for t in allowed):
-            raise ReportError(f"{path}: expected {' or '.join(allowed)}, "
-                              f"but got {type(report).__name__}")
-    if "const" in schema and report != schema["const"]:
-        raise ReportError(f"{path}: expected {schema['const']!r}, but got {report!r}")
-    for key in schema.get("required", []):
-        if key not in report:
-            raise ReportError(f"{path}.{key}: expected a value, but it is missing")
-    for key, sub in schema.get("properties", {}).items():
-        if key in report:
-            validate(report[key], sub, f"{path}.{key}")
+    """Check *report* against :data:`REPORT_SCHEMA` (JSON Schema, checked by
+    ``jsonschema``); the first error as one line ``report.a.b: expected ..., but ...``
+    (raises ReportError)."""
+    errors = sorted(jsonschema.Draft202012Validator(schema).iter_errors(report),
+                    key=lambda e: (len(e.absolute_path), list(map(str, e.absolute_path))))
+    if not errors:
+        return
+    e = errors[0]
+    where = ".".join([path, *map(str, e.absolute_path)])
+    if e.validator == "required":
+        missing = e.message.split("'")[1] if "'" in e.message else e.message
+        raise ReportError(f"{where}.{missing}: expected a value, but it is missing")
+    if e.validator == "const":
+        raise ReportError(f"{where}: expected {e.validator_value!r}, but got {e.instance!r}")
+    if e.validator == "type":
+        want = e.validator_value if isinstance(e.validator_value, list) else [e.validator_value]
+        raise ReportError(f"{where}: expected {' or '.join(want)}, but got "
+                          f"{type(e.instance).__name__}")
+    raise ReportError(f"{where}: {e.message}")
 
 
 def write_report(run_dir: str | os.PathLike, dbc_path: str | None = None) -> dict[str, Path]:

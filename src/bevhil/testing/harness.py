@@ -38,6 +38,7 @@ from bevhil.node import quantities as q
 from bevhil.node.bits import field_bytes
 from bevhil.node.codec import TableCodec
 from bevhil.node.mapping import Mapping, mapping_for
+from bevhil.units import RAD_S_PER_RPM
 
 log = logging.getLogger(__name__)
 
@@ -47,7 +48,6 @@ _channel_ids = itertools.count()
 #: the interface name of the in-process pair: the plant on the compiled raw path
 #: (:mod:`bevhil.rt.rawio`) over an AF_UNIX pair, bridged to a virtual channel
 PAIR = "pair"
-_RAD_S_PER_RPM = 2.0 * math.pi / 60.0
 
 
 class HarnessError(BevhilError):
@@ -390,7 +390,7 @@ class PlantHarness:
             width = self._cmd.counter.length if self._cmd.counter is not None else 4
             self._counter = (self._counter + 1) % (1 << width)
         return self.codec.encode(self._cmd.name, {
-            "torque_request": torque_nm, "speed_request": speed_rpm * _RAD_S_PER_RPM,
+            "torque_request": torque_nm, "speed_request": speed_rpm * RAD_S_PER_RPM,
             "mode": mode, "enable": 1.0 if enable else 0.0}, counter=counter)
 
     def control(self, command: str, *, grade_percent: float = 0.0,
