@@ -371,6 +371,9 @@ class HilLoop:
                        math.nan, self.plant.y)
         if self.recorder is not None:
             self.recorder.start(self._meta_start())
+            from bevhil.replay.capture import write_start
+
+            write_start(self)  # the replay record's copies and initial state (docs/replay.md)
         self._prepared = True
 
     def _meta_start(self) -> dict:
@@ -425,6 +428,7 @@ class HilLoop:
             sched.start()
             self.node.reset_monitor(sched.t0)
             if self.recorder is not None:
+                self.recorder.replay_start(sched.t0)
                 self.recorder.arm_flush(sched.t0)
             self.state = PlantState.READY
             if self.raw:
@@ -548,6 +552,8 @@ class HilLoop:
             self.link.tick(now)
         # 2. the compiled cycle: checks, monitor, PlantControl, plant, tx encoding
         ntx = self._node_cycle(nrx, now, k, sched.skipped_now, late, sched.overran)
+        if rec is not None:
+            rec.replay_cycle(k, now, meta, node.rx_data, nrx)
         self.state = _STATES[node.state]
         if node.s[kn.S_EVENTS] != 0.0:
             self._log_events(now)
@@ -787,6 +793,8 @@ class HilLoop:
                                               & (frames[:nf, rawio.FR_ERRNO] != 0)))
             rec.frame_records(self._packed[:nbytes].tobytes(), count, self._channel_names)
         nt = int(h[rawio.H_NT])
+        if rec is not None:
+            rec.replay_ring(timing, nt, frames, fdata, nf, rawio.T_NOW)
         if nt:
             if rec is not None:
                 rec.timing.extend(timing[:nt])
@@ -890,6 +898,10 @@ class HilLoop:
 
     def _send_failed(self, m: int, exc: BaseException, bi: int) -> None:
         self.node.tx_failed(m)  # latched flags go out with the message's next frame
+        if self.recorder is not None:
+            t = self.tables.msg
+            self.recorder.replay_tx_failed(self.sched.k, bi, int(t[m, kn.M_ID]),
+                                           int(t[m, kn.M_FLAGS]))
         code = errno_of(exc)
         if bi == 0:
             self.link.tx_failed(code, exc, self.sched.wake, self.tables.names[m])

@@ -99,12 +99,14 @@ CANFD_MTU = 72
 
 # frame ring rows: timestamp (s) | then int64 columns | data
 FRAME_RING = 8192
-FR_DIR, FR_BUS, FR_ID, FR_FLAGS, FR_LEN, FR_ERRNO = range(6)
-FRC = 6
+FR_DIR, FR_BUS, FR_ID, FR_FLAGS, FR_LEN, FR_ERRNO, FR_CYCLE = range(7)
+FRC = 7  # FR_CYCLE: the cycle (k) that received or sent the frame (the replay record)
 # timing ring rows (float64): the timing.bin columns, then the thread CPU time of the cycle
+# and the wake time ``now`` node_cycle got (the replay record, bevhil.replay.record)
 TIMING_RING = 2048
-TIMING_COLS = 10
+TIMING_COLS = 11
 T_CPU = 9
+T_NOW = 10
 # control / status words (int64 ctl[...])
 (C_STOP, C_K, C_NEXT, C_CYCLES, C_OVERRUNS, C_SKIPPED, C_FRAMES, C_TIMING, C_TRACE,
  C_EXIT, C_ERRNO, C_ERRBUS, C_RXFRAMES, C_TXFRAMES, C_LIMIT_HITS, C_END_K, C_TRACE_K,
@@ -408,6 +410,7 @@ def raw_run(node_args, fds, nfds, hdr_addr, rxbuf, ctl_buf, txbuf, t0, period, s
                 frames[fi, FR_FLAGS] = flags
                 frames[fi, FR_LEN] = ln
                 frames[fi, FR_ERRNO] = 0
+                frames[fi, FR_CYCLE] = k
                 fts[fi] = stamp
                 for i in range(ln):
                     fdata[fi, i] = rb[8 + i]
@@ -450,6 +453,7 @@ def raw_run(node_args, fds, nfds, hdr_addr, rxbuf, ctl_buf, txbuf, t0, period, s
             frames[fi, FR_FLAGS] = flags
             frames[fi, FR_LEN] = ln
             frames[fi, FR_ERRNO] = 0
+            frames[fi, FR_CYCLE] = k
             if rc < 0:
                 e = _last_errno()
                 frames[fi, FR_ERRNO] = e if e > 0 else 1
@@ -483,6 +487,7 @@ def raw_run(node_args, fds, nfds, hdr_addr, rxbuf, ctl_buf, txbuf, t0, period, s
         timing[ri, 7] = 0.0
         timing[ri, 8] = s[kn.S_STATE]
         timing[ri, T_CPU] = cpu1 - cpu0
+        timing[ri, T_NOW] = now
         ctl[C_TIMING] = ri + 1
         if exit_code != EXIT_CHUNK:
             return exit_code

@@ -40,8 +40,10 @@ import time
 from pathlib import Path
 
 import can
+import numpy as np
 
 from bevhil.errors import BevhilError
+from bevhil.replay import record as rr
 from bevhil.rt import logwriter as lw
 from bevhil.rt.timing import TIMING_COLUMNS, RowBuffer
 from bevhil.rundir.atomic import write_json_atomic
@@ -189,6 +191,13 @@ class Recorder:
         self._errors: list[dict] = []
         self.trace = RowBuffer(NCOL, trace_chunk, n_chunks, self._submit)
         self.timing = RowBuffer(len(TIMING_COLUMNS), timing_chunk, n_chunks, self._submit)
+        # the replay record (bevhil.replay.record): per cycle (k, now); frames consumed
+        self.cycles = RowBuffer(len(rr.CYCLE_COLUMNS), timing_chunk, n_chunks, self._submit)
+        self.replay_frames = RowBuffer(rr.FRAME_WORDS, 256, n_chunks, self._submit)
+        self._fr_scratch = np.zeros((8192, rr.FRAME_DTYPE.itemsize), dtype=np.uint8)
+        self._fr_words = self._fr_scratch.view(np.float64)
+        self._tables = {id(self.trace): lw.T_TRACE, id(self.timing): lw.T_TIMING,
+                        id(self.cycles): rr.T_CYCLES_TABLE, id(self.replay_frames): rr.T_FRAMES_TABLE}
         self._next_push = 0.0
         self._next_flush = math.inf
         self._proc: subprocess.Popen | None = None
@@ -331,8 +340,7 @@ class Recorder:
         t0 = time.monotonic()
         limit = self.stop_timeout_s if timeout_s is None else float(timeout_s)
         deadline = t0 + limit
-        self.trace.hand_over()
-        self.timing.hand_over()
+        self._hand_over_rows()
         self._move_events()
         self._q.put(lw.pack_simple(lw.STOP), reserve=0)
         delivered = self._push_until(deadline)
@@ -385,7 +393,8 @@ class Recorder:
         for name, st in (("frames", self._frames), ("events", self._events_st)):
             streams[name] = {"offered": st.offered, "dropped": st.dropped,
                              "queued": st.offered - st.dropped}
-        for name, rb in (("trace", self.trace), ("timing", self.timing)):
+        for name, rb in (("trace", self.trace), ("timing", self.timing),
+                         ("cycles", self.cycles), ("replay_frames", self.replay_frames)):
             streams[name] = {"offered": rb.rows_total, "dropped": rb.dropped_rows,
                              "queued": rb.rows_total - rb.dropped_rows - rb.n}
         loop = dict(streams, errors=list(self._errors))
@@ -508,7 +517,7 @@ class Recorder:
         buf, arr, n = item
         if self._dead:
             return False
-        table = lw.T_TRACE if buf is self.trace else lw.T_TIMING
+        table = self._tables[id(buf)]
         rows = arr[:n]
         if not _LITTLE:  # pragma: no cover - big-endian hosts
             rows = rows.astype("<f8")
@@ -519,9 +528,60 @@ class Recorder:
             self._rows_logged.add(table)
             log.warning("recorder: %s rows dropped (buffer %d of %d bytes): the writer is "
                         "behind; counting further drops",
-                        "trace" if buf is self.trace else "timing", len(self._q),
+                        {lw.T_TRACE: "trace", lw.T_TIMING: "timing", rr.T_CYCLES_TABLE:
+                         "replay cycles"}.get(table, "replay frames"), len(self._q),
                         self.max_buffer_bytes)
         return ok
+
+    def _hand_over_rows(self) -> None:
+        for rb in (self.trace, self.timing, self.cycles, self.replay_frames):
+            rb.hand_over()
+
+    # ---- the replay record (bevhil.replay.record) ----
+    def replay_start(self, t0: float) -> None:
+        """The first deadline the monitor was armed at: cycles row ``(-1, t0)``."""
+        cb = self.cycles
+        cb.cur[cb.n, 0] = -1.0
+        cb.cur[cb.n, 1] = t0
+        cb.commit()
+
+    def replay_cycle(self, k: int, now: float, rx_meta, rx_data, nrx: int) -> None:
+        """One executed cycle of the python-can path: ``(k, now)`` and the *nrx* receive
+        records the node consumed (one compiled call packs them)."""
+        cb = self.cycles
+        row = cb.cur
+        n = cb.n
+        row[n, 0] = k
+        row[n, 1] = now
+        cb.commit()
+        if nrx:
+            from bevhil.replay.pack import pack_node_rx
+
+            pack_node_rx(k, rx_meta, rx_data, nrx, self._fr_scratch)
+            self.replay_frames.extend(self._fr_words[:nrx])
+
+    def replay_tx_failed(self, k: int, bus: int, frame_id: int, flags: int) -> None:
+        """A send of cycle *k* failed (python-can path; rare)."""
+        o = self._fr_scratch[0]
+        o[:] = 0
+        o[0:8] = np.frombuffer(np.int64(k).tobytes(), np.uint8)
+        o[8:12] = np.frombuffer(np.uint32(frame_id).tobytes(), np.uint8)
+        o[12] = rr.KIND_TX_FAILED
+        o[13] = bus
+        o[14] = flags
+        self.replay_frames.extend(self._fr_words[:1])
+
+    def replay_ring(self, timing, nt: int, frames, fdata, nf: int, now_col: int) -> None:
+        """A drained ring set of the raw path: ``(k, now)`` of its *nt* timing rows and its
+        frames (received, and sends that failed) as frame rows."""
+        if nt:
+            self.cycles.extend(timing[:nt][:, [0, now_col]])
+        if nf:
+            from bevhil.replay.pack import pack_ring_frames
+
+            n = pack_ring_frames(frames, fdata, nf, self._fr_scratch)
+            if n:
+                self.replay_frames.extend(self._fr_words[:n])
 
     def _add_event(self, level: str, source: str, message: str, t: float) -> None:
         st = self._events_st
@@ -553,8 +613,7 @@ class Recorder:
             self._next_flush += self.flush_interval_s
             if self._next_flush <= now:
                 self._next_flush = now + self.flush_interval_s
-            self.trace.hand_over()
-            self.timing.hand_over()
+            self._hand_over_rows()
             if self._events:
                 self._move_events()
             self._q.put(lw.pack_simple(lw.FLUSH), reserve=_RESERVE // 2)

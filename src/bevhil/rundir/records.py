@@ -5,8 +5,9 @@ A record is a 5-byte header ``<BI`` (kind, payload length) and its payload:
 ``FRAME``    ``<dIBBB`` timestamp (s, wall clock), arbitration id, flags (``F_*``), channel
              index, data length (the DLC for a remote frame); then the data bytes
 ``CHANNEL``  ``<B`` index, then the channel name (UTF-8): names later frames refer to
-``ROWS``     ``<BII`` table (``T_TRACE``, ``T_TIMING``), rows, columns; then the rows as
-             little-endian float64
+``ROWS``     ``<BII`` table (``T_TRACE``, ``T_TIMING``, the replay record's ``T_CYCLES``
+             and ``T_FRAMES``), rows, columns; then the rows as little-endian float64
+             (``T_FRAMES`` rows are 80-byte frame rows, bevhil.replay.record)
 ``FLUSH``    flush every file now
 ``STOP``     close everything and exit (end of file does the same: the loop's process
              died, and every record already sent is still written)
@@ -34,6 +35,8 @@ ROWS_HEAD = struct.Struct("<BII")
 CLOCK_BODY = struct.Struct("<dd")
 T_TRACE = 0
 T_TIMING = 1
+T_CYCLES = 2
+T_FRAMES = 3
 
 F_EXTENDED = 1
 F_REMOTE = 2

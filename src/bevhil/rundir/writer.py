@@ -156,6 +156,19 @@ class _TimingSink(_FdSink):
                          8 * len(columns), on_error)
 
 
+class _BinSink(_FdSink):
+    """A replay-record binary file (bevhil.replay.record): header, then fixed rows."""
+
+    def __init__(self, run_dir: Path, name: str, stream: str, header: bytes, unit: int,
+                 on_error):
+        from bevhil.replay.record import HEADER_SIZE
+
+        self.stream = stream
+        self.header_size = HEADER_SIZE
+        (run_dir / name).parent.mkdir(exist_ok=True)
+        super().__init__(run_dir / name, name, header, unit, on_error)
+
+
 class _TraceSink(_FdSink):
     stream = "trace"
 
@@ -342,6 +355,20 @@ class RunFiles:
         self.events = _EventsSink(self.dir, self._file_failed)
         self.timing = _TimingSink(self.dir, period_s, list(timing_columns), self._file_failed)
         self.trace = _TraceSink(self.dir, self.trace_columns, self._file_failed)
+        from bevhil.replay import record as rr
+
+        self.cycles = _BinSink(self.dir, rr.CYCLES_FILE, "cycles", rr.binary_header(
+            rr.FORMATS[rr.CYCLES_FILE], rr.CYCLE_COLUMNS, {"period_s": period_s}),
+            8 * len(rr.CYCLE_COLUMNS), self._file_failed)
+        self.replay_frames = _BinSink(self.dir, rr.FRAMES_FILE, "replay_frames",
+                                      rr.binary_header(rr.FORMATS[rr.FRAMES_FILE],
+                                                       rr.FRAME_DTYPE.names),
+                                      rr.FRAME_DTYPE.itemsize, self._file_failed)
+        self.trace_bin = _BinSink(self.dir, rr.TRACE_BIN_FILE, "trace", rr.binary_header(
+            rr.FORMATS[rr.TRACE_BIN_FILE], self.trace_columns), 8 * len(self.trace_columns),
+            self._file_failed)
+        self.cycles_rows = 0
+        self.replay_frame_rows = 0
         self.can_logs: list = []
         self.mf4: list[_Mf4Sink] = []
         for name in can_logs:
@@ -379,7 +406,14 @@ class RunFiles:
             if table == rc.T_TIMING:
                 self.timing_rows += rows
                 self.timing.add(data, rows)
+            elif table == rc.T_CYCLES:
+                self.cycles_rows += rows
+                self.cycles.add(data, rows)
+            elif table == rc.T_FRAMES:
+                self.replay_frame_rows += rows
+                self.replay_frames.add(data, rows)
             else:
+                self.trace_bin.add(data, rows)
                 self.trace_rows += rows
                 import struct
 
@@ -445,14 +479,17 @@ class RunFiles:
 
     # ---- flushing and closing ----
     def sinks(self) -> list:
-        return [self.timing, self.trace, self.events, *self.can_logs]
+        return [self.timing, self.trace, self.events, *self.can_logs, *self._replay_sinks()]
+
+    def _replay_sinks(self) -> list:
+        return [self.cycles, self.replay_frames, self.trace_bin]
 
     def flush(self) -> None:
         for s in self.sinks():
             s.flush()
 
     def close(self) -> None:
-        for s in [self.timing, self.trace, *self.can_logs, self.events]:
+        for s in [self.timing, self.trace, *self._replay_sinks(), *self.can_logs, self.events]:
             try:
                 s.close()
             except Exception as exc:  # pragma: no cover - every close guards its own I/O
@@ -462,6 +499,7 @@ class RunFiles:
     def stats(self) -> dict:
         return {"frames": self.frames, "trace_rows": self.trace_rows,
                 "timing_rows": self.timing_rows,
+                "cycles_rows": self.cycles_rows, "replay_frames_rows": self.replay_frame_rows,
                 "events": self.events.received - self.own_events,
                 "own_events": self.own_events,
                 "clock": self.clock,
@@ -495,7 +533,8 @@ def recording_section(start: dict, loop: dict | None, writer: dict | None, *, st
                                               else []))
     streams: dict[str, dict] = {}
     for st, key in (("frames", "frames"), ("trace", "trace_rows"), ("timing", "timing_rows"),
-                    ("events", "events")):
+                    ("events", "events"), ("cycles", "cycles_rows"),
+                    ("replay_frames", "replay_frames_rows")):
         lp = (loop or {}).get(st) or {}
         streams[st] = {"offered": lp.get("offered"), "dropped_in_loop": lp.get("dropped"),
                        "queued": lp.get("queued"), "received": writer.get(key),
@@ -503,10 +542,15 @@ def recording_section(start: dict, loop: dict | None, writer: dict | None, *, st
                        if lp.get("queued") is not None and writer.get(key) is not None
                        else None}
     files: dict[str, dict] = {}
-    for name in [TIMING_FILE, TRACE_FILE, EVENTS_FILE, *can_logs]:
+    from bevhil.replay import record as rr
+
+    replay_streams = {rr.CYCLES_FILE: "cycles", rr.FRAMES_FILE: "replay_frames",
+                      rr.TRACE_BIN_FILE: "trace"}
+    replay_names = [n for n in replay_streams if n in wfiles or (loop or {}).get("cycles")]
+    for name in [TIMING_FILE, TRACE_FILE, EVENTS_FILE, *can_logs, *replay_names]:
         w = wfiles.get(name)
         st = ("timing" if name == TIMING_FILE else "trace" if name == TRACE_FILE
-              else "events" if name == EVENTS_FILE else "frames")
+              else "events" if name == EVENTS_FILE else replay_streams.get(name, "frames"))
         s = streams[st]
         written = None if w is None else w["written"]
         offered = s["offered"] if s["offered"] is not None else s["received"]
