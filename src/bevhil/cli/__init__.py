@@ -30,6 +30,7 @@ SUBCOMMANDS = {
     "config": "config",
     "mapping": "mapping",
     "report": "report",
+    "replay": "replay",
     "jitter": "jitter",
     "sweep": "sweep",
     "fmu": "fmu",

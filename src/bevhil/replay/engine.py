@@ -175,6 +175,24 @@ def replay_chunk(node_args, ks, nows, lates, skipped, overran, nrx, fr_start, fr
     return trace_k
 
 
+#: the sections a what-if keeps from the recorded run: the node (monitor, PlantControl,
+#: loop) and the bus stay as on the bench, only the plant changes
+NODE_SECTIONS = ("loop", "control", "bus", "recording")
+
+
+def what_if_config(recorded, other):
+    """*other*'s plant with *recorded*'s node sections (:data:`NODE_SECTIONS`), validated;
+    its ``source`` is *other*'s."""
+    from bevhil.config.load import config_from_dict, to_dict
+
+    data = to_dict(other)
+    rec = to_dict(recorded)
+    for sec in NODE_SECTIONS:
+        if sec in rec:
+            data[sec] = rec[sec]
+    return config_from_dict(data, other.source)
+
+
 class Replay:
     """A recorded run rebuilt for replay; iterate it for :class:`CycleState` s, or
     :meth:`run` it to the end. *config*: another configuration (path or Config) for a
@@ -192,12 +210,12 @@ class Replay:
 
         self.record = rec = record if record is not None else load_record(run_dir)
         self.what_if = config is not None
+        recorded = load_config(rec.file("config"))
         if config is None:
-            cfg = load_config(rec.file("config"))
-        elif isinstance(config, Config):
-            cfg = config
+            cfg = recorded
         else:
-            cfg = load_config(config)
+            other = config if isinstance(config, Config) else load_config(config)
+            cfg = what_if_config(recorded, other)
         self.cfg = cfg
         lp = rec.record["loop"]
         period = float(lp["period_s"])
