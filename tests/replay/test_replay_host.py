@@ -1,0 +1,298 @@
+"""Replay (issue 21) on the host: a run recorded by the real loop, re-simulated from its
+replay record, equals the recorded trace and sent frames bit for bit; a changed record
+byte, another config or a missing record are reported.
+
+The python-can path runs under a manual clock (deterministic: commands, a command
+timeout, PlantControl SetGrade and Pause/Resume, an overrun whose skipped deadlines the
+next cycle catches up with, and the "catch-up" policy); the raw path runs in real time
+over an AF_UNIX pair with a peer process that stops the plant process (SIGSTOP) to make
+it skip deadlines.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import textwrap
+
+import cantools
+import numpy as np
+import pytest
+
+from bevhil.canio.checksum import crc8_j1850
+from bevhil.config import Config
+from bevhil.config.load import with_overrides
+from bevhil.node.quantities import ControlCommand
+from bevhil.replay import record as rr
+from bevhil.replay.engine import Replay, run_replay
+from bevhil.replay.load import ReplayError, load_record
+from bevhil.rt import rawio
+from bevhil.rt.clock import ManualClock
+from bevhil.rt.loop import HilLoop
+from bevhil.rt.realtime import RealtimeRequest
+from bevhil.rt.recorder import Recorder
+
+from tests.rt.conftest import DBC_PATH, FakeBus
+
+DB = cantools.database.load_file(DBC_PATH)
+
+
+def command(counter: int, torque: float) -> bytes:
+    data = bytearray(DB.encode_message("MotorCommand", {
+        "TorqueRequest": torque, "SpeedRequest": 0, "ControlMode": 1, "Enable": 1,
+        "AliveCounter": counter % 16, "Checksum": 0}))
+    data[7] = crc8_j1850(bytes(data[:7]))
+    return bytes(data)
+
+
+def control(action: ControlCommand, grade_pct: float = 0.0) -> bytes:
+    return DB.encode_message("PlantControl", {"Command": int(action), "GradeValue": grade_pct,
+                                              "SOCValue": 0.0})
+
+
+def record_manual(run_dir, policy="skip", seconds=3.0):
+    """A python-can run under a manual clock; returns the LoopResult."""
+    cfg = with_overrides(Config(), control={"plant_control_enabled": True},
+                         loop={"overrun_policy": policy})
+    bus = FakeBus()
+    clock = ManualClock(250.0)
+    rec = Recorder(run_dir, can_log="can.blf", period_s=1e-3)
+    n = [0]
+
+    def hook(loop):
+        k = loop.sched.k
+        if k % 10 == 3 and not 1200 <= k < 1500:  # 300 ms of silence: the timeout
+            bus.inject(0x100, command(n[0], 40.0 + 0.01 * k))
+            n[0] += 1
+        if k == 400:
+            bus.inject(0x180, control(ControlCommand.SET_GRADE, 5.0))
+        if k == 900:
+            bus.inject(0x180, control(ControlCommand.PAUSE))
+        if k == 950:
+            bus.inject(0x180, control(ControlCommand.RESUME))
+        if k in (600, 2100):  # overruns: deadlines skipped (or caught up)
+            clock.advance(4.3e-3)
+        clock.advance(2e-6 * (k % 7))  # some compute time, so wake times vary
+
+    loop = HilLoop(cfg, bus, clock=clock, recorder=rec, duration_s=seconds, on_cycle=hook,
+                   realtime=RealtimeRequest(freeze_gc=False, switch_interval_s=None))
+    bus.loop = loop
+    return loop.run()
+
+
+@pytest.fixture(scope="module")
+def manual_run(tmp_path_factory):
+    d = tmp_path_factory.mktemp("replay") / "run"
+    res = record_manual(d)
+    return d, res
+
+
+def test_python_can_run_replays_bit_for_bit(manual_run, tmp_path):
+    d, res = manual_run
+    assert res.skipped >= 8 and res.overruns >= 2  # catch-up steps in the record
+    assert res.control_applied["SET_GRADE"] == 1 and res.control_applied["PAUSE"] == 1
+    rp, out, cmp = run_replay(d, out=tmp_path / "out")
+    assert cmp.identical, cmp.divergence and cmp.divergence.text()
+    assert cmp.trace_rows[0] == cmp.trace_rows[1] == 300
+    assert cmp.frames[0] == cmp.frames[1] == res.tx_frames
+    assert rp.initial_diffs == []
+    names = [e for ev in out.events for e in ev["events"]]
+    assert "timeout" in names and "recovered" in names and "control:SET_GRADE" in names
+    # the timeout came where the recording logged it: 100 ms after the last command
+    (to,) = [ev["cycle"] for ev in out.events if "timeout" in ev["events"]]
+    assert 1290 <= to <= 1310
+    summary = json.loads((tmp_path / "out" / "replay.json").read_text())
+    assert summary["comparison"]["identical"] is True
+    # the replay's trace.csv is the recorded trace.csv, text for text
+    assert (tmp_path / "out" / "trace.csv").read_text() == (d / "trace.csv").read_text()
+
+
+def test_catch_up_policy_replays_bit_for_bit(tmp_path):
+    d = tmp_path / "run"
+    res = record_manual(d, policy="catch-up", seconds=2.5)
+    assert res.overruns >= 2 and res.skipped == 0
+    _, _, cmp = run_replay(d)
+    assert cmp.identical, cmp.divergence and cmp.divergence.text()
+
+
+def test_stepping_from_python_gives_the_same_bits(manual_run):
+    d, _ = manual_run
+    whole = Replay(d)
+    whole.run()
+    stepped = Replay(d)
+    states = []
+    for st in stepped:
+        if st.events:
+            states.append((st.k, st.events, st.state))
+    assert np.array_equal(stepped.plant.buf.view(np.uint64), whole.plant.buf.view(np.uint64))
+    assert np.array_equal(stepped.node.s.view(np.uint64), whole.node.s.view(np.uint64))
+    # a test can stop at the cycle where the timeout began
+    ks = [k for k, ev, _ in states if "timeout" in ev]
+    assert len(ks) == 1
+    again = Replay(d)
+    for st in again:
+        if st.k == ks[0]:
+            break
+    assert st.state == "SAFE_STATE" and "timeout" in st.events
+
+
+def _changed_copy(src, dst):
+    shutil.copytree(src, dst)
+    head, frames = rr.read_binary(dst / rr.FRAMES_FILE, rr.FORMATS[rr.FRAMES_FILE],
+                                  rr.FRAME_DTYPE)
+    frames = frames.copy()
+    cmd = np.nonzero((frames["id"] == 0x100) & (frames["cycle"] > 700))[0][0]
+    data = bytearray(frames["data"][cmd, :8].tobytes())
+    data[0] ^= 0x40  # TorqueRequest's low byte: another torque, checksum made valid again
+    data[7] = crc8_j1850(bytes(data[:7]))
+    frames["data"][cmd, :8] = np.frombuffer(bytes(data), np.uint8)
+    raw = (dst / rr.FRAMES_FILE).read_bytes()[:rr.HEADER_SIZE]
+    (dst / rr.FRAMES_FILE).write_bytes(raw + frames.tobytes())
+    return int(frames["cycle"][cmd])
+
+
+def test_one_changed_rx_byte_is_a_divergence_at_its_cycle(manual_run, tmp_path):
+    d, _ = manual_run
+    k = _changed_copy(d, tmp_path / "changed")
+    _, _, cmp = run_replay(tmp_path / "changed")
+    assert not cmp.identical
+    div = cmp.divergence
+    assert k <= div.k <= k + 10, div.text()  # the trace row or status frame after it
+    assert div.what in ("trace", "can") and div.recorded != div.replayed
+    # before the changed frame every bit is the same
+    assert cmp.trace_divergence.k >= k and (cmp.can_divergence is None or cmp.can_divergence.k >= k)
+    assert "first divergence" in div.text() and f"cycle {div.k}" in div.text()
+
+
+def test_cli_exit_codes_and_lines(manual_run, tmp_path, capsys):
+    from bevhil.cli import main
+
+    d, _ = manual_run
+    assert main(["replay", str(d), "--out", str(tmp_path / "a")]) == 0
+    out = capsys.readouterr().out
+    assert "identical:" in out and "x real time" in out
+    _changed_copy(d, tmp_path / "changed")
+    assert main(["replay", str(tmp_path / "changed"), "--out", str(tmp_path / "b")]) == 1
+    assert "DIVERGED: first divergence" in capsys.readouterr().out
+
+
+def test_what_if_another_plant(manual_run, tmp_path):
+    d, _ = manual_run
+    from bevhil.config.load import to_dict
+    from bevhil.replay.capture import config_toml
+
+    weak = with_overrides(Config(), battery={"cells_parallel": 4}, vehicle={"gear_ratio": 7.0})
+    p = tmp_path / "weak.toml"
+    p.write_text(config_toml(weak))
+    rp, res, cmp = run_replay(d, out=tmp_path / "w", config=str(p))
+    assert rp.what_if and not cmp.identical
+    assert cmp.divergence.what in ("trace", "can")
+    assert (tmp_path / "w" / "fig.png").stat().st_size > 10_000
+    # the same commands reached the plant: PlantControl was still enabled (the node's
+    # sections are the recorded ones) and the timeout came at the same cycle
+    names = [e for ev in res.events for e in ev["events"]]
+    assert "control:SET_GRADE" in names
+    assert to_dict(rp.cfg)["battery"]["cells_parallel"] == 4
+
+
+def test_a_run_without_the_record_is_one_line(manual_run, tmp_path):
+    d, _ = manual_run
+    old = tmp_path / "old"
+    shutil.copytree(d, old)
+    shutil.rmtree(old / "replay")
+    with pytest.raises(ReplayError) as exc:
+        load_record(old)
+    msg = str(exc.value)
+    assert "replay/record.json" in msg and "older" in msg and "\n" not in msg
+
+
+def test_fault_events_reach_the_hook(manual_run, tmp_path):
+    d, _ = manual_run
+    f = tmp_path / "faulted"
+    shutil.copytree(d, f)
+    with open(f / "events.jsonl", "a") as fh:
+        fh.write(json.dumps({"t": 0.0, "level": "INFO", "source": "fault", "kind": "fault",
+                             "cycle": 1234, "message": "fault applied"}) + "\n")
+    with pytest.raises(NotImplementedError, match="faults replay: .* cycle 1234"):
+        Replay(f)
+
+
+PEER = textwrap.dedent(r"""
+    import os, signal, socket, sys, time
+    import cantools
+    from bevhil.canio.checksum import crc8_j1850
+    from bevhil.rt.rawio import pack_frame
+    fd, dbc, plant_pid, seconds = int(sys.argv[1]), sys.argv[2], int(sys.argv[3]), float(sys.argv[4])
+    db = cantools.database.load_file(dbc)
+    sock = socket.socket(fileno=fd)
+    def command(counter, torque):
+        data = bytearray(db.encode_message("MotorCommand", {"TorqueRequest": torque,
+            "SpeedRequest": 0, "ControlMode": 1, "Enable": 1, "AliveCounter": counter % 16,
+            "Checksum": 0}))
+        data[7] = crc8_j1850(bytes(data[:7]))
+        return bytes(data)
+    def send(rec):
+        try:
+            sock.send(rec, socket.MSG_DONTWAIT)
+        except BlockingIOError:
+            pass
+    print("ready", flush=True)
+    t0 = time.monotonic()
+    due, n, stopped, ctl = t0, 0, 0, False
+    while (t := time.monotonic() - t0) < seconds:
+        if not 0.8 <= t < 1.1:  # 300 ms of silence: the command timeout
+            send(pack_frame(0x100, command(n, 50.0 + 10.0 * t)))
+            n += 1
+        if t > 0.5 and not ctl:
+            send(pack_frame(0x180, db.encode_message("PlantControl", {"Command": 1,
+                 "GradeValue": 4.0, "SOCValue": 0.0})))
+            ctl = True
+        if t > 1.5 + 0.4 * stopped and stopped < 2:  # the plant stopped for 25 ms: skips
+            os.kill(plant_pid, signal.SIGSTOP)
+            time.sleep(0.025)
+            os.kill(plant_pid, signal.SIGCONT)
+            stopped += 1
+        due += 0.01
+        while time.monotonic() < due:
+            try:
+                sock.recv(72, socket.MSG_DONTWAIT)
+            except BlockingIOError:
+                time.sleep(0.0005)
+    print(n, flush=True)
+""")
+
+
+@pytest.mark.slow
+def test_raw_path_run_replays_bit_for_bit(tmp_path):
+    a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    cfg = with_overrides(Config(), control={"plant_control_enabled": True})
+    d = tmp_path / "raw"
+    rec = Recorder(d, can_log="can.blf", period_s=1e-3)
+    loop = HilLoop(cfg, rawio.RawSocket.from_socket(a, "pair0"), recorder=rec, duration_s=2.6,
+                   realtime=RealtimeRequest(freeze_gc=False))
+    assert loop.raw
+    loop.prepare()
+    peer = subprocess.Popen([sys.executable, "-c", PEER, str(b.fileno()), str(DBC_PATH),
+                             str(os.getpid()), "2.7"], pass_fds=(b.fileno(),),
+                            stdout=subprocess.PIPE, text=True)
+    b.close()
+    try:
+        assert peer.stdout.readline() == "ready\n"
+        res = loop.run()
+        peer.communicate(timeout=30)
+    finally:
+        a.close()
+    assert res.control_applied["SET_GRADE"] == 1
+    assert res.skipped > 0  # the stops made the loop skip deadlines (and catch up)
+    assert res.command_reasons["OK"] > 100
+    rp, out, cmp = run_replay(d, out=tmp_path / "out")
+    assert cmp.identical, cmp.divergence and cmp.divergence.text()
+    assert cmp.frames[0] == cmp.frames[1] > 600
+    names = [e for ev in out.events for e in ev["events"]]
+    assert "timeout" in names and "control:SET_GRADE" in names
+    rec_ = load_record(d)
+    assert rec_.skipped.sum() == res.skipped
