@@ -53,7 +53,7 @@ def subparsers() -> dict[str, argparse.ArgumentParser]:
 
 def test_subcommands_in_a_sensible_order():
     assert list(subparsers()) == ["demo", "simulate", "run", "ecu", "check-config", "config",
-                                  "mapping", "report", "jitter", "sweep", "fmu",
+                                  "mapping", "report", "replay", "jitter", "sweep", "fmu",
                                   "install-systemd", "vcan-run", "completion"]
 
 
