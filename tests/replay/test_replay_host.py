@@ -145,7 +145,9 @@ def _changed_copy(src, dst):
     head, frames = rr.read_binary(dst / rr.FRAMES_FILE, rr.FORMATS[rr.FRAMES_FILE],
                                   rr.FRAME_DTYPE)
     frames = frames.copy()
-    cmd = np.nonzero((frames["id"] == 0x100) & (frames["cycle"] > 700))[0][0]
+    cmds = np.nonzero(frames["id"] == 0x100)[0]
+    cmd = cmds[len(cmds) // 5]  # well into Running (a frame that only counts towards
+    # leaving SafeState would change nothing the plant does)
     data = bytearray(frames["data"][cmd, :8].tobytes())
     data[0] ^= 0x40  # TorqueRequest's low byte: another torque, checksum made valid again
     data[7] = crc8_j1850(bytes(data[:7]))

@@ -178,6 +178,7 @@ def compare_run(rp, res) -> Comparison:
     if rec.record.get("bevhil_version") != now_v:
         notes.append(f"recorded with bevhil {rec.record.get('bevhil_version')}, replayed with "
                      f"{now_v}")
+    notes += _stack_notes(rec.meta.get("machine") or {})
     if rp.what_if:
         notes.append(f"what-if: replayed with {rp.cfg.source} instead of the recorded config")
     init = None
@@ -198,6 +199,21 @@ def compare_run(rp, res) -> Comparison:
                       trace_rows=(int(rec.trace.shape[0]), int(res.trace.shape[0])),
                       frames=(len(recorded), nrep), trace_divergence=tdiv,
                       can_divergence=cdiv, initial_divergence=init, notes=notes)
+
+
+def _stack_notes(recorded: dict) -> list[str]:
+    """What differs in the numeric stack between the bench and here (the compiled code's
+    bits depend on numba/LLVM, numpy, libm and the CPU): one note each."""
+    from bevhil.rt.loop import machine_facts
+
+    here = machine_facts()
+    out = []
+    for key in ("machine", "python", "numba", "numpy"):
+        a, b = recorded.get(key), here.get(key)
+        if a is not None and a != b:
+            out.append(f"recorded with {key} {a}, replayed with {b}: a difference in the last "
+                       f"bits can come from the numeric stack, not from bevhil")
+    return out
 
 
 def _earliest(a: Divergence | None, b: Divergence | None) -> Divergence | None:
