@@ -32,7 +32,7 @@ import numpy as np
 from bevhil._jit import njit
 from bevhil.node import kernel as kn
 from bevhil.node.quantities import ControlCommand, PlantState
-from bevhil.replay.load import ReplayError, ReplayRecord, load_record
+from bevhil.replay.load import ReplayRecord, load_record
 from bevhil.sim.trace import NCOL, TRACE_COLUMNS, fill_trace_row
 
 __all__ = ["Replay", "CycleState", "replay_chunk", "run_replay", "apply_faults",
