@@ -133,11 +133,27 @@ def test_stepping_from_python_gives_the_same_bits(manual_run):
     # a test can stop at the cycle where the timeout began
     ks = [k for k, ev, _ in states if "timeout" in ev]
     assert len(ks) == 1
-    again = Replay(d)
-    for st in again:
-        if st.k == ks[0]:
-            break
-    assert st.state == "SAFE_STATE" and "timeout" in st.events
+    st = Replay(d).until(lambda s: "timeout" in s.events)
+    assert st.k == ks[0] and st.state == "SAFE_STATE"
+    st = Replay(d).seek(ks[0] - 1)
+    assert st.state == "RUNNING" and st.k in (ks[0] - 1, ks[0])
+
+
+def test_a_changed_recorded_config_is_reported(manual_run, tmp_path):
+    d, _ = manual_run
+    c = tmp_path / "c"
+    shutil.copytree(d, c)
+    p = c / "replay" / "config.toml"
+    text = p.read_text()
+    assert "mass_kg = " in text
+    lines = [ln if not ln.startswith("mass_kg = ") else "mass_kg = 1400.0"
+             for ln in text.splitlines()]
+    p.write_text("\n".join(lines) + "\n")
+    _, _, cmp = run_replay(c)
+    assert not cmp.identical
+    assert any("config.toml changed since the run" in n for n in cmp.notes)
+    assert cmp.divergence.what == "initial"  # the plant's parameters differ from the start
+    assert cmp.trace_divergence is not None and cmp.trace_divergence.signal != "t_s"
 
 
 def _changed_copy(src, dst):
@@ -298,3 +314,28 @@ def test_raw_path_run_replays_bit_for_bit(tmp_path):
     assert "timeout" in names and "control:SET_GRADE" in names
     rec_ = load_record(d)
     assert rec_.skipped.sum() == res.skipped
+
+
+@pytest.mark.parametrize("interface", ["virtual", "pair"])
+def test_a_harness_run_in_real_time_replays_bit_for_bit(interface, tmp_path):
+    """The pytest plugin's harness: the real plant in real time (python-can path on a
+    virtual bus, or the raw path over an AF_UNIX pair), a time-indexed road, commands, a
+    PlantControl SetGrade and a command timeout."""
+    import time
+
+    from bevhil.testing.harness import PlantHarness
+
+    with PlantHarness(interface=interface, scenario="hill-up", record_dir=tmp_path / "run") as h:
+        h.wait_for(lambda hh: hh.status("BatteryStatus") is not None, 10.0, "BatteryStatus")
+        h.hold_command(torque_nm=70.0, duration_s=0.6)
+        h.set_grade(6.0)
+        h.hold_command(torque_nm=90.0, duration_s=0.3)
+        time.sleep(0.3)  # silence: SafeState
+        h.hold_command(torque_nm=30.0, duration_s=0.3)
+        res = h.stop()
+    assert res.control_applied["SET_GRADE"] == 1
+    rp, out, cmp = run_replay(tmp_path / "run")
+    assert cmp.identical, cmp.divergence and cmp.divergence.text()
+    assert rp.record.record["terrain"]["name"] == "hill-up"
+    names = [e for ev in out.events for e in ev["events"]]
+    assert "timeout" in names and "control:SET_GRADE" in names

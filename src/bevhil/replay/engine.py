@@ -339,6 +339,21 @@ class Replay:
                           state=PlantState(node.state).name, rx=rx, tx=tx, events=events,
                           node=node, plant=self.plant)
 
+    def seek(self, k: int) -> CycleState | None:
+        """Step until the cycle with deadline index >= *k* has run; its state (None: the
+        record ends before)."""
+        for st in self:
+            if st.k >= k:
+                return st
+        return None
+
+    def until(self, pred) -> CycleState | None:
+        """Step until ``pred(state)`` is true; that state (None: never)."""
+        for st in self:
+            if pred(st):
+                return st
+        return None
+
     def trace_row(self) -> np.ndarray:
         """The trace row of the plant now (what the loop records on a trace cycle)."""
         row = np.zeros((1, NCOL))

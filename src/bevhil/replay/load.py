@@ -108,7 +108,11 @@ def load_record(run_dir) -> ReplayRecord:
     for key in ("config", "mapping", "dbc"):
         if key not in record.get("files", {}):
             raise ReplayError(f"{rec_p}: expected files.{key}, but it is missing")
-        _need(run, f"{rr.REPLAY_DIR}/{record['files'][key]['file']}")
+        f = record["files"][key]
+        p = _need(run, f"{rr.REPLAY_DIR}/{f['file']}")
+        if f.get("sha256") and rr.sha256_file(p) != f["sha256"]:
+            notes.append(f"{rr.REPLAY_DIR}/{f['file']} changed since the run (SHA-256 "
+                         f"{rr.sha256_file(p)[:12]}, recorded {f['sha256'][:12]})")
     init_p = _need(run, rr.INITIAL_FILE)
     with np.load(init_p) as z:
         initial = {k: z[k] for k in z.files}
