@@ -54,13 +54,13 @@ def control(action: ControlCommand, grade_pct: float = 0.0) -> bytes:
                                               "SOCValue": 0.0})
 
 
-def record_manual(run_dir, policy="skip", seconds=3.0):
+def record_manual(run_dir, policy="skip", seconds=3.0, can_log="can.blf"):
     """A python-can run under a manual clock; returns the LoopResult."""
     cfg = with_overrides(Config(), control={"plant_control_enabled": True},
                          loop={"overrun_policy": policy})
     bus = FakeBus()
     clock = ManualClock(250.0)
-    rec = Recorder(run_dir, can_log="can.blf", period_s=1e-3)
+    rec = Recorder(run_dir, can_log=can_log, period_s=1e-3)
     n = [0]
 
     def hook(loop):
@@ -117,6 +117,15 @@ def test_catch_up_policy_replays_bit_for_bit(tmp_path):
     assert res.overruns >= 2 and res.skipped == 0
     _, _, cmp = run_replay(d)
     assert cmp.identical, cmp.divergence and cmp.divergence.text()
+
+
+@pytest.mark.parametrize("can_log", ["can.csv", "can.mf4"])
+def test_the_sent_frames_are_compared_in_any_can_log_format(can_log, tmp_path):
+    # python-can's CSV keeps no direction (every frame reads as received); an MF4 is
+    # written at close from its spool: both still give the plant's frames in order
+    record_manual(tmp_path / "run", seconds=0.8, can_log=can_log)
+    _, _, cmp = run_replay(tmp_path / "run")
+    assert cmp.identical and cmp.frames[0] == cmp.frames[1] > 200
 
 
 def test_stepping_from_python_gives_the_same_bits(manual_run):

@@ -112,16 +112,30 @@ def first_trace_divergence(rec: np.ndarray, rec_cols, rep: np.ndarray, rep_cols,
     return None
 
 
-def _recorded_sent(run_dir) -> list:
-    """(id, data) of every frame the plant sent, in the recorded CAN log's order."""
+def _recorded_sent(run_dir, tables) -> list:
+    """(id, data) of every frame the plant sent, in the recorded CAN log's order: frames
+    not marked received whose id (and 11/29-bit format) is one of the mapping's tx
+    messages."""
+    from bevhil.node.kernel import M_FLAGS, M_ID, M_ROLE
+    from bevhil.node.tables import FL_EXT, ROLE_TX
+    from bevhil.rundir import records as rc
     from bevhil.rundir.reader import Run
 
+    msg = tables.msg
+    ids = {(int(msg[m, M_ID]), bool(msg[m, M_FLAGS] & FL_EXT)) for m in range(msg.shape[0])
+           if msg[m, M_ROLE] == ROLE_TX}
     out = []
     for ch in Run(run_dir).frame_chunks():
-        tx = ~ch.rx & ~ch.error
-        for i in np.nonzero(tx)[0]:
-            out.append((int(ch.ids[i]), bytes(ch.data[i, :int(ch.length[i])])))
-    return out
+        ext = (ch.flags & rc.F_EXTENDED) != 0
+        for i in np.nonzero(~ch.error)[0]:
+            if (int(ch.ids[i]), bool(ext[i])) in ids:
+                out.append((int(ch.ids[i]), bytes(ch.data[i, :int(ch.length[i])]),
+                            bool(ch.rx[i])))
+    # a format that keeps no direction (python-can's CSV) reads every frame as received:
+    # then the tx ids alone tell the plant's frames
+    if any(not rx for _, _, rx in out):
+        out = [f for f in out if not f[2]]
+    return [(fid, data) for fid, data, _ in out]
 
 
 def first_frame_divergence(recorded: list, rp, res) -> tuple[Divergence | None, int]:
@@ -188,7 +202,7 @@ def compare_run(rp, res) -> Comparison:
                           a, b)
     tdiv = first_trace_divergence(rec.trace, rec.trace_columns, res.trace, TRACE_COLUMNS,
                                   res.trace_k)
-    recorded = _recorded_sent(rec.path)
+    recorded = _recorded_sent(rec.path, rp.tables)
     cdiv, nrep = first_frame_divergence(recorded, rp, res)
     if rp.what_if and init is not None:  # another plant starts differently on purpose
         notes.append(f"what-if: the initial state differs from the recorded one ({init.signal})")
