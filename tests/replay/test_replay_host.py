@@ -348,3 +348,44 @@ def test_a_harness_run_in_real_time_replays_bit_for_bit(interface, tmp_path):
     assert rp.record.record["terrain"]["name"] == "hill-up"
     names = [e for ev in out.events for e in ev["events"]]
     assert "timeout" in names and "control:SET_GRADE" in names
+
+
+def test_a_failed_send_is_replayed(tmp_path):
+    """A PlantStatus that could not be sent hands its latched flags (here Overrun) to the
+    next one: the record keeps the failure, the replay applies it at its cycle."""
+    import can
+
+    class FailingBus(FakeBus):
+        def send(self, msg, timeout=None):
+            if msg.arbitration_id == 0x310 and self.loop.sched.k == 604:
+                raise can.CanError("transmit buffer full")
+            super().send(msg, timeout)
+
+    cfg = with_overrides(Config(), loop={"command_timeout_s": 10.0})
+    bus = FailingBus()
+    clock = ManualClock(10.0)
+    d = tmp_path / "run"
+
+    def hook(loop):
+        if loop.sched.k == 600:
+            clock.advance(1.5e-3)  # an overrun: PlantStatus 604 carries Overrun
+
+    loop = HilLoop(cfg, bus, clock=clock, recorder=Recorder(d, period_s=1e-3), duration_s=1.0,
+                   on_cycle=hook, realtime=RealtimeRequest(freeze_gc=False,
+                                                           switch_interval_s=None))
+    bus.loop = loop
+    res = loop.run()
+    assert res.tx_errors == 1
+    rec = load_record(d)
+    assert rec.failed.shape[0] == 1 and int(rec.failed["cycle"][0]) == 604
+    _, _, cmp = run_replay(d)
+    assert cmp.identical, cmp.divergence and cmp.divergence.text()
+    # identical means PlantStatus 704 carried the Overrun of the one that failed. Without
+    # the failure in the record the replay takes the frame of 604 for one the bench sent
+    shutil.copytree(d, tmp_path / "nofail")
+    p = tmp_path / "nofail" / rr.FRAMES_FILE
+    _, frames = rr.read_binary(p, rr.FORMATS[rr.FRAMES_FILE], rr.FRAME_DTYPE)
+    kept = frames[frames["kind"] == rr.KIND_RX]
+    p.write_bytes(p.read_bytes()[:rr.HEADER_SIZE] + kept.tobytes())
+    _, _, cmp2 = run_replay(tmp_path / "nofail")
+    assert cmp2.divergence.k == 604 and cmp2.divergence.what == "can", cmp2.divergence.text()
