@@ -81,7 +81,10 @@ def record_manual(run_dir, policy="skip", seconds=3.0, can_log="can.blf"):
     loop = HilLoop(cfg, bus, clock=clock, recorder=rec, duration_s=seconds, on_cycle=hook,
                    realtime=RealtimeRequest(freeze_gc=False, switch_interval_s=None))
     bus.loop = loop
-    return loop.run()
+    try:
+        return loop.run()
+    finally:
+        bus.shutdown()
 
 
 @pytest.fixture(scope="module")
@@ -375,6 +378,7 @@ def test_a_failed_send_is_replayed(tmp_path):
                                                            switch_interval_s=None))
     bus.loop = loop
     res = loop.run()
+    bus.shutdown()
     assert res.tx_errors == 1
     rec = load_record(d)
     assert rec.failed.shape[0] == 1 and int(rec.failed["cycle"][0]) == 604
