@@ -245,8 +245,11 @@ def test_fault_events_reach_the_hook(manual_run, tmp_path):
     f = tmp_path / "faulted"
     shutil.copytree(d, f)
     with open(f / "events.jsonl", "a") as fh:
-        fh.write(json.dumps({"t": 0.0, "level": "INFO", "source": "fault", "kind": "fault",
-                             "cycle": 1234, "message": "fault applied"}) + "\n")
+        fh.write(json.dumps({"t": 0.0, "level": "INFO", "source": "bevhil.faults.engine",
+                             "message": "fault 1 applied at t = 1.234 s (cycle 1234): ...",
+                             "fault": {"id": 1, "kind": "stuck", "target": "signal",
+                                       "params": {}, "event": "applied", "cycle": 1234,
+                                       "t_s": 1.234}}) + "\n")
     with pytest.raises(NotImplementedError, match="faults replay: .* cycle 1234"):
         Replay(f)
 

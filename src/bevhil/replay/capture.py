@@ -93,7 +93,8 @@ def write_start(loop) -> None:
     node, plant, t = loop.node, loop.plant, loop.tables
     external = bool(loop.external)
     arrays = {"s": node.s, "n": node.n, "ms": node.ms, "ring": node.ring, "par": node.par,
-              "init": node.init, "msg": t.msg, "bind": t.bind, "bindf": t.bindf,
+              "init": node.init, "flt": node.flt, "dq_meta": node.dq_meta,
+              "dq_data": node.dq_data, "msg": t.msg, "bind": t.bind, "bindf": t.bindf,
               "enum": t.enum, "muxv": t.muxv, "reserved": t.reserved, "e2e": t.e2e}
     terrain = getattr(plant, "terrain", None)
     if not external:

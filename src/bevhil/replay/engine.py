@@ -45,19 +45,34 @@ TXC = 7
 
 
 def fault_events(events: list[dict]) -> list[dict]:
-    """The fault-injection events of a run (``kind == "fault"`` with a ``cycle``)."""
-    return [e for e in events if e.get("kind") == "fault" and "cycle" in e]
+    """The fault-injection events of a run, as ``{"kind", "target", "params", "event",
+    "cycle", ...}``: bevhil.faults logs them as ``{"fault": {...}}`` (docs/faults.md);
+    a flat ``{"kind": "fault", "cycle": k, ...}`` is taken too."""
+    out = []
+    for e in events:
+        f = e.get("fault")
+        if isinstance(f, dict) and "cycle" in f:
+            out.append(f)
+        elif e.get("kind") == "fault" and "cycle" in e:
+            out.append(e)
+    return out
 
 
-def apply_faults(replay: "Replay", events: list[dict]) -> None:
+def apply_faults(replay: "Replay", events: list[dict], table_loaded: bool = False) -> None:
     """Re-apply recorded fault injections at their cycles: the hook for the fault engine.
 
-    Not implemented yet: a run with fault events is refused (never replayed without them)."""
-    if events:
-        first = events[0]
+    Not implemented yet: a run with fault events, or whose fault table held faults when
+    the first cycle began (a ``faults.scenario``), is refused, never replayed without them.
+    Where it goes: load each fault into ``replay.node.flt`` (bevhil.faults.FaultEngine on
+    the replay's node) to start at its recorded ``cycle`` ("applied") and end at its
+    "ended"/"cleared" cycle."""
+    if events or table_loaded:
+        first = events[0] if events else {}
+        what = (f"{len(events)} fault event(s) in events.jsonl (first: {first.get('kind')} "
+                f"{first.get('event', '')} at cycle {first.get('cycle')})" if events else
+                "faults in its fault table at the first cycle (a faults.scenario)")
         raise NotImplementedError(
-            f"faults replay: {replay.record.path} has {len(events)} fault event(s) in "
-            f"events.jsonl (first at cycle {first.get('cycle')}): re-applying injected faults "
+            f"faults replay: {replay.record.path} has {what}: re-applying injected faults "
             f"at their cycles is not implemented yet (bevhil.replay.engine.apply_faults)")
 
 
@@ -120,7 +135,7 @@ def replay_chunk(node_args, ks, nows, lates, skipped, overran, nrx, fr_start, fr
     the next trace index. The same order as the loop: frames into the receive records,
     :func:`bevhil.node.kernel.node_cycle`, the failed sends' carry, the trace row."""
     (msg, bind, bindf, enum, muxv, reserved, e2e_rows, par, s, n, ms, ring, vals, out, buf,
-     init) = node_args
+     init, flt, dq_meta, dq_data) = node_args
     ntr = counts[0]
     ntxo = counts[1]
     nev = counts[2]
@@ -136,8 +151,9 @@ def replay_chunk(node_args, ks, nows, lates, skipped, overran, nrx, fr_start, fr
                 rx_data[j, c] = fr_data[f0 + j, c]
         k = ks[i]
         ntx = kn.node_cycle(msg, bind, bindf, enum, muxv, reserved, e2e_rows, par, s, n, ms,
-                            ring, vals, out, buf, init, rx_meta, rx_data, m, nows[i], k,
-                            skipped[i], lates[i], overran[i] != 0, tx_meta, tx_data)
+                            ring, vals, out, buf, init, flt, dq_meta, dq_data, rx_meta, rx_data,
+                            m, nows[i], k, skipped[i], lates[i], overran[i] != 0, tx_meta,
+                            tx_data)
         nf = fail_count[i]
         for j in range(ntx):
             row = tx_out[ntxo]
@@ -237,7 +253,12 @@ class Replay:
         self.node.warm_up()
         self.initial_diffs = self._check_initial(ini)
         self.events_recorded = Run(rec.path).events()
-        apply_faults(self, fault_events(self.events_recorded))
+        flt0 = rec.initial.get("flt")
+        apply_faults(self, fault_events(self.events_recorded),
+                     table_loaded=flt0 is not None and not np.array_equal(
+                         flt0.view(np.uint64) if flt0.dtype.kind == "f" else flt0,
+                         self.node.flt.view(np.uint64) if self.node.flt.dtype.kind == "f"
+                         else self.node.flt))
         self.node.reset_monitor(rec.t0)
         self.trace_every = int(lp["trace_every_cycles"])
         self._trace_k = 0
@@ -257,7 +278,8 @@ class Replay:
         node = self.node
         t = self.tables
         mine = {"s": node.s, "n": node.n, "ms": node.ms, "ring": node.ring, "par": node.par,
-                "init": node.init, "buf": self.plant.buf, "msg": t.msg, "bind": t.bind,
+                "init": node.init, "buf": self.plant.buf, "flt": node.flt,
+                "dq_meta": node.dq_meta, "dq_data": node.dq_data, "msg": t.msg, "bind": t.bind,
                 "bindf": t.bindf, "enum": t.enum, "muxv": t.muxv, "reserved": t.reserved,
                 "e2e": t.e2e}
         diffs = []
