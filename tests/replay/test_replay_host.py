@@ -396,3 +396,18 @@ def test_a_failed_send_is_replayed(tmp_path):
     p.write_bytes(p.read_bytes()[:rr.HEADER_SIZE] + kept.tobytes())
     _, _, cmp2 = run_replay(tmp_path / "nofail")
     assert cmp2.divergence.k == 604 and cmp2.divergence.what == "can", cmp2.divergence.text()
+
+
+def test_a_run_with_injected_faults_is_refused_not_replayed_without_them(tmp_path):
+    """The real fault engine: a fault applied through the harness is recorded as an event
+    with its cycle, and the replay refuses the run (the apply_faults hook) instead of
+    replaying it as if nothing had happened."""
+    from bevhil.testing.harness import PlantHarness
+
+    with PlantHarness(interface="virtual", record_dir=tmp_path / "run") as h:
+        h.wait_for(lambda hh: hh.status("BatteryStatus") is not None, 10.0, "BatteryStatus")
+        with h.fault("stop", message="BatteryStatus", duration_s=0.1):
+            h.hold_command(torque_nm=40.0, duration_s=0.2)
+        h.stop()
+    with pytest.raises(NotImplementedError, match=r"faults replay: .* stop applied at cycle \d+"):
+        Replay(tmp_path / "run")
