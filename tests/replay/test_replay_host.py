@@ -240,20 +240,6 @@ def test_a_run_without_the_record_is_one_line(manual_run, tmp_path):
     assert "replay/record.json" in msg and "older" in msg and "\n" not in msg
 
 
-def test_fault_events_reach_the_hook(manual_run, tmp_path):
-    d, _ = manual_run
-    f = tmp_path / "faulted"
-    shutil.copytree(d, f)
-    with open(f / "events.jsonl", "a") as fh:
-        fh.write(json.dumps({"t": 0.0, "level": "INFO", "source": "bevhil.faults.engine",
-                             "message": "fault 1 applied at t = 1.234 s (cycle 1234): ...",
-                             "fault": {"id": 1, "kind": "stuck", "target": "signal",
-                                       "params": {}, "event": "applied", "cycle": 1234,
-                                       "t_s": 1.234}}) + "\n")
-    with pytest.raises(NotImplementedError, match="faults replay: .* cycle 1234"):
-        Replay(f)
-
-
 PEER = textwrap.dedent(r"""
     import os, signal, socket, sys, time
     import cantools
@@ -398,16 +384,34 @@ def test_a_failed_send_is_replayed(tmp_path):
     assert cmp2.divergence.k == 604 and cmp2.divergence.what == "can", cmp2.divergence.text()
 
 
-def test_a_run_with_injected_faults_is_refused_not_replayed_without_them(tmp_path):
-    """The real fault engine: a fault applied through the harness is recorded as an event
-    with its cycle, and the replay refuses the run (the apply_faults hook) instead of
-    replaying it as if nothing had happened."""
+@pytest.mark.parametrize("interface", ["virtual", "pair"])
+def test_a_run_with_injected_faults_replays_bit_for_bit(interface, tmp_path):
+    """The real fault engine through the harness: a BatteryStatus dropout with a duration,
+    a stuck SOC cleared by the test, a plant fault (motor derating); the replay re-applies
+    each at its recorded cycles and is identical; without them it is not."""
     from bevhil.testing.harness import PlantHarness
 
-    with PlantHarness(interface="virtual", record_dir=tmp_path / "run") as h:
+    with PlantHarness(interface=interface, record_dir=tmp_path / "run") as h:
         h.wait_for(lambda hh: hh.status("BatteryStatus") is not None, 10.0, "BatteryStatus")
         with h.fault("stop", message="BatteryStatus", duration_s=0.1):
             h.hold_command(torque_nm=40.0, duration_s=0.2)
+        stuck = h.fault("stuck", message="BatteryStatus", signal="SOC", value=50.0)
+        h.hold_command(torque_nm=60.0, duration_s=0.2)
+        stuck.clear()
+        with h.fault("motor_derate", current_a=20.0):
+            h.hold_command(torque_nm=80.0, duration_s=0.3)
+        h.hold_command(torque_nm=20.0, duration_s=0.1)
         h.stop()
-    with pytest.raises(NotImplementedError, match=r"faults replay: .* stop applied at cycle \d+"):
-        Replay(tmp_path / "run")
+    rp, res, cmp = run_replay(tmp_path / "run")
+    assert rp.faults_loaded == 3
+    assert cmp.identical, cmp.divergence and cmp.divergence.text()
+    # the same run with its fault events removed diverges where the first fault began
+    (k_on,) = [f["cycle"] for f in rp.faults if f["event"] == "applied" and f["kind"] == "stop"]
+    bare = tmp_path / "bare"
+    shutil.copytree(tmp_path / "run", bare)
+    lines = (bare / "events.jsonl").read_text().splitlines()
+    kept = [ln for ln in lines if "fault" not in json.loads(ln)]
+    assert len(kept) < len(lines)
+    (bare / "events.jsonl").write_text("".join(ln + "\n" for ln in kept))
+    _, _, cmp2 = run_replay(bare)
+    assert not cmp2.identical and cmp2.can_divergence.k >= k_on, cmp2.divergence.text()

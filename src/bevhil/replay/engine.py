@@ -16,9 +16,9 @@ Two ways to run it:
   per cycle from Python, to stop at the cycle where something began. Both give the same
   bits (tests/replay).
 
-Faults: the lead's fault engine logs ``{"kind": "fault", "cycle": k, ...}`` events in
-``events.jsonl``; a run that has them is refused by :func:`apply_faults` until fault
-replay is implemented (the hook is where it goes: re-apply each at its cycle).
+Faults: the fault engine logs each start and end of an injected fault with its cycle
+in ``events.jsonl``; :func:`apply_faults` loads them into the replay node's fault table
+to start and end at those cycles (:mod:`bevhil.replay.faults`).
 """
 
 from __future__ import annotations
@@ -32,11 +32,11 @@ import numpy as np
 from bevhil._jit import njit
 from bevhil.node import kernel as kn
 from bevhil.node.quantities import ControlCommand, PlantState
+from bevhil.replay.faults import fault_events
 from bevhil.replay.load import ReplayRecord, load_record
 from bevhil.sim.trace import NCOL, TRACE_COLUMNS, fill_trace_row
 
-__all__ = ["Replay", "CycleState", "replay_chunk", "run_replay", "apply_faults",
-           "fault_events"]
+__all__ = ["Replay", "CycleState", "replay_chunk", "run_replay", "apply_faults"]
 
 # event rows (int64): cycle index i, k, events bits, last PlantControl action
 EVC = 4
@@ -44,36 +44,16 @@ EVC = 4
 TXC = 7
 
 
-def fault_events(events: list[dict]) -> list[dict]:
-    """The fault-injection events of a run, as ``{"kind", "target", "params", "event",
-    "cycle", ...}``: bevhil.faults logs them as ``{"fault": {...}}`` (docs/faults.md);
-    a flat ``{"kind": "fault", "cycle": k, ...}`` is taken too."""
-    out = []
-    for e in events:
-        f = e.get("fault")
-        if isinstance(f, dict) and "cycle" in f:
-            out.append(f)
-        elif e.get("kind") == "fault" and "cycle" in e:
-            out.append(e)
-    return out
+def apply_faults(replay: "Replay", faults: list[dict]) -> int:
+    """Re-apply the recorded fault injections at their cycles
+    (:func:`bevhil.replay.faults.load_recorded_faults`); returns how many."""
+    if not faults:
+        return 0
+    from bevhil.replay.faults import load_recorded_faults
 
-
-def apply_faults(replay: "Replay", events: list[dict], table_loaded: bool = False) -> None:
-    """Re-apply recorded fault injections at their cycles: the hook for the fault engine.
-
-    Not implemented yet: a run with fault events, or whose fault table held faults when
-    the first cycle began (a ``faults.scenario``), is refused, never replayed without them.
-    Where it goes: load each fault into ``replay.node.flt`` (bevhil.faults.FaultEngine on
-    the replay's node) to start at its recorded ``cycle`` ("applied") and end at its
-    "ended"/"cleared" cycle."""
-    if events or table_loaded:
-        first = events[0] if events else {}
-        what = (f"{len(events)} fault event(s) in events.jsonl (first: {first.get('kind')} "
-                f"{first.get('event', '')} at cycle {first.get('cycle')})" if events else
-                "faults in its fault table at the first cycle (a faults.scenario)")
-        raise NotImplementedError(
-            f"faults replay: {replay.record.path} has {what}: re-applying injected faults "
-            f"at their cycles is not implemented yet (bevhil.replay.engine.apply_faults)")
+    return load_recorded_faults(replay.node, replay.tables, replay.mapping,
+                                replay.record.period_s, faults,
+                                where=str(replay.record.path / "events.jsonl"))
 
 
 @dataclass
@@ -251,14 +231,13 @@ class Replay:
         # the loop's Init: the same warm-ups (they leave the state as it was)
         self.plant.warm_up()
         self.node.warm_up()
-        self.initial_diffs = self._check_initial(ini)
         self.events_recorded = Run(rec.path).events()
-        flt0 = rec.initial.get("flt")
-        apply_faults(self, fault_events(self.events_recorded),
-                     table_loaded=flt0 is not None and not np.array_equal(
-                         flt0.view(np.uint64) if flt0.dtype.kind == "f" else flt0,
-                         self.node.flt.view(np.uint64) if self.node.flt.dtype.kind == "f"
-                         else self.node.flt))
+        #: the recorded fault injections, re-applied at their cycles (bevhil.replay.faults)
+        self.faults = fault_events(self.events_recorded)
+        # a scenario's faults wait in the table at the start: they are replayed from
+        # their events, so the table is not compared then
+        self.initial_diffs = self._check_initial(ini, skip=("flt",) if self.faults else ())
+        self.faults_loaded = apply_faults(self, self.faults)
         self.node.reset_monitor(rec.t0)
         self.trace_every = int(lp["trace_every_cycles"])
         self._trace_k = 0
@@ -272,7 +251,7 @@ class Replay:
         self.version = rec.record.get("bevhil_version")
 
     # ---- set-up ----
-    def _check_initial(self, ini: dict) -> list[tuple]:
+    def _check_initial(self, ini: dict, skip=()) -> list[tuple]:
         """(array, index, recorded, replayed) of the first differences from the recorded
         initial state (empty: the node and plant start exactly as the run's did)."""
         node = self.node
@@ -284,7 +263,7 @@ class Replay:
                 "e2e": t.e2e}
         diffs = []
         for name, a in mine.items():
-            if name not in ini:
+            if name not in ini or name in skip:
                 continue
             b = ini[name]
             if a.shape != b.shape:
