@@ -1,6 +1,7 @@
 """Replay of a real bench run (issue 21): ``bevhil run`` on vcan0 (raw AF_CAN path) driven
-by the scripted ECU process, with a command timeout, a PlantControl SetGrade and the plant
-process stopped twice (SIGSTOP) so that the loop skips deadlines and catches the plant up;
+by the scripted ECU process, with a command timeout, a PlantControl SetGrade, a fault
+scenario (BatteryStatus stops for 0.3 s) and the plant process stopped twice (SIGSTOP) so
+that the loop skips deadlines and catches the plant up;
 then ``bevhil replay`` of its run folder gives the recorded trace and sent frames bit for
 bit, and a one-byte change of a recorded command gives a divergence at its cycle.
 """
@@ -37,7 +38,10 @@ def test_a_vcan_bench_run_replays_bit_for_bit(tmp_path, start_plant, start_ecu, 
     from bevhil.replay.load import load_record
 
     obs = observe("vcan0")
-    plant = start_plant("vcan0", "--config", str(_config(tmp_path)))
+    faults = tmp_path / "faults.toml"  # a scenario: BatteryStatus stops for 0.3 s
+    faults.write_text('[[fault]]\nat = 1.0\nduration = 0.3\nkind = "stop"\n'
+                      'message = "BatteryStatus"\n')
+    plant = start_plant("vcan0", "--config", str(_config(tmp_path)), "--faults", str(faults))
     plant.wait_up(obs)
     ecu = start_ecu("vcan0", 80.0)
     obs.wait_running(120.0, since=len(obs.frames), sim_s=0.5)
@@ -72,6 +76,7 @@ def test_a_vcan_bench_run_replays_bit_for_bit(tmp_path, start_plant, start_ecu, 
     assert rec.skipped.sum() == loop["skipped"]
     rp, res, cmp = run_replay(plant.run_dir, out=tmp_path / "replayed")
     assert cmp.identical, cmp.divergence.text()
+    assert rp.faults_loaded == 1  # the scenario's fault, re-applied at its cycles
     assert cmp.frames[0] == cmp.frames[1] > 500
     names = [e for ev in res.events for e in ev["events"]]
     assert "timeout" in names and "recovered" in names and "control:SET_GRADE" in names
