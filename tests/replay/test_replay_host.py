@@ -54,10 +54,12 @@ def control(action: ControlCommand, grade_pct: float = 0.0) -> bytes:
                                               "SOCValue": 0.0})
 
 
-def record_manual(run_dir, policy="skip", seconds=3.0, can_log="can.blf"):
-    """A python-can run under a manual clock; returns the LoopResult."""
+def record_manual(run_dir, policy="skip", seconds=3.0, can_log="can.blf", faults=None):
+    """A python-can run under a manual clock; returns the LoopResult. *faults*: a fault
+    scenario TOML (``faults.scenario``)."""
+    extra = {"faults": {"scenario": str(faults)}} if faults else {}
     cfg = with_overrides(Config(), control={"plant_control_enabled": True},
-                         loop={"overrun_policy": policy})
+                         loop={"overrun_policy": policy}, **extra)
     bus = FakeBus()
     clock = ManualClock(250.0)
     rec = Recorder(run_dir, can_log=can_log, period_s=1e-3)
@@ -382,6 +384,21 @@ def test_a_failed_send_is_replayed(tmp_path):
     p.write_bytes(p.read_bytes()[:rr.HEADER_SIZE] + kept.tobytes())
     _, _, cmp2 = run_replay(tmp_path / "nofail")
     assert cmp2.divergence.k == 604 and cmp2.divergence.what == "can", cmp2.divergence.text()
+
+
+def test_a_fault_scenario_replays_bit_for_bit(tmp_path):
+    """Faults of a scenario wait in the table before the first cycle; one starts inside
+    the overrun's skipped deadlines (it begins at the next executed cycle)."""
+    sc = tmp_path / "faults.toml"
+    sc.write_text('[[fault]]\nat = 0.5\nduration = 0.4\nkind = "stuck"\n'
+                  'message = "BatteryStatus"\nsignal = "SOC"\nvalue = 50.0\n'
+                  '[[fault]]\nat = 0.602\nduration = 0.5\nkind = "motor_derate"\n'
+                  'current_a = 15.0\n')
+    res = record_manual(tmp_path / "run", seconds=1.5, faults=sc)
+    assert len(res.faults) == 2 and all(f["applied_s"] is not None for f in res.faults)
+    rp, _, cmp = run_replay(tmp_path / "run")
+    assert rp.faults_loaded == 2
+    assert cmp.identical, cmp.divergence and cmp.divergence.text()
 
 
 @pytest.mark.parametrize("interface", ["virtual", "pair"])
