@@ -424,6 +424,9 @@ def test_a_run_with_injected_faults_replays_bit_for_bit(interface, tmp_path):
     assert cmp.identical, cmp.divergence and cmp.divergence.text()
     # the same run with its fault events removed diverges where the first fault began
     (k_on,) = [f["cycle"] for f in rp.faults if f["event"] == "applied" and f["kind"] == "stop"]
+    # a test or a notebook stops at the cycle where the fault began
+    st = Replay(tmp_path / "run").until(lambda s: "fault" in s.events)
+    assert st.k == k_on
     bare = tmp_path / "bare"
     shutil.copytree(tmp_path / "run", bare)
     lines = (bare / "events.jsonl").read_text().splitlines()

@@ -62,7 +62,7 @@ class CycleState:
     deadline index, ``now`` its wake time (s), ``t`` plant time after it (s), ``state`` the
     PlantState name, ``rx`` the frames it consumed and ``tx`` the frames it sent as
     ``(frame id, bytes)``, ``events`` what the node flagged (``"timeout"``, ``"recovered"``,
-    ``"nonfinite"``, ``"control:RESET"`` ...), ``outputs`` the node's outputs (SI,
+    ``"nonfinite"``, ``"control:RESET"``, ``"fault"`` ...), ``outputs`` the node's outputs (SI,
     :data:`bevhil.node.quantities.OUTPUTS` order, as of its last tx). ``node``/``plant`` are
     the live objects (read them, do not change them)."""
 
@@ -102,6 +102,8 @@ def _event_names(bits: int, action: int) -> list[str]:
         out.append("nonfinite")
     if bits & kn.EV_CONTROL:
         out.append(f"control:{ControlCommand(action).name}")
+    if bits & kn.EV_FAULT:
+        out.append("fault")  # an injected fault began or ended (replay.faults has which)
     return out
 
 
