@@ -31,6 +31,7 @@ from bevhil.replay import record as rr
 from bevhil.replay.engine import Replay, run_replay
 from bevhil.replay.load import ReplayError, load_record
 from bevhil.rt import rawio
+from bevhil.rt.timing import read_timing
 from bevhil.rt.clock import ManualClock
 from bevhil.rt.loop import HilLoop
 from bevhil.rt.realtime import RealtimeRequest
@@ -316,7 +317,11 @@ def test_raw_path_run_replays_bit_for_bit(tmp_path):
     names = [e for ev in out.events for e in ev["events"]]
     assert "timeout" in names and "control:SET_GRADE" in names
     rec_ = load_record(d)
-    assert rec_.skipped.sum() == res.skipped
+    # every dropped deadline is in timing.bin (the last row also holds those a stall dropped
+    # at the very end, which no cycle follows: the replay has nothing to step for them)
+    _, rows = read_timing(d / "timing.bin")
+    assert rows[:, 7].sum() == res.skipped
+    assert rec_.skipped.sum() == res.skipped - int(rows[-1, 7])
 
 
 @pytest.mark.parametrize("interface", ["virtual", "pair"])

@@ -517,6 +517,15 @@ class HilLoop:
     def _cycle(self) -> None:
         sched = self.sched
         late = sched.wait()
+        rec = self.recorder
+        if self._row_open:  # the wait's findings belong to the previous cycle's row
+            tb = rec.timing
+            row = tb.cur
+            n = tb.n
+            row[n, _T_OVERRUN] = 1.0 if sched.overran else 0.0
+            row[n, _T_SKIPPED] = sched.skipped_now
+            tb.commit()
+            self._row_open = False
         if sched.k >= self._end_k:  # dropped deadlines reached the end: no cycle past it
             sched.cycles -= 1  # the wait counted a cycle that does not run
             return
@@ -526,15 +535,6 @@ class HilLoop:
         now = sched.wake
         k = sched.k
         res = self.result
-        rec = self.recorder
-        if self._row_open:
-            tb = rec.timing
-            row = tb.cur
-            n = tb.n
-            row[n, _T_OVERRUN] = 1.0 if sched.overran else 0.0
-            row[n, _T_SKIPPED] = sched.skipped_now
-            tb.commit()
-            self._row_open = False
         # 1. receive: frames into the node's records (python-can path)
         node = self.node
         meta = node.rx_meta

@@ -338,13 +338,13 @@ def raw_run(node_args, fds, nfds, hdr_addr, rxbuf, ctl_buf, txbuf, t0, period, s
             now = _now(ts)
             while now < due:
                 now = _now(ts)
+        if ctl[C_TIMING] > 0:  # the wait's findings belong to the previous cycle's row
+            timing[ctl[C_TIMING] - 1, 6] = 1.0 if overran else 0.0
+            timing[ctl[C_TIMING] - 1, 7] = skipped
         if k >= ctl[C_END_K]:  # dropped deadlines reached the end: no cycle past it
             ctl[C_NEXT] = k
             return EXIT_END
         cpu0 = _cpu(ts)
-        if ctl[C_TIMING] > 0:  # the wait's findings belong to the previous cycle's row
-            timing[ctl[C_TIMING] - 1, 6] = 1.0 if overran else 0.0
-            timing[ctl[C_TIMING] - 1, 7] = skipped
         late = now - due
         if late < 0.0:
             late = 0.0
