@@ -34,7 +34,7 @@ from bevhil.config import load_config
 from bevhil.fmi.export import build_fmu
 from bevhil.fmi.plant import FmuPlant, prepare_python_slave
 from bevhil.plant import indices as ix
-from bevhil.plant.plant import Plant
+from bevhil.sim.plant import Plant
 from bevhil.rt.loop import HilLoop
 from bevhil.rt.realtime import RealtimeRequest
 

@@ -197,7 +197,7 @@ def _steps_in_numba(n, t, h, nsub, x, u, p, gx, gy, c, work, y):
 
 
 def bench_step(quick: bool) -> dict:
-    from bevhil.plant.plant import Plant
+    from bevhil.sim.plant import Plant
 
     cfg = load_config(PAPER)
     pl = Plant(cfg, 1e-3)
@@ -304,13 +304,13 @@ def bench_step(quick: bool) -> dict:
 # ---- (c) fresh process ---------------------------------------------------------------------
 
 FIRST_STEP = (
-    "from bevhil.config import load_config; from bevhil.plant.plant import Plant; "
+    "from bevhil.config import load_config; from bevhil.sim.plant import Plant; "
     "Plant(load_config('configs/paper-2010.toml'), 1e-3).step()"
 )
 
 BREAKDOWN = (
     "import time; t0 = time.perf_counter()\n"
-    "from bevhil.config import load_config; from bevhil.plant.plant import Plant\n"
+    "from bevhil.config import load_config; from bevhil.sim.plant import Plant\n"
     "t1 = time.perf_counter(); cfg = load_config('configs/paper-2010.toml')\n"
     "pl = Plant(cfg, 1e-3); t2 = time.perf_counter(); pl.step(); t3 = time.perf_counter()\n"
     "print(f'imports {t1 - t0:.2f} s, config + Plant() (prepare, dynamics from the cache) "

@@ -90,7 +90,7 @@ def test_demo_unknown_interface(capsys):
 
 
 def test_run_demo_api_without_channel_is_a_bevhil_error():
-    from bevhil.demo import run_demo
+    from bevhil.demorun import run_demo
     from bevhil.errors import ConfigError
 
     with pytest.raises(ConfigError, match=r"^channel: expected a channel \(e.g. vcan0\) with "

@@ -22,7 +22,7 @@ import numpy as np
 import bevhil
 from bevhil.config import Config
 from bevhil.ecu import EcuNode
-from bevhil.plant.plant import Plant
+from bevhil.sim.plant import Plant
 from bevhil.rt.loop import HilLoop
 from bevhil.rt.realtime import RealtimeRequest
 from bevhil.sim.scenarios import get_scenario

@@ -8,19 +8,19 @@ import json
 import numpy as np
 import pytest
 
-from bevhil.ecu.recorder import ECU_COLUMNS, EcuRecorder
+from bevhil.ecu.runlog import ECU_COLUMNS, EcuRunLog
 from bevhil.rundir import RunDirError
 
 
 def test_an_earlier_ecu_record_is_refused_and_kept(tmp_path):
-    rec = EcuRecorder(tmp_path / "ecu")
+    rec = EcuRunLog(tmp_path / "ecu")
     rec.write_rows(np.zeros((3, len(ECU_COLUMNS))))
     rec.close({"ok": True})
     before = (tmp_path / "ecu" / "ecu.csv").read_bytes()
     with pytest.raises(RunDirError, match=r"ECU record .*ecu: expected a folder without an "
                                           r"earlier ECU record, but got one holding ecu.csv, "
                                           r"ecu-summary.json \(records are never overwritten\)"):
-        EcuRecorder(tmp_path / "ecu")
+        EcuRunLog(tmp_path / "ecu")
     assert (tmp_path / "ecu" / "ecu.csv").read_bytes() == before
     assert json.loads((tmp_path / "ecu" / "ecu-summary.json").read_text()) == {"ok": True}
 
@@ -28,7 +28,7 @@ def test_an_earlier_ecu_record_is_refused_and_kept(tmp_path):
 def test_nothing_is_created_before_the_first_rows(tmp_path):
     """An ECU started next to a plant that is still starting must not make the plant's
     new run folder non-empty: the folder appears with the first rows."""
-    rec = EcuRecorder(tmp_path / "run" / "ecu")
+    rec = EcuRunLog(tmp_path / "run" / "ecu")
     assert not (tmp_path / "run").exists()
     rec.write_rows(np.ones((2, len(ECU_COLUMNS))))
     lines = (tmp_path / "run" / "ecu" / "ecu.csv").read_text().splitlines()

@@ -29,7 +29,7 @@ from bevhil.config import Config
 from bevhil.ecu import EcuNode
 from bevhil.errors import ConfigError
 from bevhil.node.mapping import default_mapping_path, load_mapping, mapping_from_dict
-from bevhil.plant.plant import Plant
+from bevhil.sim.plant import Plant
 from bevhil.rt.loop import HilLoop
 from bevhil.rt.realtime import RealtimeRequest
 from bevhil.sim.scenarios import get_scenario

@@ -14,7 +14,7 @@ from bevhil.config import load_config
 from bevhil.fmi import variables as fv
 from bevhil.fmi.plant import FmuPlant, prepare_python_slave
 from bevhil.plant import indices as ix
-from bevhil.plant.plant import Plant
+from bevhil.sim.plant import Plant
 
 from .conftest import PAPER, fmu_config
 

@@ -9,7 +9,7 @@ import pytest
 
 from bevhil.config import Config, with_overrides
 from bevhil.fmi.plant import FmuPlant
-from bevhil.plant.plant import Plant
+from bevhil.sim.plant import Plant
 from bevhil.rt.clock import ManualClock
 from bevhil.rt.loop import HilLoop, PlantState
 from bevhil.rt.realtime import RealtimeRequest

@@ -243,7 +243,7 @@ def test_100hz_step_without_substeps_diverges_and_substeps_fix_it():
 def test_plant_wrapper_at_100hz_is_stable():
     """``Plant(cfg, 10 ms)`` picks the substeps itself: 100 steps of a 60 N*m request settle
     the current on T/k and keep every state finite."""
-    from bevhil.plant.plant import Plant
+    from bevhil.sim.plant import Plant
 
     cfg = _cfg()
     pl = Plant(cfg, 10e-3)

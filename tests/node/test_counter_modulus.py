@@ -15,7 +15,7 @@ from bevhil.node.codec import TableCodec
 from bevhil.node.mapping import mapping_from_dict
 from bevhil.node.node import PlantNode
 from bevhil.node.tables import build_tables
-from bevhil.plant.plant import Plant
+from bevhil.sim.plant import Plant
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 

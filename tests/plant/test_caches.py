@@ -14,7 +14,7 @@ from bevhil.plant import indices as ix
 from bevhil.plant.model import C_EXP, C_G_A0, C_G_HI, C_G_LO, C_G_SIN, C_G_SLOPE, NC, prepare
 from bevhil.plant.model import forget_terrain
 from bevhil.plant.params import build_params, initial_state
-from bevhil.plant.plant import Plant
+from bevhil.sim.plant import Plant
 from bevhil.sim.scenarios import get_scenario
 
 ULP = np.finfo(float).eps

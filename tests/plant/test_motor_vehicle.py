@@ -8,7 +8,7 @@ import pytest
 from bevhil.config import Config, with_overrides
 from bevhil.plant import indices as ix
 from bevhil.plant.motor import motor_constant
-from bevhil.plant.plant import Plant
+from bevhil.sim.plant import Plant
 
 
 def test_motor_constant_from_ratings():

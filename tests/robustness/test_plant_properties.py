@@ -14,7 +14,7 @@ from bevhil.canio.dbc import load_dbc
 from bevhil.canio.tx import TxStatus, plant_providers, TX_SIGNALS
 from bevhil.config import Config, with_overrides
 from bevhil.plant import indices as ix
-from bevhil.plant.plant import Plant
+from bevhil.sim.plant import Plant
 
 ROOT = Path(__file__).resolve().parents[2]
 DB = load_dbc(ROOT / "dbc/bevhil.dbc")

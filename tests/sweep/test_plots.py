@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from bevhil.sweep.plots import plot_pareto, point_label
+from bevhil.sweep.pareto import plot_pareto, point_label
 from bevhil.sweep.results import Results, pareto_front
 
 

@@ -50,7 +50,7 @@ def test_run_local_writes_csv_and_parquet(tmp_path):
 
 
 def test_plot_is_written(tmp_path):
-    from bevhil.sweep.plots import plot_pareto
+    from bevhil.sweep.pareto import plot_pareto
 
     res = Results({"t_0_50_s": np.array([5.0, 6.0, np.nan]), "t_0_100_s": np.full(3, np.nan),
                    "range_km": np.array([10.0, 12.0, 3.0])})

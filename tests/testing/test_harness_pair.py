@@ -6,7 +6,7 @@ from __future__ import annotations
 import time
 
 from bevhil.config import Config
-from bevhil.demo import DEMO_FIFO_PRIORITY, _demo_scheduling, _has_sys_nice
+from bevhil.demorun import DEMO_FIFO_PRIORITY, _demo_scheduling, _has_sys_nice
 from bevhil.testing.harness import PlantHarness
 
 

@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 
 from bevhil.cli import vcan_run
-from bevhil.vcan import harness
-from bevhil.vcan.harness import HarnessOptions, VcanHarnessError
+from bevhil.vcan import runner
+from bevhil.vcan.runner import HarnessOptions, VcanHarnessError
 
 ROOT = Path(__file__).resolve().parents[2]
 VCAN_RUN = ROOT / "scripts" / "vcan-run"
@@ -21,13 +21,13 @@ VCAN_RUN = ROOT / "scripts" / "vcan-run"
 
 
 def test_parse_args_defaults_and_separator():
-    opts = harness.parse_args(["--", "sh", "-c", "exit 7"])
+    opts = runner.parse_args(["--", "sh", "-c", "exit 7"])
     assert opts == HarnessOptions(command=("sh", "-c", "exit 7"))
     assert opts.interfaces == ("vcan0",) and opts.mem == "2G" and opts.timeout is None
 
 
 def test_parse_args_options_and_command_options_kept():
-    opts = harness.parse_args(
+    opts = runner.parse_args(
         ["--interfaces", "vcan0, vcan1", "--timeout", "2.5", "--mem", "512M", "--",
          "pytest", "--timeout", "3", "--", "x"]
     )  # fmt: skip
@@ -57,7 +57,7 @@ def test_parse_args_options_and_command_options_kept():
 )
 def test_parse_args_rejects_with_message(argv, message):
     with pytest.raises(VcanHarnessError) as info:
-        harness.parse_args(argv)
+        runner.parse_args(argv)
     assert str(info.value) == message
 
 
@@ -66,7 +66,7 @@ def test_cli_subcommand_parses_like_the_launcher():
     sub = parser.add_subparsers(dest="command")
     assert vcan_run.add_parser(sub).prog == "bevhil vcan-run"
     args = parser.parse_args(["vcan-run", "--interfaces", "vcan0,vcan1", "--", "sh", "-c", "x"])
-    assert harness.options_from_args(args) == HarnessOptions(
+    assert runner.options_from_args(args) == HarnessOptions(
         command=("sh", "-c", "x"), interfaces=("vcan0", "vcan1")
     )
 
@@ -86,7 +86,7 @@ def test_guest_env_passes_all_but_host_session_variables():
         "SSH_AUTH_SOCK": "/tmp/ssh-x/agent",
         "BASH_FUNC_f%%": "() { :; }",
     }
-    passed = harness.guest_env(env)
+    passed = runner.guest_env(env)
     assert passed == {k: env[k] for k in ("PATH", "VIRTUAL_ENV", "PYTHONPATH", "CI", "HOME", "CAN_INTERFACE")}
 
 
@@ -100,7 +100,7 @@ def test_env_file_round_trips_through_bash(tmp_path):
         "UTF8": "Drehmoment ≤ 250 N·m",
     }
     path = tmp_path / "env.sh"
-    harness.write_env_file(path, env)
+    runner.write_env_file(path, env)
     out = subprocess.run(
         ["env", "-i", "/bin/bash", "-c", f'. "{path}"; env -0'],
         capture_output=True,
@@ -120,12 +120,12 @@ def test_write_job_files(tmp_path):
     )
     r, w = os.pipe()  # not ttys: no *.tty files
     try:
-        init = harness.write_job(tmp_path, opts, w, w)
+        init = runner.write_job(tmp_path, opts, w, w)
     finally:
         os.close(r)
         os.close(w)
     assert init == tmp_path / "init.sh" and os.access(init, os.X_OK)
-    assert init.read_bytes() == harness.GUEST_INIT.read_bytes()
+    assert init.read_bytes() == runner.GUEST_INIT.read_bytes()
     assert (tmp_path / "argv").read_bytes() == b"sh\0-c\0echo 'a b'\0"
     assert (tmp_path / "cwd").read_text() == str(tmp_path)
     assert (tmp_path / "interfaces").read_text() == "vcan0\nvcan1\n"
@@ -135,23 +135,23 @@ def test_write_job_files(tmp_path):
 
 
 def test_job_base_avoids_paths_the_guest_shadows(monkeypatch):
-    monkeypatch.setattr(harness.tempfile, "gettempdir", lambda: "/dev/shm")
-    assert harness._job_base() == "/tmp"
-    monkeypatch.setattr(harness.tempfile, "gettempdir", lambda: "/tmp/with space")
-    assert harness._job_base() == "/tmp"
-    monkeypatch.setattr(harness.tempfile, "gettempdir", lambda: "/var/tmp")
-    assert harness._job_base() == "/var/tmp"
+    monkeypatch.setattr(runner.tempfile, "gettempdir", lambda: "/dev/shm")
+    assert runner._job_base() == "/tmp"
+    monkeypatch.setattr(runner.tempfile, "gettempdir", lambda: "/tmp/with space")
+    assert runner._job_base() == "/tmp"
+    monkeypatch.setattr(runner.tempfile, "gettempdir", lambda: "/var/tmp")
+    assert runner._job_base() == "/var/tmp"
 
 
 def test_uml_command_pins_last_cpu_and_ties_guest_to_caller(tmp_path):
-    cmd = harness.uml_command(
+    cmd = runner.uml_command(
         "/usr/bin/linux.uml", tmp_path, tmp_path / "init.sh", "1G", {"con0": 9, "con1": 5, "con2": 6}
     )
-    if harness.shutil.which("setpriv"):
+    if runner.shutil.which("setpriv"):
         assert cmd[1:3] == ["--pdeathsig", "TERM"]
     i = cmd.index("/bin/bash")
-    assert cmd[i + 1 : i + 4] == ["-c", harness._GROUP_WRAPPER, "bevhil-vcan-guest"]
-    taskset = harness.shutil.which("taskset")
+    assert cmd[i + 1 : i + 4] == ["-c", runner._GROUP_WRAPPER, "bevhil-vcan-guest"]
+    taskset = runner.shutil.which("taskset")
     if taskset:
         i = cmd.index(taskset)
         assert cmd[i + 1 : i + 3] == ["-c", str(max(os.sched_getaffinity(0)))]
@@ -166,12 +166,12 @@ def test_uml_command_pins_last_cpu_and_ties_guest_to_caller(tmp_path):
 
 def test_find_linux_uml_messages(tmp_path):
     with pytest.raises(VcanHarnessError) as info:
-        harness.find_linux_uml("/nonexistent/linux.uml")
+        runner.find_linux_uml("/nonexistent/linux.uml")
     assert str(info.value) == (
         "linux.uml (--linux-uml): expected an executable file, but '/nonexistent/linux.uml' is not one"
     )
     with pytest.raises(VcanHarnessError) as info:
-        harness.find_linux_uml(env={"PATH": str(tmp_path), "BEVHIL_UML_PREFIX": str(tmp_path / "none")})
+        runner.find_linux_uml(env={"PATH": str(tmp_path), "BEVHIL_UML_PREFIX": str(tmp_path / "none")})
     assert str(info.value) == (
         "linux.uml: expected the user-mode Linux kernel on PATH, but it is not installed "
         "(Debian: apt-get install user-mode-linux kmod; or scripts/provision-uml)"
@@ -189,20 +189,20 @@ def test_find_linux_uml_prefers_env_then_provisioned_then_path(tmp_path):
     on_path = _fake_kernel(tmp_path / "bin" / "linux.uml")
     prefix = tmp_path / "prefix"
     env = {"PATH": str(on_path.parent), "BEVHIL_UML_PREFIX": str(prefix)}
-    assert harness.find_linux_uml(env=env) == str(on_path)
+    assert runner.find_linux_uml(env=env) == str(on_path)
     provisioned = _fake_kernel(prefix / "7.2um1-x" / "usr" / "bin" / "linux.uml")
     (prefix / "current").symlink_to("7.2um1-x")
-    assert harness.find_linux_uml(env=env) == str(prefix / "current" / "usr" / "bin" / "linux.uml")
+    assert runner.find_linux_uml(env=env) == str(prefix / "current" / "usr" / "bin" / "linux.uml")
     mine = _fake_kernel(tmp_path / "mine" / "linux.uml")
-    assert harness.find_linux_uml(env=dict(env, BEVHIL_LINUX_UML=str(mine))) == str(mine)
+    assert runner.find_linux_uml(env=dict(env, BEVHIL_LINUX_UML=str(mine))) == str(mine)
     # Modules next to the kernel (symlinks resolved), or $BEVHIL_UML_MODULES.
-    assert harness.find_modules(str(prefix / "current" / "usr" / "bin" / "linux.uml"), env) == (
+    assert runner.find_modules(str(prefix / "current" / "usr" / "bin" / "linux.uml"), env) == (
         provisioned.parent.parent / "lib" / "uml" / "modules"
     )
-    assert harness.find_modules("/usr/bin/linux.uml", env) == Path("/usr/lib/uml/modules")
-    assert harness.find_modules("/x", dict(env, BEVHIL_UML_MODULES=str(tmp_path))) == tmp_path
+    assert runner.find_modules("/usr/bin/linux.uml", env) == Path("/usr/lib/uml/modules")
+    assert runner.find_modules("/x", dict(env, BEVHIL_UML_MODULES=str(tmp_path))) == tmp_path
     with pytest.raises(VcanHarnessError) as info:
-        harness.find_modules("/x", dict(env, BEVHIL_UML_MODULES="/nonexistent"))
+        runner.find_modules("/x", dict(env, BEVHIL_UML_MODULES="/nonexistent"))
     assert str(info.value) == (
         "$BEVHIL_UML_MODULES: expected a directory of kernel modules, but '/nonexistent' is not one"
     )
@@ -212,7 +212,7 @@ def test_neither_native_nor_uml_says_why(monkeypatch, tmp_path):
     monkeypatch.setattr(harness, "setup_native", lambda names: "/sys/class/net/vcan0 does not exist")
     opts = HarnessOptions(command=("true",), env={"PATH": str(tmp_path), "BEVHIL_UML_PREFIX": str(tmp_path)})
     with pytest.raises(VcanHarnessError) as info:
-        harness.run(opts)
+        runner.run(opts)
     assert str(info.value) == (
         "vcan: expected either vcan in this kernel or user-mode Linux, but got neither: "
         "native: /sys/class/net/vcan0 does not exist; linux.uml: expected the user-mode Linux "
@@ -224,7 +224,7 @@ def test_neither_native_nor_uml_says_why(monkeypatch, tmp_path):
 def test_native_mode_only_says_why(monkeypatch):
     monkeypatch.setattr(harness, "setup_native", lambda names: "ip link add dev vcan0 type vcan: Error: Unknown device type.")
     with pytest.raises(VcanHarnessError) as info:
-        harness.run(HarnessOptions(command=("true",), mode="native"))
+        runner.run(HarnessOptions(command=("true",), mode="native"))
     assert str(info.value) == (
         "native vcan: expected vcan0 up, but ip link add dev vcan0 type vcan: Error: Unknown device type."
     )
@@ -235,7 +235,7 @@ def test_launcher_exits_125_with_the_reason():
     proc = subprocess.run(
         [str(VCAN_RUN), "--mode", "uml", "--", "true"], env=env, capture_output=True, text=True, timeout=60
     )
-    assert proc.returncode == harness.EXIT_HARNESS
+    assert proc.returncode == runner.EXIT_HARNESS
     assert proc.stdout == ""
     assert proc.stderr == (
         "vcan-run: error: linux.uml ($BEVHIL_LINUX_UML): expected an executable file, "
@@ -247,7 +247,7 @@ def test_cli_run_exits_125_with_the_reason(capsys):
     parser = argparse.ArgumentParser(prog="bevhil")
     vcan_run.add_parser(parser.add_subparsers(dest="command"))
     args = parser.parse_args(["vcan-run", "--mode", "uml", "--linux-uml", "/nonexistent/linux.uml", "--", "true"])
-    assert vcan_run.run(args) == harness.EXIT_HARNESS
+    assert vcan_run.run(args) == runner.EXIT_HARNESS
     assert capsys.readouterr().err == (
         "error: linux.uml (--linux-uml): expected an executable file, "
         "but '/nonexistent/linux.uml' is not one\n"
@@ -262,7 +262,7 @@ def test_guest_that_dies_before_the_command_says_so_in_one_line(tmp_path):
     fake.chmod(0o755)
     opts = HarnessOptions(command=("true",), mode="uml", linux_uml=str(fake))
     with pytest.raises(VcanHarnessError) as info:
-        harness.run(opts)
+        runner.run(opts)
     assert str(info.value) == (
         f"guest: expected {fake} to boot and start the command, but it died first (exit "
         "status 134): Kernel panic - not syncing: test; the guest's console log says no "
@@ -287,7 +287,7 @@ def test_the_amx_crash_is_recognised_with_what_to_do(tmp_path):
     fake.write_text(f"#!/bin/sh\ncat <<'EOF'\n{AMX_CONSOLE}EOF\nexit 134\n")
     fake.chmod(0o755)
     with pytest.raises(VcanHarnessError) as info:
-        harness.run(HarnessOptions(command=("true",), mode="uml", linux_uml=str(fake)))
+        runner.run(HarnessOptions(command=("true",), mode="uml", linux_uml=str(fake)))
     message = str(info.value)
     assert "\n" not in message
     assert message.startswith(
@@ -306,7 +306,7 @@ def test_a_guest_that_never_boots_costs_the_boot_timeout_not_the_timeout(tmp_pat
     fake.chmod(0o755)
     opts = HarnessOptions(command=("true",), mode="uml", linux_uml=str(fake), timeout=600, boot_timeout=1.0)
     with pytest.raises(VcanHarnessError) as info:
-        harness.run(opts)
+        runner.run(opts)
     assert str(info.value) == (
         f"guest: expected {fake} to start the command within 1 s (--boot-timeout), but it "
         "had not; killed it. Console: Calibrating delay loop... (--keep-job-dir keeps the "
@@ -321,7 +321,7 @@ def test_the_guest_gets_the_kernel_module_tree(tmp_path):
     modules = tmp_path / "mods"
     job = tmp_path / "job"
     job.mkdir()
-    harness.write_job(job, HarnessOptions(command=("true",)), 1, 2, modules)
+    runner.write_job(job, HarnessOptions(command=("true",)), 1, 2, modules)
     assert (job / "modules").read_bytes() == os.fsencode(str(modules))
 
 
@@ -334,7 +334,7 @@ def test_guest_init_error_is_reported(tmp_path):
     )
     fake.chmod(0o755)
     with pytest.raises(VcanHarnessError) as info:
-        harness.run(HarnessOptions(command=("true",), mode="uml", linux_uml=str(fake)))
+        runner.run(HarnessOptions(command=("true",), mode="uml", linux_uml=str(fake)))
     assert str(info.value) == (
         "guest init: expected vcan up and the command started, but got: "
         "kernel module /x/vcan.ko: expected a file, but it does not exist"

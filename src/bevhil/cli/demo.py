@@ -93,7 +93,7 @@ def check_args(args) -> str | None:
 
 def run(args) -> int:
     from bevhil.cli import state_name
-    from bevhil.demo import run_demo
+    from bevhil.demorun import run_demo
 
     channel = check_args(args)
     from bevhil.cli.term import StatusLine

@@ -262,7 +262,7 @@ def run(args) -> int:
                     if args.scenario else None)
             plant = open_fmu_plant(cfg, 1.0 / rate, road)
         elif args.scenario:
-            from bevhil.plant.plant import Plant
+            from bevhil.sim.plant import Plant
             from bevhil.sim.scenarios import get_scenario
 
             road = get_scenario(args.scenario, args.grade_index or cfg.terrain.grade_index)

@@ -146,7 +146,7 @@ def run(args) -> int:
             "compile_s": warm_s})
         warm_s = None
     if args.plot:
-        from bevhil.reports.plots import plot_traces
+        from bevhil.reports.paper_figures import plot_traces
 
         try:
             path = plot_traces(traces, args.plot)

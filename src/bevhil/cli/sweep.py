@@ -67,7 +67,7 @@ def run(args) -> int:
     if spec.metrics.plot and not args.no_plot:
         from bevhil.config import Config
         from bevhil.sweep.metrics import metrics_for
-        from bevhil.sweep.plots import plot_pareto
+        from bevhil.sweep.pareto import plot_pareto
 
         paper = metrics_for(Config(), opt)  # the paper's car, marked on the figure
         fig = plot_pareto(res, out / "pareto.png",

@@ -9,26 +9,26 @@ from __future__ import annotations
 import argparse
 import sys
 
-from bevhil.vcan import harness
+from bevhil.vcan import runner
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     parser = subparsers.add_parser(
         "vcan-run",
         help="run a command with vcan interfaces up (natively or in user-mode Linux)",
-        description=harness.build_parser().description,
-        epilog=harness.build_parser().epilog,
+        description=runner.build_parser().description,
+        epilog=runner.build_parser().epilog,
     )
-    return harness.add_arguments(parser)
+    return runner.add_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
     # Harness failures exit 125, not the dispatcher's 2, so that they cannot be
     # mistaken for an exit status of CMD (pytest exits 2 when interrupted).
     try:
-        return harness.run(harness.options_from_args(args))
-    except harness.VcanHarnessError as exc:
+        return runner.run(runner.options_from_args(args))
+    except runner.VcanHarnessError as exc:
         if getattr(args, "debug", False):
             raise
         print(f"error: {exc}", file=sys.stderr)
-        return harness.EXIT_HARNESS
+        return runner.EXIT_HARNESS

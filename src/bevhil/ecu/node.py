@@ -66,7 +66,7 @@ from bevhil.node.tables import B_LEN, FL_BRS, M_CTRB, M_E2E, M_FLAGS
 from bevhil.sim.driver import D_KAW, D_PERIOD, NS, S_INT, driver_gains, driver_update
 from bevhil.sim.scenarios import KIND_SPEED, Scenario, get_scenario
 
-from bevhil.ecu.recorder import ECU_COL, ECU_COLUMNS, EcuRecorder
+from bevhil.ecu.runlog import ECU_COL, ECU_COLUMNS, EcuRunLog
 
 __all__ = ["EcuError", "EcuNode", "EcuSummary", "derate_factor", "FAULT_FLAGS", "STATE_NAMES"]
 
@@ -571,7 +571,7 @@ class EcuNode:
     # ---- run ---------------------------------------------------------------------------
     def run(self, stop_event: threading.Event | None = None) -> EcuSummary:
         """Wait for the plant, run the scenario, disable, and return the summary."""
-        rec = EcuRecorder(self.record_dir) if self.record_dir is not None else None
+        rec = EcuRunLog(self.record_dir) if self.record_dir is not None else None
         s = self.summary
         try:
             err = self._wait_for_plant(stop_event)
@@ -784,5 +784,5 @@ class EcuNode:
 
     # ---- results -----------------------------------------------------------------------
     def column(self, name: str) -> np.ndarray:
-        """One column of the recorded rows (:data:`bevhil.ecu.recorder.ECU_COLUMNS`)."""
+        """One column of the recorded rows (:data:`bevhil.ecu.runlog.ECU_COLUMNS`)."""
         return self.trace[:self.rows, ECU_COL[name]]

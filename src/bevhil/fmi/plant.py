@@ -26,7 +26,7 @@ from bevhil.errors import FmuError
 from bevhil.fmi import variables as fv
 from bevhil.fmi.mapping import FmuMapping, load_fmu_mapping, resolve_near_config
 from bevhil.plant import indices as ix
-from bevhil.plant.plant import Plant
+from bevhil.sim.plant import Plant
 from bevhil.sim.scenarios import Scenario
 
 _OK_STATUS = 1  # fmi2OK, fmi2Warning

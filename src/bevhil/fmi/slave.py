@@ -4,7 +4,7 @@
 :class:`PlantSlave` with the configuration (``resources/bevhil-config.json``) into an FMU.
 The FMU runs in any FMI 2.0 importer whose Python has bevhil installed (pythonfmu FMUs
 embed a Python interpreter call, not the model's code): the slave steps the same
-:class:`bevhil.plant.plant.Plant` as ``bevhil run``, at the fixed step
+:class:`bevhil.sim.plant.Plant` as ``bevhil run``, at the fixed step
 ``simulation.step_s``; a communication step must be a whole number of them.
 """
 
@@ -25,7 +25,7 @@ from bevhil.fmi import TERRAINS
 from bevhil.fmi.export import CONFIG_RESOURCE
 from bevhil.fmi import variables as fv
 from bevhil.plant import indices as ix
-from bevhil.plant.plant import Plant
+from bevhil.sim.plant import Plant
 from bevhil.sim.scenarios import get_scenario
 
 

@@ -19,7 +19,7 @@ from bevhil.node import kernel as kn
 from bevhil.node import quantities as q
 from bevhil.node.tables import MAX_DATA, NodeTables
 from bevhil.plant import indices as ix
-from bevhil.plant.plant import Plant
+from bevhil.sim.plant import Plant
 from bevhil.units import RAD_S_PER_RPM
 
 __all__ = ["PlantNode", "MAX_RX", "MAX_TX"]

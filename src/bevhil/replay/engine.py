@@ -202,7 +202,7 @@ class Replay:
         from bevhil.node.mapping import load_mapping
         from bevhil.node.node import PlantNode
         from bevhil.node.tables import build_tables
-        from bevhil.plant.plant import Plant
+        from bevhil.sim.plant import Plant
         from bevhil.rundir.reader import Run
         from bevhil.sim.scenarios import Scenario
 

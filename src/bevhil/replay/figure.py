@@ -19,7 +19,7 @@ _PANELS = (("vehicle_speed_m_s", "Vehicle speed (m/s)", 1.0),
 
 def what_if_figure(path: Path, rp, res) -> Path:
     """Write *path* (PNG): each panel the recorded trace and the replayed one."""
-    from bevhil.reports.plots import _pyplot
+    from bevhil.reports.paper_figures import _pyplot
     from bevhil.sim.trace import TRACE_COLUMNS
 
     plt = _pyplot()

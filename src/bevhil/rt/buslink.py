@@ -147,6 +147,7 @@ class BusLink:
         lost = max(0.0, now - self.lost_at)
         self.result.bus_lost_s += lost
         log.warning("bus %s: working again after %.3f s (%d reopen(s))%s", self.name, lost,
-                    self.reopens_this_loss, self._after_back)
+                    self.reopens_this_loss, self.after_back)
 
-    _after_back = ""
+    #: said after "working again" (the loop: how commands are accepted again)
+    after_back = ""

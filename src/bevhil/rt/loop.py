@@ -74,7 +74,7 @@ from bevhil.node.node import PlantNode
 from bevhil.node.phases import ExternalPlantCycle
 from bevhil.node.tables import FL_BRS, FL_ERR, FL_EXT, FL_FD, FL_RTR, build_tables
 from bevhil.plant import indices as ix
-from bevhil.plant.plant import Plant
+from bevhil.sim.plant import Plant
 from bevhil.rt import rawio
 from bevhil.rt.buslink import BUS_OK_SENDS, BUS_RETRY_S, BusLink, errno_name, errno_of  # noqa: F401 (re-exported)
 from bevhil.rt.clock import MonotonicClock
@@ -276,8 +276,8 @@ class HilLoop:
         self.result = LoopResult()
         self.link = BusLink(bus, reopen, self.result, on_new_bus=self._new_bus,
                             describe_loss=self._loss_text)
-        self.link._after_back = (f"; commands are accepted after {lp.recover_count} "
-                                 f"consecutive valid frames")
+        self.link.after_back = (f"; commands are accepted after {lp.recover_count} "
+                                f"consecutive valid frames")
         self._stop = False
         self._prepared = False
         rec_rate = cfg.recording.trace_rate_hz
@@ -807,7 +807,7 @@ class HilLoop:
         node = self.node
         res = self.result
         sched.k = int(h[rawio.H_K])
-        sched._next = int(h[rawio.H_NEXT])
+        sched.next_index = int(h[rawio.H_NEXT])
         sched.cycles = int(h[rawio.H_CYCLES])
         sched.overruns = int(h[rawio.H_OVERRUNS])
         sched.skipped = int(h[rawio.H_SKIPPED])

@@ -35,6 +35,9 @@ from bevhil._jit import njit
 from bevhil.node import kernel as kn
 from bevhil.node.tables import FL_BRS, FL_ERR, FL_EXT, FL_FD, FL_RTR
 from bevhil.sim.trace import NCOL, fill_trace_row
+from bevhil.rt.timing import (
+    TM_COMPUTE, TM_CYCLE, TM_DUE, TM_LATE, TM_OVERRUN, TM_RX, TM_SKIPPED, TM_STATE, TM_TX,
+)
 
 __all__ = ["RawSocket", "raw_run", "hand_over", "new_ring_sets", "FRAME_RING", "TIMING_COLS"]
 
@@ -339,8 +342,8 @@ def raw_run(node_args, fds, nfds, hdr_addr, rxbuf, ctl_buf, txbuf, t0, period, s
             while now < due:
                 now = _now(ts)
         if ctl[C_TIMING] > 0:  # the wait's findings belong to the previous cycle's row
-            timing[ctl[C_TIMING] - 1, 6] = 1.0 if overran else 0.0
-            timing[ctl[C_TIMING] - 1, 7] = skipped
+            timing[ctl[C_TIMING] - 1, TM_OVERRUN] = 1.0 if overran else 0.0
+            timing[ctl[C_TIMING] - 1, TM_SKIPPED] = skipped
         if k >= ctl[C_END_K]:  # dropped deadlines reached the end: no cycle past it
             ctl[C_NEXT] = k
             return EXIT_END
@@ -477,15 +480,15 @@ def raw_run(node_args, fds, nfds, hdr_addr, rxbuf, ctl_buf, txbuf, t0, period, s
         end = _now(ts)
         cpu1 = _cpu(ts)
         ri = ctl[C_TIMING]
-        timing[ri, 0] = k
-        timing[ri, 1] = due - t0
-        timing[ri, 2] = late
-        timing[ri, 3] = end - now
-        timing[ri, 4] = nrx
-        timing[ri, 5] = ntx
-        timing[ri, 6] = 0.0  # filled in by the next wait
-        timing[ri, 7] = 0.0
-        timing[ri, 8] = s[kn.S_STATE]
+        timing[ri, TM_CYCLE] = k
+        timing[ri, TM_DUE] = due - t0
+        timing[ri, TM_LATE] = late
+        timing[ri, TM_COMPUTE] = end - now
+        timing[ri, TM_RX] = nrx
+        timing[ri, TM_TX] = ntx
+        timing[ri, TM_OVERRUN] = 0.0  # filled in by the next wait
+        timing[ri, TM_SKIPPED] = 0.0
+        timing[ri, TM_STATE] = s[kn.S_STATE]
         timing[ri, T_CPU] = cpu1 - cpu0
         timing[ri, T_NOW] = now
         ctl[C_TIMING] = ri + 1

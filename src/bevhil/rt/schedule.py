@@ -47,8 +47,13 @@ class Scheduler:
 
     @property
     def next_index(self) -> int:
-        """The deadline index the next :meth:`wait` starts from."""
+        """The deadline index the next :meth:`wait` starts from (the raw path sets it from
+        the compiled loop's figures)."""
         return self._next
+
+    @next_index.setter
+    def next_index(self, k: int) -> None:
+        self._next = int(k)
 
     def __init__(self, clock, period_s: float, spin_s: float = 0.0, policy: str = "skip"):
         if not (period_s > 0 and math.isfinite(period_s)):

@@ -38,11 +38,15 @@ from collections.abc import Callable
 
 import numpy as np
 
-__all__ = ["TIMING_COLUMNS", "TC", "HEADER_SIZE", "RowBuffer", "timing_header", "read_timing"]
+__all__ = ["TIMING_COLUMNS", "TC", "HEADER_SIZE", "RowBuffer", "timing_header", "read_timing",
+           "TM_CYCLE", "TM_DUE", "TM_LATE", "TM_COMPUTE", "TM_RX", "TM_TX", "TM_OVERRUN",
+           "TM_SKIPPED", "TM_STATE"]
 
 TIMING_COLUMNS = ("cycle", "due_s", "late_s", "compute_s", "rx", "tx", "overrun", "skipped",
                   "state")
 TC = {name: i for i, name in enumerate(TIMING_COLUMNS)}
+#: the columns by name, for code that fills rows (the compiled raw path too)
+TM_CYCLE, TM_DUE, TM_LATE, TM_COMPUTE, TM_RX, TM_TX, TM_OVERRUN, TM_SKIPPED, TM_STATE = range(9)
 HEADER_SIZE = 256
 FORMAT = "bevhil-timing"
 VERSION = 1

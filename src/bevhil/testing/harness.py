@@ -142,7 +142,7 @@ class PlantHarness:
     # ---- lifecycle ----
     def start(self, timeout_s: float = 120.0) -> PlantHarness:
         """Open both buses, start the loop thread, and return once it is past Init."""
-        from bevhil.plant.plant import Plant
+        from bevhil.sim.plant import Plant
         from bevhil.rt.loop import HilLoop
         from bevhil.rt.recorder import Recorder
         from bevhil.sim.scenarios import get_scenario

@@ -107,26 +107,26 @@ class Probe:
 
 def probe(kernel: str, timeout: float = PROBE_TIMEOUT_S, modules: str | None = None) -> Probe:
     """Boot *kernel* with the harness's guest, run ``true`` with vcan0 up, power off."""
-    from bevhil.vcan import harness  # the harness imports this module for its defaults
+    from bevhil.vcan import runner  # the harness imports this module for its defaults
 
     env = dict(os.environ)
-    env.pop(harness.LINUX_UML_ENV, None)
+    env.pop(runner.LINUX_UML_ENV, None)
     if modules:
-        env[harness.UML_MODULES_ENV] = modules
+        env[runner.UML_MODULES_ENV] = modules
     else:
-        env.pop(harness.UML_MODULES_ENV, None)
-    options = harness.HarnessOptions(
+        env.pop(runner.UML_MODULES_ENV, None)
+    options = runner.HarnessOptions(
         command=("true",), mode="uml", linux_uml=kernel, timeout=timeout, env=env, cwd="/"
     )
     started = time.monotonic()
     with open(os.devnull, "wb") as null:
         try:
-            rc = harness.run(options, stdout_fd=null.fileno(), stderr_fd=null.fileno())
-        except harness.VcanHarnessError as exc:
+            rc = runner.run(options, stdout_fd=null.fileno(), stderr_fd=null.fileno())
+        except runner.VcanHarnessError as exc:
             return Probe(kernel, False, str(exc), time.monotonic() - started)
     seconds = time.monotonic() - started
     if rc != 0:
-        why = "timed out" if rc == harness.EXIT_TIMEOUT else f"exit status {rc}"
+        why = "timed out" if rc == runner.EXIT_TIMEOUT else f"exit status {rc}"
         return Probe(kernel, False, f"the guest ran `true` with {why}", seconds)
     return Probe(kernel, True, "", seconds)
 
@@ -314,7 +314,7 @@ def _point_current(prefix: Path, kernel: Path) -> None:
 
 def candidates(prefix: Path, env: Mapping[str, str]) -> list[tuple[str, str]]:
     """(where, kernel) in the harness's order of preference, existing ones only."""
-    from bevhil.vcan.harness import LINUX_UML_ENV
+    from bevhil.vcan.runner import LINUX_UML_ENV
 
     found: list[tuple[str, str]] = []
     if env.get(LINUX_UML_ENV):

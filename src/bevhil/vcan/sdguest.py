@@ -13,7 +13,7 @@ The job is a command run by a ``Type=oneshot`` unit, ``bevhil-job.service``, wan
 multi-user.target, with the job folder ``/bevhil-job`` (``JOB`` on the host); the unit
 powers the guest off when the command ends, whatever its exit status (written to
 ``/bevhil-job/status``). The UML process is supervised as the vcan harness does it
-(:mod:`bevhil.vcan.harness`): pinned to one CPU, in its own process group, killed with
+(:mod:`bevhil.vcan.runner`): pinned to one CPU, in its own process group, killed with
 its helpers on a timeout or when this process dies.
 """
 
@@ -32,7 +32,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from bevhil.errors import BevhilError
-from bevhil.vcan import harness
+from bevhil.vcan import runner
 
 log = logging.getLogger(__name__)
 
@@ -126,8 +126,8 @@ def uml_command(kernel: str, merged: Path, base: Path, mem: str, console_fd: int
     prefix: list[str] = []
     if shutil.which("setpriv"):
         prefix += ["setpriv", "--pdeathsig", "TERM"]
-    prefix += ["/bin/bash", "-c", harness._GROUP_WRAPPER, "bevhil-systemd-guest"]
-    cpu = harness.last_cpu()
+    prefix += ["/bin/bash", "-c", runner._GROUP_WRAPPER, "bevhil-systemd-guest"]
+    cpu = runner.last_cpu()
     if shutil.which("taskset") and cpu is not None:
         prefix += ["taskset", "-c", str(cpu)]
     return prefix + [kernel, f"mem={mem}", "rootfstype=hostfs", f"hostfs={merged}", "rw",
@@ -150,7 +150,7 @@ def boot(root: Path, command: Sequence[str], *, mounts: Sequence[Path] = (),
     must not be on hostfs. The overlay is unmounted afterwards; the upper folder stays
     in *base* (a new temporary folder if None) for the caller to read and remove.
     """
-    kernel = kernel or harness.find_linux_uml()
+    kernel = kernel or runner.find_linux_uml()
     base = Path(base) if base else Path(tempfile.mkdtemp(prefix="bevhil-sd-"))
     upper, merged = _overlay(root, base)
     binds: list[Path] = []
@@ -175,15 +175,15 @@ def boot(root: Path, command: Sequence[str], *, mounts: Sequence[Path] = (),
             stack.callback(os.close, con_fd)
             cmd = uml_command(kernel, merged, base, mem, con_fd)
             log.info("booting systemd guest: %s", shlex.join(cmd))
-            with harness._no_core_dumps():
+            with runner._no_core_dumps():
                 proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=con_fd,
                                         stderr=con_fd, pass_fds=(con_fd,),
                                         start_new_session=True)
             try:
-                if not harness._wait_exit(proc.pid, timeout):
+                if not runner._wait_exit(proc.pid, timeout):
                     log.error("systemd guest: timed out after %g s; killing it", timeout)
             finally:
-                harness._kill_group(proc)
+                runner._kill_group(proc)
         total = time.time() - t0
     finally:
         for target in reversed(binds):
@@ -200,5 +200,5 @@ def boot(root: Path, command: Sequence[str], *, mounts: Sequence[Path] = (),
         raise SystemdGuestError(
             f"systemd guest: expected the job to finish and power the guest off within "
             f"{timeout:g} s, but it did not (linux.uml exit {proc.returncode}); console: "
-            f"{harness._console_summary(console)} ({console})")
+            f"{runner._console_summary(console)} ({console})")
     return GuestResult(status, job, upper, console, boot_s, total)

@@ -278,12 +278,12 @@ def prebuild(checkout: Path) -> int:
     group can run here at all (else nothing: the group itself says why). ``make test``
     runs it in the background during the vcan group, so the group does not wait for
     debootstrap."""
-    from bevhil.vcan import harness, provision
+    from bevhil.vcan import provision, runner
 
     if unavailable_reason():
         return 0
     try:
-        kernel = harness.find_linux_uml()
+        kernel = runner.find_linux_uml()
         spec = RootSpec(checkout=checkout, modules=provision.modules_dir_for(kernel))
         if cached_root(spec) is None:
             build(spec)

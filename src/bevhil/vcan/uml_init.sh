@@ -1,7 +1,7 @@
 #!/bin/bash
 # Guest init (PID 1) of bevhil's vcan harness inside user-mode Linux (UML).
 #
-# The harness (bevhil/vcan/harness.py) copies this file into a fresh job directory
+# The harness (bevhil/vcan/runner.py) copies this file into a fresh job directory
 # on the host, then boots `linux.uml rootfstype=hostfs init=$JOB/init.sh ...`: the
 # guest's / is the host's /, so $JOB is readable and writable from both sides, and
 # so is the rest of the host's file system (host /tmp is shared on purpose: no tmpfs

@@ -1,5 +1,7 @@
 """``Plant``: the stateful wrapper the real-time loop and tools use around the njit kernels.
 
+It sits above the kernels (:mod:`bevhil.plant`) and the integrator
+(:mod:`bevhil.integrate`): the terrain table comes in (a :class:`Scenario`, default flat).
 It owns the preallocated arrays (state, inputs, parameters, terrain table, scratch) so a
 step from Python is one call into compiled code with no allocation.
 """
@@ -17,7 +19,6 @@ from bevhil.plant.model import forget_terrain
 from bevhil.plant.params import build_params, initial_state, substeps_for
 from bevhil.sim.scenarios import Scenario, get_scenario
 from bevhil.units import RPM_PER_RAD_S
-
 
 
 class Plant:

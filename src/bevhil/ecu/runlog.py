@@ -2,7 +2,7 @@
 ``ecu-summary.json``.
 
 Rows come from the node's preallocated trace array (:data:`ECU_COLUMNS` order) and are
-appended to the CSV in blocks (:meth:`EcuRecorder.write_rows`), so a run that is killed
+appended to the CSV in blocks (:meth:`EcuRunLog.write_rows`), so a run that is killed
 keeps what was flushed. Units are in the column names (SI; SOC in percent); the plant's
 values are the mapping's outputs as last received (the bevhil DBC message that carries
 each on bevhil's own mapping in the comments), NaN or -1 while none was, or when the
@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["ECU_COLUMNS", "ECU_COL", "EcuRecorder"]
+__all__ = ["ECU_COLUMNS", "ECU_COL", "EcuRunLog"]
 
 #: Columns of ``ecu.csv`` and of :attr:`bevhil.ecu.node.EcuNode.trace`.
 ECU_COLUMNS = (
@@ -46,7 +46,7 @@ _INT_COLS = frozenset(ECU_COL[n] for n in ("enable", "alive_counter", "plant_sta
                                            "echo_latency_cycles"))
 
 
-class EcuRecorder:
+class EcuRunLog:
     """Writes ``<dir>/ecu.csv`` and, at :meth:`close`, ``<dir>/ecu-summary.json``.
 
     Through :mod:`bevhil.rundir`: an earlier ECU record is never overwritten (a folder that

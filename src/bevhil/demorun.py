@@ -102,7 +102,7 @@ def run_demo(config: str | None = None, scenario: str = "hill-up", *,
     """Run the demo; ``status(snapshot)`` is called ~5 times a second while it runs.
     ``bitrate`` (bit/s) is for an interface other than ``pair`` and ``virtual``; None: the config's."""
     from bevhil.ecu.node import EcuNode
-    from bevhil.reports.plots import plot_traces
+    from bevhil.reports.paper_figures import plot_traces
     from bevhil.reports.runreport import write_report
     from bevhil.sim.offline import simulate
     from bevhil.testing.harness import PlantHarness
