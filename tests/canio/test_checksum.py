@@ -1,4 +1,5 @@
-"""CRC-8 SAE J1850 against published reference values.
+"""CRC-8 SAE J1850 (the reference codec's table, bevhil.canio.checksum) against published
+reference values and against crccheck's ``Crc8SaeJ1850`` as the independent oracle.
 
 Check value 0x4B: reveng catalogue, CRC-8/SAE-J1850. The other vectors are the CRC8 (SAE
 J1850) test table of the AUTOSAR SWS CRC Library, section 7.2.1.1.
@@ -6,13 +7,12 @@ J1850) test table of the AUTOSAR SWS CRC Library, section 7.2.1.1.
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
+from crccheck.crc import Crc8SaeJ1850
 from hypothesis import given
 from hypothesis import strategies as st
 
-from bevhil.canio.checksum import (CRC8_CHECK, crc8_j1850, crc8_j1850_bitwise,
-                                   crc8_j1850_nb)
+from bevhil.canio.checksum import CRC8_CHECK, CRC8_INIT, CRC8_TABLE, CRC8_XOROUT
 
 AUTOSAR_VECTORS = [
     ("00000000", 0x59),
@@ -25,32 +25,30 @@ AUTOSAR_VECTORS = [
 ]
 
 
+def table_crc(data: bytes) -> int:
+    """The CRC the way bevhil.canio.codec runs it on CRC8_TABLE."""
+    crc = CRC8_INIT
+    for b in data:
+        crc = CRC8_TABLE[crc ^ b]
+    return crc ^ CRC8_XOROUT
+
+
 def test_check_value():
-    assert CRC8_CHECK == 0x4B
-    assert crc8_j1850(b"123456789") == 0x4B
-    assert crc8_j1850_bitwise(b"123456789") == 0x4B
+    assert CRC8_CHECK == 0x4B == table_crc(b"123456789") == Crc8SaeJ1850.calc(b"123456789")
 
 
 @pytest.mark.parametrize("hexdata,crc", AUTOSAR_VECTORS)
 def test_autosar_vectors(hexdata, crc):
     data = bytes.fromhex(hexdata)
-    assert crc8_j1850(data) == crc
-    assert crc8_j1850_nb(np.frombuffer(data, dtype=np.uint8), len(data)) == crc
-
-
-def test_empty_is_init_xor_xorout():
-    assert crc8_j1850(b"") == 0x00
+    assert table_crc(data) == crc == Crc8SaeJ1850.calc(data)
 
 
 @given(st.binary(max_size=64))
-def test_table_matches_bitwise_and_numba(data):
-    expected = crc8_j1850_bitwise(data)
-    assert crc8_j1850(data) == expected
-    arr = np.frombuffer(data, dtype=np.uint8) if data else np.zeros(0, np.uint8)
-    assert crc8_j1850_nb(arr, len(data)) == expected
+def test_table_matches_crccheck(data):
+    assert table_crc(data) == Crc8SaeJ1850.calc(data)
 
 
 def test_motor_command_worked_example():
     # docs/can-interface.md: TorqueRequest 150 N*m, SpeedRequest 3000 rpm, Torque, Enable 1,
     # AliveCounter 5 -> bytes 0..6 = DC 05 B8 0B 11 00 05, CRC 0x97.
-    assert crc8_j1850(bytes.fromhex("DC05B80B110005")) == 0x97
+    assert Crc8SaeJ1850.calc(bytes.fromhex("DC05B80B110005")) == 0x97

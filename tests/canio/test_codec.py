@@ -8,7 +8,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from bevhil.canio.checksum import crc8_j1850
+from crccheck.crc import Crc8SaeJ1850
 from bevhil.canio.codec import COMMAND_SIGNALS, Codec, Reason
 from bevhil.canio.dbc import SIGNAL_MAP, signal_range
 
@@ -41,7 +41,7 @@ def test_our_encode_decodes_with_cantools(db, codec, msg_name, data):
     for n, v in zip(enc.signal_names, values):
         assert abs(decoded[n] - v) <= _sig(db, msg_name, n).scale * (1 + 1e-9), n
     if msg_name == "MotorCommand":
-        assert decoded["Checksum"] == crc8_j1850(frame[:7]) == frame[7]
+        assert decoded["Checksum"] == Crc8SaeJ1850.calc(frame[:7]) == frame[7]
 
 
 @pytest.mark.parametrize("msg_name", MESSAGES)

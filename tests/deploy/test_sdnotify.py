@@ -61,14 +61,13 @@ def test_status_newlines_are_flattened(notify_path_listener):
     assert m.fields == {"STATUS": "a READY=1  b"}
 
 
-def test_extend_timeout_and_raw_notify(notify_path_listener):
+def test_extend_timeout(notify_path_listener):
     n = _notifier(notify_path_listener)
     assert n.extend_timeout(300.0)
-    assert n.notify("RELOADING=1", "STATUS=reloading")
     assert not n.extend_timeout(-1.0)
     assert not n.extend_timeout(math.inf)
     got = [m.payload for m in notify_path_listener.drain()]
-    assert got == [b"EXTEND_TIMEOUT_USEC=300000000", b"RELOADING=1\nSTATUS=reloading"]
+    assert got == [b"EXTEND_TIMEOUT_USEC=300000000"]
 
 
 def test_parse_notify_address():
@@ -176,7 +175,7 @@ def test_watchdog_interval_is_half_of_watchdog_usec(notify_path_listener):
 def test_pinger_pings_at_exactly_half_the_watchdog_timeout(notify_path_listener):
     n = _notifier(notify_path_listener, WATCHDOG_USEC=3_000_000)
     pinger = WatchdogPinger(n)
-    assert pinger.interval == 1.5
+    assert pinger.enabled
     ping_times = []
     for k in range(10_001):  # a 1 ms loop from t = 0 to t = 10 s
         now = k / 1000.0
@@ -209,7 +208,7 @@ def test_pinger_after_a_stall_resumes_without_a_burst():
 
 def test_pinger_disabled_without_watchdog(notify_path_listener):
     pinger = WatchdogPinger(_notifier(notify_path_listener))  # NOTIFY_SOCKET but no WATCHDOG_USEC
-    assert not pinger.enabled and pinger.interval is None
+    assert not pinger.enabled
     assert not any(pinger.tick(k * 0.1) for k in range(100))
     assert notify_path_listener.drain() == []
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import sys
 import threading
 
-from bevhil.canio.checksum import crc8_j1850
+from crccheck.crc import Crc8SaeJ1850
 from bevhil.node.codec import TableCodec
 from bevhil.node.mapping import mapping_for
 from bevhil.config import Config
@@ -31,7 +31,7 @@ def test_encode_and_decode_from_two_threads_never_mix_frames():
         for i in range(3000):
             data = codec.encode("MotorCommand", {"torque_request": 10.0, "mode": 1,
                                                  "enable": 1}, counter=i % 16)
-            bad += len(data) != 8 or crc8_j1850(data[:7]) != data[7]
+            bad += len(data) != 8 or Crc8SaeJ1850.calc(data[:7]) != data[7]
     finally:
         stop.set()
         t.join()

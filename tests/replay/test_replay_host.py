@@ -23,7 +23,7 @@ import cantools
 import numpy as np
 import pytest
 
-from bevhil.canio.checksum import crc8_j1850
+from crccheck.crc import Crc8SaeJ1850
 from bevhil.config import Config
 from bevhil.config.load import with_overrides
 from bevhil.node.quantities import ControlCommand
@@ -46,7 +46,7 @@ def command(counter: int, torque: float) -> bytes:
     data = bytearray(DB.encode_message("MotorCommand", {
         "TorqueRequest": torque, "SpeedRequest": 0, "ControlMode": 1, "Enable": 1,
         "AliveCounter": counter % 16, "Checksum": 0}))
-    data[7] = crc8_j1850(bytes(data[:7]))
+    data[7] = Crc8SaeJ1850.calc(bytes(data[:7]))
     return bytes(data)
 
 
@@ -181,7 +181,7 @@ def _changed_copy(src, dst):
     # leaving SafeState would change nothing the plant does)
     data = bytearray(frames["data"][cmd, :8].tobytes())
     data[0] ^= 0x40  # TorqueRequest's low byte: another torque, checksum made valid again
-    data[7] = crc8_j1850(bytes(data[:7]))
+    data[7] = Crc8SaeJ1850.calc(bytes(data[:7]))
     frames["data"][cmd, :8] = np.frombuffer(bytes(data), np.uint8)
     raw = (dst / rr.FRAMES_FILE).read_bytes()[:rr.HEADER_SIZE]
     (dst / rr.FRAMES_FILE).write_bytes(raw + frames.tobytes())
@@ -246,7 +246,7 @@ def test_a_run_without_the_record_is_one_line(manual_run, tmp_path):
 PEER = textwrap.dedent(r"""
     import os, signal, socket, sys, time
     import cantools
-    from bevhil.canio.checksum import crc8_j1850
+    from crccheck.crc import Crc8SaeJ1850
     from bevhil.rt.rawio import pack_frame
     fd, dbc, plant_pid, seconds = int(sys.argv[1]), sys.argv[2], int(sys.argv[3]), float(sys.argv[4])
     db = cantools.database.load_file(dbc)
@@ -255,7 +255,7 @@ PEER = textwrap.dedent(r"""
         data = bytearray(db.encode_message("MotorCommand", {"TorqueRequest": torque,
             "SpeedRequest": 0, "ControlMode": 1, "Enable": 1, "AliveCounter": counter % 16,
             "Checksum": 0}))
-        data[7] = crc8_j1850(bytes(data[:7]))
+        data[7] = Crc8SaeJ1850.calc(bytes(data[:7]))
         return bytes(data)
     def send(rec):
         try:

@@ -9,7 +9,7 @@ import math
 import cantools
 import pytest
 
-from bevhil.canio.checksum import crc8_j1850
+from crccheck.crc import Crc8SaeJ1850
 from bevhil.plant import indices as ix
 from bevhil.rt.loop import PlantState
 
@@ -24,7 +24,7 @@ def _command(counter: int, torque: float = 40.0, **raw) -> bytes:
         "AliveCounter": counter, "Checksum": 0}))
     for i, v in raw.items():
         data[int(i[1:])] = v
-    data[7] = crc8_j1850(bytes(data[:7]))
+    data[7] = Crc8SaeJ1850.calc(bytes(data[:7]))
     return bytes(data)
 
 

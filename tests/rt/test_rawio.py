@@ -32,7 +32,7 @@ DB = cantools.database.load_file(DBC_PATH)
 PEER = textwrap.dedent(r"""
     import socket, struct, sys, time
     import cantools
-    from bevhil.canio.checksum import crc8_j1850
+    from crccheck.crc import Crc8SaeJ1850
     from bevhil.rt.rawio import pack_frame
     fd, dbc, out = int(sys.argv[1]), sys.argv[2], sys.argv[3]
     db = cantools.database.load_file(dbc)
@@ -41,7 +41,7 @@ PEER = textwrap.dedent(r"""
     def command(counter, **patch):
         data = bytearray(db.encode_message("MotorCommand", {"TorqueRequest": 80.0, "SpeedRequest": 0,
             "ControlMode": 1, "Enable": 1, "AliveCounter": counter % 16, "Checksum": 0}))
-        data[7] = crc8_j1850(bytes(data[:7]))
+        data[7] = Crc8SaeJ1850.calc(bytes(data[:7]))
         return bytes(data)
     odd = [pack_frame(0x100, command(0), rtr=True), pack_frame(0x100, command(0), extended=True),
            pack_frame(0x100, command(0).ljust(12, b"\0"), fd=True), pack_frame(0x123, b"\x01")]

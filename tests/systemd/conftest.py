@@ -25,7 +25,7 @@ from pathlib import Path
 import pytest
 
 from bevhil import _jit
-from bevhil.canio.checksum import crc8_j1850
+from crccheck.crc import Crc8SaeJ1850
 from bevhil.vcan import harness, provision, sdguest, sdroot
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -49,7 +49,7 @@ def _skip_or_fail(reason: str) -> None:
 def motor_command(torque_nm: float, counter: int) -> bytes:
     """MotorCommand by the byte table of docs/can-interface.md: torque mode, enabled."""
     head = struct.pack("<hhBBB", round(torque_nm / 0.1), 0, 1 | 1 << 4, 0, counter & 0x0F)
-    return head + bytes([crc8_j1850(head)])
+    return head + bytes([Crc8SaeJ1850.calc(head)])
 
 
 def cansend_frames() -> list[str]:

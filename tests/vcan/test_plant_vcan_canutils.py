@@ -1,7 +1,7 @@
 """The plant against independent peers: Debian's can-utils on vcan0.
 
 - ``cansend`` sends MotorCommands built here byte by byte from docs/can-interface.md (CRC
-  from ``bevhil.canio.checksum``), one process per frame as a shell loop would, and the
+  from crccheck), one process per frame as a shell loop would, and the
   plant obeys; ``candump -L`` records the traffic and ``bevhil jitter`` analyses it.
 - ``cangen -g 0`` floods random frames at full speed: random ids (the kernel's receive
   filters keep them from the plant) and random lengths and data on the command id (the
@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bevhil.canio.checksum import crc8_j1850
+from crccheck.crc import Crc8SaeJ1850
 from bevhil.rt.timing import TIMING_COLUMNS, read_timing
 
 pytestmark = pytest.mark.vcan
@@ -50,12 +50,12 @@ def motor_command(torque_nm: float, counter: int, mode: int = 1, enable: int = 1
     """MotorCommand by the byte table of docs/can-interface.md, independent of the Codec."""
     head = struct.pack("<hhBBB", round(torque_nm / 0.1), 0, mode | enable << 4, 0,
                        counter & 0x0F)
-    return head + bytes([crc8_j1850(head)])
+    return head + bytes([Crc8SaeJ1850.calc(head)])
 
 
 def test_motor_command_bytes_match_the_documented_example():
     ex = struct.pack("<hhBBB", 1500, 3000, 0x11, 0, 5)
-    assert (ex + bytes([crc8_j1850(ex)])).hex().upper() == "DC05B80B11000597"
+    assert (ex + bytes([Crc8SaeJ1850.calc(ex)])).hex().upper() == "DC05B80B11000597"
     assert motor_command(150.0, 5)[:2] == bytes.fromhex("DC05")
 
 

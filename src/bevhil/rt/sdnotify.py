@@ -53,7 +53,6 @@ __all__ = [
 _READY = b"READY=1"
 _STOPPING = b"STOPPING=1"
 _WATCHDOG = b"WATCHDOG=1"
-_RELOADING = b"RELOADING=1"
 
 
 def parse_notify_address(value: str) -> bytes:
@@ -205,12 +204,6 @@ class Notifier:
         self.sent += 1
         return True
 
-    def notify(self, *assignments: str) -> bool:
-        """Send ``KEY=VALUE`` assignments in one datagram, e.g. ``notify("READY=1", "STATUS=ok")``."""
-        if self._sock is None:
-            return False
-        return self.send("\n".join(assignments).encode("utf-8", "replace"))
-
     def ready(self, status: str | None = None) -> bool:
         """``READY=1``: start-up is finished (Type=notify leaves 'activating')."""
         if self._sock is None:
@@ -232,10 +225,6 @@ class Notifier:
         if status is None:
             return self.send(_STOPPING)
         return self.send(_STOPPING + b"\n" + _status_bytes(status))
-
-    def reloading(self) -> bool:
-        """``RELOADING=1``: configuration reload in progress (send ``ready()`` after)."""
-        return self.send(_RELOADING) if self._sock is not None else False
 
     def watchdog(self) -> bool:
         """``WATCHDOG=1``: one keep-alive ping. Prefer :class:`WatchdogPinger` in the loop."""
@@ -259,12 +248,6 @@ class Notifier:
         sock, self._sock = self._sock, None
         if sock is not None:
             sock.close()
-
-    def __enter__(self) -> Notifier:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     def __repr__(self) -> str:
         addr = None if self._address is None else self._address.replace(b"\0", b"@", 1)
@@ -309,16 +292,6 @@ class WatchdogPinger:
     @property
     def enabled(self) -> bool:
         return self._due != math.inf
-
-    @property
-    def interval(self) -> float | None:
-        """Seconds between pings, or None when disabled."""
-        return self._interval if self.enabled else None
-
-    @property
-    def next_due(self) -> float:
-        """Monotonic time of the next ping (``-inf`` before the first, ``inf`` if disabled)."""
-        return self._due
 
     def tick(self, now: float) -> bool:
         """Ping if due at ``now`` (seconds, monotonic); True if a ping was sent."""
