@@ -30,6 +30,7 @@ sysdeps:
 # group does the same by itself (not root, no debootstrap, the archive unreachable). Its
 # guest root (debootstrap, cached) is built in the background while the vcan group runs.
 test: $(STAMP) sysdeps
+	$(PY) -m ruff check src tests bench examples
 	$(PY) -m pytest -m "not vcan and not systemd"
 	@$(PY) -m bevhil.vcan.sdroot . > .systemd-root-prebuild.log 2>&1 & pre=$$!; \
 	rc=0; scripts/vcan-run -- $(PY) -m pytest -m vcan || rc=$$?; \

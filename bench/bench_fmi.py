@@ -34,9 +34,9 @@ from bevhil.config import load_config
 from bevhil.fmi.export import build_fmu
 from bevhil.fmi.plant import FmuPlant, prepare_python_slave
 from bevhil.plant import indices as ix
-from bevhil.sim.plant import Plant
 from bevhil.rt.loop import HilLoop
 from bevhil.rt.realtime import RealtimeRequest
+from bevhil.sim.plant import Plant
 
 REPO = Path(__file__).resolve().parents[1]
 PAPER = REPO / "configs" / "paper-2010.toml"

@@ -321,14 +321,16 @@ def main() -> None:
         return
     kind = args.bus or ("udp" if udp_possible() else "virtual")
     if kind == "udp" and not args.inner:
-        argv = [a for a in sys.argv[1:]]
+        argv = list(sys.argv[1:])
         raise SystemExit(in_private_netns([*argv, "--bus", "udp", "--inner"]))
     period_us = int(round(1e6 / args.rate))
     codec = Codec.from_file(resolve_dbc_path(Config().bus.dbc))
     print(f"machine: {os.uname().release}, {os.cpu_count()} CPUs, load "
           f"{os.getloadavg()[0]:.2f}; {args.seconds:g} s per run at {args.rate:g} Hz, "
           f"SCHED_FIFO {args.fifo or 'off'}, CPU {args.cpu if args.cpu is not None else 'any'}"
-          f"; bus {kind} ({'ECU and flood in their own processes, private netns' if kind == 'udp' else 'ECU and flood threads in the plant process'})")
+          f"; bus {kind} ("
+          + ("ECU and flood in their own processes, private netns" if kind == "udp"
+             else "ECU and flood threads in the plant process") + ")")
     st0 = steal_s()
     ct = cyclictest(args.seconds, period_us, args.fifo, args.cpu)
     ct["steal_s"] = steal_s() - st0

@@ -6,7 +6,6 @@ the test plays the ECU.
 """
 
 import pytest
-
 from cruise_control import CruiseController
 
 

@@ -5,10 +5,10 @@ from __future__ import annotations
 import math
 
 import pytest
+from crccheck.crc import Crc8SaeJ1850
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from crccheck.crc import Crc8SaeJ1850
 from bevhil.canio.codec import COMMAND_SIGNALS, Codec, Reason
 from bevhil.canio.dbc import SIGNAL_MAP, signal_range
 

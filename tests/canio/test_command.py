@@ -6,8 +6,7 @@ import math
 
 import pytest
 
-from bevhil.canio.command import (CommandMonitor, CommandValidator, Fault, Mode, MonitorState,
-                                  Reason)
+from bevhil.canio.command import CommandMonitor, CommandValidator, Fault, Mode, MonitorState, Reason
 
 DT = 0.001  # loop period, s
 

@@ -11,8 +11,7 @@ import cantools
 import pytest
 
 from bevhil.canio.codec import Codec
-from bevhil.canio.dbc import (SIGNAL_MAP, check_signal_map, cycle_times_ms, load_and_check,
-                              load_dbc)
+from bevhil.canio.dbc import SIGNAL_MAP, check_signal_map, cycle_times_ms, load_and_check, load_dbc
 from bevhil.errors import DbcError
 
 

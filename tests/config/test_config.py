@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from bevhil.config import Config, load_config, to_dict, config_from_dict
+from bevhil.config import Config, config_from_dict, load_config, to_dict
 from bevhil.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -58,7 +58,7 @@ class NotifyListener:
         while time.monotonic() < deadline:
             try:
                 data, anc, _flags, _addr = self.sock.recvmsg(4096, socket.CMSG_SPACE(_UCRED.size))
-            except socket.timeout:
+            except TimeoutError:
                 continue
             pid = None
             for level, kind, cdata in anc:

@@ -147,7 +147,8 @@ def test_finds_the_checkout_example_config_when_present(monkeypatch, tmp_path):
 
 
 def test_missing_venv_binary_is_a_clear_error(tmp_path, example):
-    args = parse(["--prefix", str(tmp_path / "root"), "--venv", str(tmp_path / "novenv"), "--example-config", str(example)])
+    args = parse(["--prefix", str(tmp_path / "root"), "--venv", str(tmp_path / "novenv"),
+                  "--example-config", str(example)])
     with pytest.raises(ConfigError) as exc:
         inst.run(args)
     assert str(exc.value) == (

@@ -200,7 +200,7 @@ def test_pinger_keeps_absolute_deadlines_with_an_odd_cycle():
 def test_pinger_after_a_stall_resumes_without_a_burst():
     n = _FakeNotifier()
     pinger = WatchdogPinger(n, interval=1.5)
-    times = [t for t in (0.0, 1.0, 1.5, 2.0)] + [7.2, 7.3, 8.0, 8.7, 9.0]
+    times = [0.0, 1.0, 1.5, 2.0, 7.2, 7.3, 8.0, 8.7, 9.0]
     pinged = [t for t in times if pinger.tick(t)]
     # stalled from 2.0 to 7.2: one ping on return (not three catch-up pings), then every 1.5 s
     assert pinged == [0.0, 1.5, 7.2, 8.7]

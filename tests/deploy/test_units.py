@@ -246,7 +246,8 @@ def _documented_keys(manpage: str) -> dict[str, set[str]]:
 
 @pytest.mark.parametrize(
     ("name", "manpage"),
-    [("80-can0.network", "systemd.network"), ("80-vcan0.network", "systemd.network"), ("80-vcan0.netdev", "systemd.netdev")],
+    [("80-can0.network", "systemd.network"), ("80-vcan0.network", "systemd.network"),
+     ("80-vcan0.netdev", "systemd.netdev")],
 )
 def test_networkd_keys_are_documented_for_this_systemd(name, manpage):
     documented = _documented_keys(manpage)

@@ -23,7 +23,6 @@ import uuid
 from pathlib import Path
 
 import can
-import numpy as np
 import pytest
 
 from bevhil.canio.codec import Codec, Reason

@@ -22,9 +22,9 @@ import numpy as np
 import bevhil
 from bevhil.config import Config
 from bevhil.ecu import EcuNode
-from bevhil.sim.plant import Plant
 from bevhil.rt.loop import HilLoop
 from bevhil.rt.realtime import RealtimeRequest
+from bevhil.sim.plant import Plant
 from bevhil.sim.scenarios import get_scenario
 
 

@@ -29,9 +29,9 @@ from bevhil.config import Config
 from bevhil.ecu import EcuNode
 from bevhil.errors import ConfigError
 from bevhil.node.mapping import default_mapping_path, load_mapping, mapping_from_dict
-from bevhil.sim.plant import Plant
 from bevhil.rt.loop import HilLoop
 from bevhil.rt.realtime import RealtimeRequest
+from bevhil.sim.plant import Plant
 from bevhil.sim.scenarios import get_scenario
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -18,7 +18,6 @@ from bevhil.canio.codec import Reason
 from bevhil.config import Config
 from bevhil.ecu import ECU_COLUMNS, EcuError, EcuNode, derate_factor
 from bevhil.ecu.node import FAULT_FLAGS
-
 from bevhil.sim.scenarios import Scenario
 
 SAFE, FAULT = 3, 4  # PlantState values of the DBC

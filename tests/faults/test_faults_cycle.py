@@ -276,7 +276,7 @@ def test_bad_scenarios(tmp_path, text, match):
 
 def test_a_scenario_with_too_many_overlapping_faults(tmp_path):
     p = tmp_path / "s.toml"
-    p.write_text("".join(f'[[fault]]\nat = 1.0\nkind = "drop"\nmessage = "BatteryStatus"\n'
+    p.write_text("".join('[[fault]]\nat = 1.0\nkind = "drop"\nmessage = "BatteryStatus"\n'
                          for _ in range(fk.NFAULT + 1)))
     cfg = with_overrides(Config(), faults={"scenario": str(p)})
     with pytest.raises(FaultSpecError, match=f"at most {fk.NFAULT} faults at once"):

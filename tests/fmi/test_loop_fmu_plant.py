@@ -9,10 +9,10 @@ import pytest
 
 from bevhil.config import Config, with_overrides
 from bevhil.fmi.plant import FmuPlant
-from bevhil.sim.plant import Plant
 from bevhil.rt.clock import ManualClock
 from bevhil.rt.loop import HilLoop, PlantState
 from bevhil.rt.realtime import RealtimeRequest
+from bevhil.sim.plant import Plant
 
 from .conftest import Ecu, FakeBus
 

@@ -10,8 +10,16 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from bevhil.errors import ConfigError
-from bevhil.node.bits import (bit_positions, check_fits, field_bytes, field_mask, from_signed,
-                              get_raw, set_raw, to_signed)
+from bevhil.node.bits import (
+    bit_positions,
+    check_fits,
+    field_bytes,
+    field_mask,
+    from_signed,
+    get_raw,
+    set_raw,
+    to_signed,
+)
 
 
 @st.composite

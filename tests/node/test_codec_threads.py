@@ -7,9 +7,10 @@ import sys
 import threading
 
 from crccheck.crc import Crc8SaeJ1850
+
+from bevhil.config import Config
 from bevhil.node.codec import TableCodec
 from bevhil.node.mapping import mapping_for
-from bevhil.config import Config
 
 
 def test_encode_and_decode_from_two_threads_never_mix_frames():

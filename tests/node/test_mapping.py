@@ -60,7 +60,8 @@ CASES = [
     (lambda d: d["command"]["checksum"].__setitem__("scheme", "crc16_ccitt_false"),
      "m.toml: command MotorCommand.checksum checksum field: expected 16 bits (the width of "
      "crc16_ccitt_false), but got 8 bits"),
-    (lambda d: tx(d, 4)["signals"].__setitem__("PlantState", {"output": "plant_state", "values": {"init": 0, "ready": 1}}),
+    (lambda d: tx(d, 4)["signals"].__setitem__(
+        "PlantState", {"output": "plant_state", "values": {"init": 0, "ready": 1}}),
      "m.toml: tx[4] PlantStatus.signals.PlantState.values: expected a raw value for every member "
      "(init, ready, running, safe_state, fault), but got <none for running, safe_state, fault>"),
     (lambda d: tx(d, 4)["signals"].__setitem__("PlantState", {"output": "plant_state", "values": {

@@ -252,7 +252,7 @@ def test_multiplexed_motorola_message_with_a_negative_scale(synth):
     msg = db.get_message_by_name("PT_BattMux")
     rng = np.random.default_rng(2)
     muxes = []
-    for i in range(12):
+    for _ in range(12):
         out = dict(OUT, pack_voltage=rng.uniform(0, 1000), pack_current=rng.uniform(-1600, 1600),
                    soc=rng.uniform(0, 1), cell_voltage=rng.uniform(0, 5),
                    max_discharge_current=rng.uniform(0, 3000),

@@ -11,8 +11,7 @@ import pytest
 from bevhil.config import Config
 from bevhil.plant import battery as b
 from bevhil.plant import indices as ix
-from bevhil.plant.model import C_EXP, C_G_A0, C_G_HI, C_G_LO, C_G_SIN, C_G_SLOPE, NC, prepare
-from bevhil.plant.model import forget_terrain
+from bevhil.plant.model import C_EXP, C_G_A0, C_G_HI, C_G_LO, C_G_SIN, C_G_SLOPE, NC, forget_terrain, prepare
 from bevhil.plant.params import build_params, initial_state
 from bevhil.sim.plant import Plant
 from bevhil.sim.scenarios import get_scenario

@@ -22,8 +22,8 @@ import textwrap
 import cantools
 import numpy as np
 import pytest
-
 from crccheck.crc import Crc8SaeJ1850
+
 from bevhil.config import Config
 from bevhil.config.load import with_overrides
 from bevhil.node.quantities import ControlCommand
@@ -31,12 +31,11 @@ from bevhil.replay import record as rr
 from bevhil.replay.engine import Replay, run_replay
 from bevhil.replay.load import ReplayError, load_record
 from bevhil.rt import rawio
-from bevhil.rt.timing import read_timing
 from bevhil.rt.clock import ManualClock
 from bevhil.rt.loop import HilLoop
 from bevhil.rt.realtime import RealtimeRequest
 from bevhil.rt.recorder import Recorder
-
+from bevhil.rt.timing import read_timing
 from tests.rt.conftest import DBC_PATH, FakeBus
 
 DB = cantools.database.load_file(DBC_PATH)

@@ -4,11 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from pathlib import Path
 
 import can
-import numpy as np
 import jsonschema
 import pytest
 

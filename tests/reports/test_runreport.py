@@ -162,7 +162,7 @@ def test_lost_frames_are_missed_in_json_html_and_figure(tmp_path):
     run = _synthetic_run(tmp_path)
     path = run / "can.log"
     with can.LogReader(str(path)) as reader:
-        msgs = [m for m in reader]
+        msgs = list(reader)
     lost = {round(100.0 + i * 0.010, 6) for i in (30, 60, 61, 62)}
     keep = [m for m in msgs if not (m.arbitration_id == 0x100 and round(m.timestamp, 6) in lost)]
     assert len(keep) == len(msgs) - 4

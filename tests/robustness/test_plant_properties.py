@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from bevhil.canio.codec import Codec
 from bevhil.canio.dbc import load_dbc
-from bevhil.canio.tx import TxStatus, plant_providers, TX_SIGNALS
+from bevhil.canio.tx import TX_SIGNALS, TxStatus, plant_providers
 from bevhil.config import Config, with_overrides
 from bevhil.plant import indices as ix
 from bevhil.sim.plant import Plant

@@ -8,7 +8,6 @@ last second before the kill is there (flush at least every recording.flush_inter
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys

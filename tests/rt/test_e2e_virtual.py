@@ -77,7 +77,6 @@ def test_torque_from_standstill_on_the_virtual_bus(codec, ecu, tmp_path):
         bus.shutdown()
     assert res.command_reasons["OK"] > 100
     plant_status = ecu_thread.decoded(0x310)
-    vehicle = ecu_thread.decoded(0x220)
     battery = ecu_thread.decoded(0x210)
     motor = ecu_thread.decoded(0x200)
     assert len(plant_status) >= 20

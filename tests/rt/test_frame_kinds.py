@@ -8,11 +8,10 @@ import math
 
 import cantools
 import pytest
-
 from crccheck.crc import Crc8SaeJ1850
+
 from bevhil.plant import indices as ix
 from bevhil.rt.loop import PlantState
-
 from tests.rt.conftest import DBC_PATH
 
 DB = cantools.database.load_file(DBC_PATH)

@@ -24,7 +24,6 @@ from bevhil.rt.loop import HilLoop
 from bevhil.rt.realtime import RealtimeRequest
 from bevhil.rt.recorder import Recorder
 from bevhil.rt.timing import TIMING_COLUMNS, read_timing
-
 from tests.rt.conftest import DBC_PATH
 
 DB = cantools.database.load_file(DBC_PATH)
@@ -161,7 +160,7 @@ def test_ten_kilohertz_mode(pair):
     loop = HilLoop(cfg, rawio.RawSocket.from_socket(a, "pair0"), duration_s=0.5,
                    realtime=RealtimeRequest(freeze_gc=False))
     assert loop.period == 1e-4 and loop.raw_chunk == 100
-    assert dict((n, e) for n, _, e, _ in loop.tables.schedule()) == {
+    assert {n: e for n, _, e, _ in loop.tables.schedule()} == {
         "MotorStatus": 100, "BatteryStatus": 100, "VehicleStatus": 200, "BatteryLimits": 1000,
         "PlantStatus": 1000}
     b.setblocking(False)

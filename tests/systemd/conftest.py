@@ -23,9 +23,9 @@ import tempfile
 from pathlib import Path
 
 import pytest
+from crccheck.crc import Crc8SaeJ1850
 
 from bevhil import _jit
-from crccheck.crc import Crc8SaeJ1850
 from bevhil.vcan import harness, provision, sdguest, sdroot
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -209,7 +209,7 @@ def test_find_linux_uml_prefers_env_then_provisioned_then_path(tmp_path):
 
 
 def test_neither_native_nor_uml_says_why(monkeypatch, tmp_path):
-    monkeypatch.setattr(harness, "setup_native", lambda names: "/sys/class/net/vcan0 does not exist")
+    monkeypatch.setattr(runner, "setup_native", lambda names: "/sys/class/net/vcan0 does not exist")
     opts = HarnessOptions(command=("true",), env={"PATH": str(tmp_path), "BEVHIL_UML_PREFIX": str(tmp_path)})
     with pytest.raises(VcanHarnessError) as info:
         runner.run(opts)
@@ -222,7 +222,8 @@ def test_neither_native_nor_uml_says_why(monkeypatch, tmp_path):
 
 
 def test_native_mode_only_says_why(monkeypatch):
-    monkeypatch.setattr(harness, "setup_native", lambda names: "ip link add dev vcan0 type vcan: Error: Unknown device type.")
+    monkeypatch.setattr(runner, "setup_native", lambda names: "ip link add dev vcan0 type vcan: Error: "
+                                                              "Unknown device type.")
     with pytest.raises(VcanHarnessError) as info:
         runner.run(HarnessOptions(command=("true",), mode="native"))
     assert str(info.value) == (
@@ -258,7 +259,8 @@ def test_guest_that_dies_before_the_command_says_so_in_one_line(tmp_path):
     # A stand-in for linux.uml that "boots" (prints to its console) and dies before
     # the guest init started the command.
     fake = tmp_path / "linux.uml"
-    fake.write_text("#!/bin/sh\necho 'booting'\necho 'Kernel panic - not syncing: test'\necho ' [<6002d0ed>] x'\nexit 134\n")
+    fake.write_text("#!/bin/sh\necho 'booting'\necho 'Kernel panic - not syncing: test'\necho ' "
+                    "[<6002d0ed>] x'\nexit 134\n")
     fake.chmod(0o755)
     opts = HarnessOptions(command=("true",), mode="uml", linux_uml=str(fake))
     with pytest.raises(VcanHarnessError) as info:

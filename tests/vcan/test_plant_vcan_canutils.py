@@ -25,8 +25,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from crccheck.crc import Crc8SaeJ1850
+
 from bevhil.rt.timing import TIMING_COLUMNS, read_timing
 
 pytestmark = pytest.mark.vcan

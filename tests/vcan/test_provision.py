@@ -69,9 +69,11 @@ class Mirror:
         self.debs: dict[str, Path] = {}
 
     def _gpg(self, *args: str) -> None:
-        subprocess.run(["gpg", "--homedir", str(self.gnupg), "--batch", "--yes", *args], check=True, capture_output=True)
+        subprocess.run(["gpg", "--homedir", str(self.gnupg), "--batch", "--yes", *args], check=True,
+                       capture_output=True)
 
-    def publish(self, debs: dict[str, tuple[str, Path]], corrupt: str | None = None, index_sha: str | None = None) -> None:
+    def publish(self, debs: dict[str, tuple[str, Path]], corrupt: str | None = None,
+                index_sha: str | None = None) -> None:
         stanzas = []
         for name, (version, deb) in debs.items():
             rel = f"pool/main/{name[0]}/{name}/{deb.name}"
@@ -129,7 +131,8 @@ def test_provision_checks_the_chain_and_patches_the_kernel(tmp_path, packages):
         kernel = provision.provision(prefix, url, "unstable", mirror.keyring)
     version_dir = kernel.parents[2]
     assert version_dir.parent == prefix and version_dir.name.startswith("7.2um1-")
-    interp = subprocess.run(["patchelf", "--print-interpreter", str(kernel)], capture_output=True, text=True, check=True)
+    interp = subprocess.run(["patchelf", "--print-interpreter", str(kernel)], capture_output=True, text=True,
+                            check=True)
     assert interp.stdout.strip() == str(version_dir / "usr/lib/x86_64-linux-gnu/ld-linux-x86-64.so.2")
     rpath = subprocess.run(["patchelf", "--print-rpath", str(kernel)], capture_output=True, text=True, check=True)
     assert rpath.stdout.strip() == str(version_dir / "usr/lib/x86_64-linux-gnu")
@@ -178,7 +181,8 @@ def test_a_failed_download_is_one_line(tmp_path, monkeypatch):
     mirror = Mirror(tmp_path)  # nothing published: 404
     with mirror as url, pytest.raises(ProvisionError) as info:
         provision.provision(tmp_path / "p", url, "unstable", mirror.keyring)
-    assert str(info.value) == f"download {url}/dists/unstable/InRelease: expected the file, but got HTTP Error 404: File not found"
+    assert str(info.value) == (f"download {url}/dists/unstable/InRelease: expected the file, but got "
+                               "HTTP Error 404: File not found")
 
 
 def test_the_cli_prints_one_error_line_and_exits_1(tmp_path, capsys):
@@ -196,7 +200,8 @@ def test_the_cli_prints_one_error_line_and_exits_1(tmp_path, capsys):
             os.environ["BEVHIL_LINUX_UML"] = old
     err = capsys.readouterr().err
     assert rc == 1
-    assert err.count("\n") == 1 and err.startswith("provision-uml: error: $BEVHIL_LINUX_UML: expected a kernel that boots, but ")
+    assert err.count("\n") == 1 and err.startswith("provision-uml: error: $BEVHIL_LINUX_UML: expected a "
+                                                   "kernel that boots, but ")
 
 
 def test_parse_packages_takes_the_fields_and_names_what_is_missing():

@@ -27,7 +27,6 @@ raw socket is unbound for good when its interface is deleted).
 from __future__ import annotations
 
 import errno
-
 import functools
 import logging
 import os

@@ -157,7 +157,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_log_flags(parser)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for name, modname in SUBCOMMANDS.items():
+    for modname in SUBCOMMANDS.values():
         mod = importlib.import_module(f"bevhil.cli.{modname}")
         p = mod.add_parser(sub)
         p.set_defaults(_run=mod.run)

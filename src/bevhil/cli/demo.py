@@ -13,9 +13,13 @@ from __future__ import annotations
 import argparse
 import sys
 
-from bevhil.cli.options import (add_bus_arguments, add_config_argument, add_duration_argument,
-                                check_bus_arguments, check_duration)
-
+from bevhil.cli.options import (
+    add_bus_arguments,
+    add_config_argument,
+    add_duration_argument,
+    check_bus_arguments,
+    check_duration,
+)
 from bevhil.sim.scenarios import SCENARIO_NAMES
 
 

@@ -18,8 +18,13 @@ import argparse
 import signal
 import threading
 
-from bevhil.cli.options import (add_bus_arguments, add_config_argument, add_duration_argument,
-                                check_bus_arguments, check_duration)
+from bevhil.cli.options import (
+    add_bus_arguments,
+    add_config_argument,
+    add_duration_argument,
+    check_bus_arguments,
+    check_duration,
+)
 from bevhil.sim.scenarios import SCENARIO_NAMES
 
 _SPEED_SCENARIOS = tuple(n for n in SCENARIO_NAMES if n != "pulse-discharge")

@@ -21,14 +21,18 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--out", default=DEFAULT_OUT, metavar="FILE",
                    help="trace CSV to write (default trace.csv); with several scenarios, "
                         "-NAME is inserted before the suffix")
-    p.add_argument("--plot", default=None, metavar="FILE", help="write the paper-style figure (the suffix picks the format: .png, .pdf, .svg, ...)")
+    p.add_argument("--plot", default=None, metavar="FILE", help="write the paper-style figure (the "
+                                                                "suffix picks the format: .png, .pdf, .svg, ...)")
     p.add_argument("--json", metavar="PATH", default=None,
                    help="also write the summary (final SOC, energy balance, wall time) as JSON "
                         "to PATH; '-': only the JSON, on stdout")
-    p.add_argument("--step-ms", type=float, default=None, help="RK4 step in ms, at most 100, dividing the driver and record periods "
+    p.add_argument("--step-ms", type=float, default=None,
+                   help="RK4 step in ms, at most 100, dividing the driver and record periods "
                         "(default: the config's simulation.step_s)")
-    p.add_argument("--record-ms", type=float, default=None, help="trace row period in ms, a whole number of steps (default: every step)")
-    p.add_argument("--driver-ms", type=float, default=None, help="driver (speed PID) sample period in ms, a whole number of steps "
+    p.add_argument("--record-ms", type=float, default=None, help="trace row period in ms, a whole number "
+                                                                 "of steps (default: every step)")
+    p.add_argument("--driver-ms", type=float, default=None,
+                   help="driver (speed PID) sample period in ms, a whole number of steps "
                         "(default: the config's driver.period_s)")
     p.add_argument("--grade-index", choices=("time", "distance"), default=None,
                    help="terrain table indexed by time (paper) or by distance")

@@ -57,6 +57,7 @@ import can
 import numpy as np
 
 from bevhil.config import Config
+from bevhil.ecu.runlog import ECU_COL, ECU_COLUMNS, EcuRunLog
 from bevhil.errors import BevhilError, ConfigError, ScenarioError
 from bevhil.node import e2e as e2e_mod
 from bevhil.node import quantities as q
@@ -65,8 +66,6 @@ from bevhil.node.mapping import DEFAULT_BUS, Mapping, mapping_for
 from bevhil.node.tables import B_LEN, FL_BRS, M_CTRB, M_E2E, M_FLAGS
 from bevhil.sim.driver import D_KAW, D_PERIOD, NS, S_INT, driver_gains, driver_update
 from bevhil.sim.scenarios import KIND_SPEED, Scenario, get_scenario
-
-from bevhil.ecu.runlog import ECU_COL, ECU_COLUMNS, EcuRunLog
 
 __all__ = ["EcuError", "EcuNode", "EcuSummary", "derate_factor", "FAULT_FLAGS", "STATE_NAMES"]
 

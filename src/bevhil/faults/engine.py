@@ -18,7 +18,8 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Iterable, Mapping as AbcMapping
+from collections.abc import Iterable
+from collections.abc import Mapping as AbcMapping
 from typing import Any
 
 import numpy as np

@@ -35,7 +35,7 @@ _KIND = {"Real": "real", "Integer": "integer", "Enumeration": "integer", "Boolea
          "String": "string"}
 
 
-def open_fmu_plant(cfg: Config, step_s: float, scenario: Scenario | None = None) -> "FmuPlant":
+def open_fmu_plant(cfg: Config, step_s: float, scenario: Scenario | None = None) -> FmuPlant:
     """The FMU of ``cfg.plant.fmu`` (relative to the config's folder, then cwd) with its
     ``plant.fmu_mapping``. An FMU with a String parameter ``terrain`` (bevhil's own) and no
     mapped value for it gets ``scenario``'s name: its grade table."""

@@ -16,18 +16,16 @@ import math
 from pathlib import Path
 from xml.etree.ElementTree import Element, SubElement
 
-from pythonfmu import Boolean, Fmi2Causality, Fmi2Initial, Fmi2Slave, Fmi2Variability, Integer
-from pythonfmu import Real, String
+from pythonfmu import Boolean, Fmi2Causality, Fmi2Initial, Fmi2Slave, Fmi2Variability, Integer, Real, String
 from pythonfmu.default_experiment import DefaultExperiment
 
 from bevhil.config import config_from_dict
 from bevhil.fmi import TERRAINS
-from bevhil.fmi.export import CONFIG_RESOURCE
 from bevhil.fmi import variables as fv
+from bevhil.fmi.export import CONFIG_RESOURCE
 from bevhil.plant import indices as ix
 from bevhil.sim.plant import Plant
 from bevhil.sim.scenarios import get_scenario
-
 
 #: Messages go to Python's logging, not pythonfmu's FMI logger: pythonfmu 0.7's log path
 #: corrupts the interpreter's memory when the FMU runs inside a Python importer (fmpy,
@@ -152,8 +150,8 @@ class PlantSlave(Fmi2Slave):
         return True
 
     # ---- model description: units and initial unknowns (pythonfmu writes neither) ----
-    def to_xml(self, model_options=dict()) -> Element:
-        root = super().to_xml(model_options)
+    def to_xml(self, model_options=None) -> Element:
+        root = super().to_xml({} if model_options is None else model_options)
         units = {p.name: p.unit for p in fv.parameters() if p.unit}
         units.update({s.name: s.unit for s in fv.OUTPUTS + fv.INPUTS
                       if s.unit != "1" and s.kind == "real"})

@@ -17,7 +17,16 @@ import numpy as np
 
 from bevhil._jit import njit
 from bevhil.plant.indices import (
-    FLAG_NONFINITE, NX, NY, X_IM, X_OMEGA, X_POS, X_SOC, X_VTL, X_VTS, Y_FLAGS,
+    FLAG_NONFINITE,
+    NX,
+    NY,
+    X_IM,
+    X_OMEGA,
+    X_POS,
+    X_SOC,
+    X_VTL,
+    X_VTS,
+    Y_FLAGS,
 )
 from bevhil.plant.indices import NP as NP_
 from bevhil.plant.indices import NU as NU_

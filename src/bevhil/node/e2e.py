@@ -391,7 +391,8 @@ def build(spec: dict, *, length: int, frame_id: int, is_extended: bool = False, 
                 ids = list(ids)
             if (not isinstance(ids, (list, tuple)) or len(ids) != 16
                     or not all(isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= 255 for v in ids)):
-                raise sp.err("data_id_list", "a list of 16 Data IDs 0..255", list(ids) if isinstance(ids, tuple) else ids)
+                raise sp.err("data_id_list", "a list of 16 Data IDs 0..255",
+                             list(ids) if isinstance(ids, tuple) else ids)
             if length < 2:
                 raise ConfigError(f"{where}: expected a frame of at least 2 bytes for {name}, but got {length}")
             row[COL_DATA_ID_LIST:COL_DATA_ID_LIST + 16] = ids

@@ -38,11 +38,55 @@ from bevhil.node import fault_kernels as fk
 from bevhil.node import quantities as q
 from bevhil.node.bits import from_signed, get_raw, set_raw, to_signed
 from bevhil.node.tables import (
-    B_BE, B_ENUM0, B_HASSNA, B_KIND, B_LEN, B_MUX, B_NENUM, B_QTY, B_RAWMAX, B_RAWMIN,
-    B_SIGNED, B_SNA, B_START, B_CONV, F_ADD, F_CONST, F_FACTOR, F_MAX, F_MIN, F_OFFSET,
-    F_SCALE, FL_ERR, FL_EXT, FL_FD, FL_RTR, K_CONST, K_MUX, K_QTY, M_B0, M_BUS,
-    M_CTRB, M_CTRMOD, M_E2E, M_EVERY, M_FAULTS, M_FLAGS, M_ID, M_LEN, M_MAXDELTA, M_MUX0, M_MUXB,
-    M_NB, M_NMUX, M_PHASE, M_RES, M_ROLE, ROLE_COMMAND, ROLE_CONTROL, ROLE_TX,
+    B_BE,
+    B_CONV,
+    B_ENUM0,
+    B_HASSNA,
+    B_KIND,
+    B_LEN,
+    B_MUX,
+    B_NENUM,
+    B_QTY,
+    B_RAWMAX,
+    B_RAWMIN,
+    B_SIGNED,
+    B_SNA,
+    B_START,
+    F_ADD,
+    F_CONST,
+    F_FACTOR,
+    F_MAX,
+    F_MIN,
+    F_OFFSET,
+    F_SCALE,
+    FL_ERR,
+    FL_EXT,
+    FL_FD,
+    FL_RTR,
+    K_CONST,
+    K_MUX,
+    K_QTY,
+    M_B0,
+    M_BUS,
+    M_CTRB,
+    M_CTRMOD,
+    M_E2E,
+    M_EVERY,
+    M_FAULTS,
+    M_FLAGS,
+    M_ID,
+    M_LEN,
+    M_MAXDELTA,
+    M_MUX0,
+    M_MUXB,
+    M_NB,
+    M_NMUX,
+    M_PHASE,
+    M_RES,
+    M_ROLE,
+    ROLE_COMMAND,
+    ROLE_CONTROL,
+    ROLE_TX,
 )
 from bevhil.plant import indices as ix
 from bevhil.plant.model import C_G_HI, C_G_LO, dynamics, prepare
@@ -176,8 +220,9 @@ def _encode(bind, bindf, enum, b, data, si):
             phys = si * bindf[b, F_FACTOR] + bindf[b, F_ADD]
         if not math.isfinite(phys):
             if bind[b, B_HASSNA] != 0:
+                sna = bind[b, B_SNA]
                 set_raw(data, bind[b, B_START], bind[b, B_LEN], bind[b, B_BE] != 0,
-                        np.uint64(bind[b, B_SNA]) if bind[b, B_SNA] >= 0 else from_signed(bind[b, B_SNA], bind[b, B_LEN]))
+                        np.uint64(sna) if sna >= 0 else from_signed(sna, bind[b, B_LEN]))
                 return 1
             clamped = 1
             if math.isnan(phys):

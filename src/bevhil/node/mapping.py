@@ -16,7 +16,6 @@ from collections.abc import Mapping as MappingABC
 from pathlib import Path
 from typing import Any
 
-
 from bevhil.config.fields import show
 from bevhil.config.load import read_toml
 from bevhil.errors import ConfigError
@@ -402,7 +401,8 @@ def _message(ctx: _Ctx, db, spec: Any, role: str, where: str, buses: dict) -> Me
         if role == "tx":
             given = spec.get("mux_values")
             if given is not None:
-                if not isinstance(given, list) or not given or not all(isinstance(v, int) and not isinstance(v, bool) for v in given):
+                if not isinstance(given, list) or not given or not all(
+                        isinstance(v, int) and not isinstance(v, bool) for v in given):
                     raise ctx.err(f"{where}.mux_values", "a list of multiplexer values", given)
                 present = list(given)
             if not present:

@@ -10,7 +10,6 @@ hold. Readable views: :attr:`counts` (command frames by reason), :attr:`faults`,
 
 from __future__ import annotations
 
-
 import numpy as np
 
 from bevhil.config import Config

@@ -14,8 +14,20 @@ from __future__ import annotations
 
 from bevhil.node import kernel as kn
 from bevhil.node.kernel import (
-    FAULT, N_NONFINITE_STEPS, OFF_X, P_MAX_CATCHUP, P_PERIOD, S_ENGAGED, S_EVENTS, S_FAULT,
-    S_LOST_T, S_PAUSED, S_STATE, S_T, node_rx, node_tx,
+    FAULT,
+    N_NONFINITE_STEPS,
+    OFF_X,
+    P_MAX_CATCHUP,
+    P_PERIOD,
+    S_ENGAGED,
+    S_EVENTS,
+    S_FAULT,
+    S_LOST_T,
+    S_PAUSED,
+    S_STATE,
+    S_T,
+    node_rx,
+    node_tx,
 )
 from bevhil.node.quantities import ControlCommand
 from bevhil.plant import indices as ix

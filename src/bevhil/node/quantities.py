@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import enum
 import math
+
 from bevhil.units import RPM_PER_RAD_S
 
 __all__ = [

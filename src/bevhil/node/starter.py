@@ -39,7 +39,8 @@ _OUTPUT_GUESSES = (
 )
 _INPUT_GUESSES = (
     (r"(torque|trq).*(req|cmd|command|set|target)|(req|cmd|command|set|target).*(torque|trq)", "N*m", "torque_request"),
-    (r"(speed|spd|rpm).*(req|cmd|command|set|target)|(req|cmd|command|set|target).*(speed|spd)", "rad/s", "speed_request"),
+    (r"(speed|spd|rpm).*(req|cmd|command|set|target)|(req|cmd|command|set|target).*(speed|spd)", "rad/s",
+     "speed_request"),
     (r"(mode)", "enum:mode", "mode"),
     (r"(enable|enbl|\ben\b)", "flag", "enable"),
 )
@@ -121,7 +122,8 @@ def starter_mapping(db, dbc_path: str, command: str | None = None, control: str 
         for pattern, family, inp in _INPUT_GUESSES:
             if inp not in seen_inputs and re.search(pattern, s.name, re.I) and _unit_fits(family, s.unit):
                 if family == "enum:mode":
-                    lines.append(f"{inp} = {{ signal = {_toml_str(s.name)}, values = {{ off = 0, torque = 1, speed = 2 }} }}   # guess")
+                    lines.append(f"{inp} = {{ signal = {_toml_str(s.name)}, "
+                                 "values = { off = 0, torque = 1, speed = 2 } }   # guess")
                 else:
                     lines.append(f"{inp} = {_toml_str(s.name)}   # guess, {_range(s)}")
                 seen_inputs.add(inp)
@@ -130,7 +132,8 @@ def starter_mapping(db, dbc_path: str, command: str | None = None, control: str 
         sig = next((s for s in m.signals if s.name not in used and not s.is_multiplexer), None)
         if sig is None:
             raise ConfigError(f"{dbc_path}: {command}: expected a signal for the torque request, but got none")
-        lines.append(f"torque_request = {{ signal = {_toml_str(sig.name)}, factor = 1.0 }}   # guess: no torque-like signal")
+        lines.append(f"torque_request = {{ signal = {_toml_str(sig.name)}, factor = 1.0 }}   # guess: no "
+                     "torque-like signal")
     if "mode" not in seen_inputs:
         lines.append('mode = { value = "torque" }')
     if "enable" not in seen_inputs:

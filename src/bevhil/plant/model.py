@@ -37,7 +37,10 @@ from numba.extending import overload
 
 from bevhil._jit import JIT_OPTIONS, njit
 from bevhil.plant.battery import (
-    EXP_CACHE_N, cell_params_cached, cell_params_taylor, pack_current_for_power,
+    EXP_CACHE_N,
+    cell_params_cached,
+    cell_params_taylor,
+    pack_current_for_power,
 )
 from bevhil.plant.converter import converter_loss, motor_current_window
 from bevhil.plant.indices import *  # noqa: F401,F403  (named indices are the API here)

@@ -44,7 +44,7 @@ EVC = 4
 TXC = 7
 
 
-def apply_faults(replay: "Replay", faults: list[dict]) -> int:
+def apply_faults(replay: Replay, faults: list[dict]) -> int:
     """Re-apply the recorded fault injections at their cycles
     (:func:`bevhil.replay.faults.load_recorded_faults`); returns how many."""
     if not faults:
@@ -202,8 +202,8 @@ class Replay:
         from bevhil.node.mapping import load_mapping
         from bevhil.node.node import PlantNode
         from bevhil.node.tables import build_tables
-        from bevhil.sim.plant import Plant
         from bevhil.rundir.reader import Run
+        from bevhil.sim.plant import Plant
         from bevhil.sim.scenarios import Scenario
 
         self.record = rec = record if record is not None else load_record(run_dir)
@@ -365,7 +365,7 @@ class Replay:
         return row[0]
 
     # ---- to the end, compiled ----
-    def run(self, chunk: int = 20000) -> "ReplayResult":
+    def run(self, chunk: int = 20000) -> ReplayResult:
         """Every cycle left, in compiled chunks; the trace, the frames sent and the
         node's events (see :class:`ReplayResult`)."""
         import time

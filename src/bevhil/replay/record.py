@@ -34,7 +34,6 @@ from pathlib import Path
 
 import numpy as np
 
-
 __all__ = ["REPLAY_DIR", "CYCLES_FILE", "FRAMES_FILE", "TRACE_BIN_FILE", "RECORD_FILE",
            "INITIAL_FILE", "CYCLE_COLUMNS", "FRAME_DTYPE", "FRAME_WORDS", "KIND_RX",
            "KIND_TX_FAILED", "binary_header", "read_binary", "sha256_file", "RECORD_VERSION"]

@@ -25,9 +25,9 @@ from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from bevhil._jit import njit
 import numpy as np
 
+from bevhil._jit import njit
 from bevhil.errors import BevhilError, ConfigError, DbcError
 from bevhil.reports.periods import PeriodAnalyzer
 

@@ -58,8 +58,9 @@ import logging
 import math
 from collections.abc import Mapping
 
-from bevhil._jit import njit
 import numpy as np
+
+from bevhil._jit import njit
 
 log = logging.getLogger(__name__)
 

@@ -68,13 +68,12 @@ from bevhil.faults.engine import FaultEngine
 from bevhil.faults.scenario import read_scenario, resolve_scenario_path
 from bevhil.faults.server import FaultServer
 from bevhil.node import kernel as kn
-from bevhil.node.quantities import ControlCommand, PlantState
 from bevhil.node.mapping import Mapping, mapping_for
 from bevhil.node.node import PlantNode
 from bevhil.node.phases import ExternalPlantCycle
+from bevhil.node.quantities import ControlCommand, PlantState
 from bevhil.node.tables import FL_BRS, FL_ERR, FL_EXT, FL_FD, FL_RTR, build_tables
 from bevhil.plant import indices as ix
-from bevhil.sim.plant import Plant
 from bevhil.rt import rawio
 from bevhil.rt.buslink import BUS_OK_SENDS, BUS_RETRY_S, BusLink, errno_name, errno_of  # noqa: F401 (re-exported)
 from bevhil.rt.clock import MonotonicClock
@@ -82,6 +81,7 @@ from bevhil.rt.realtime import RealtimeRequest, RealtimeResult, apply_realtime, 
 from bevhil.rt.schedule import Scheduler
 from bevhil.rt.sdnotify import LoopStatus, Notifier, WatchdogPinger
 from bevhil.rt.timing import TC
+from bevhil.sim.plant import Plant
 from bevhil.sim.trace import NCOL, fill_trace_row
 
 log = logging.getLogger(__name__)

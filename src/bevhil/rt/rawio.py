@@ -34,10 +34,18 @@ from numba.extending import intrinsic
 from bevhil._jit import njit
 from bevhil.node import kernel as kn
 from bevhil.node.tables import FL_BRS, FL_ERR, FL_EXT, FL_FD, FL_RTR
-from bevhil.sim.trace import NCOL, fill_trace_row
 from bevhil.rt.timing import (
-    TM_COMPUTE, TM_CYCLE, TM_DUE, TM_LATE, TM_OVERRUN, TM_RX, TM_SKIPPED, TM_STATE, TM_TX,
+    TM_COMPUTE,
+    TM_CYCLE,
+    TM_DUE,
+    TM_LATE,
+    TM_OVERRUN,
+    TM_RX,
+    TM_SKIPPED,
+    TM_STATE,
+    TM_TX,
 )
+from bevhil.sim.trace import NCOL, fill_trace_row
 
 __all__ = ["RawSocket", "raw_run", "hand_over", "new_ring_sets", "FRAME_RING", "TIMING_COLS"]
 
@@ -508,7 +516,8 @@ def new_ring_sets(max_rx: int):
 # ---------------------------------------------------------------- the sockets (Python)
 
 #: What to do where the kernel has no CAN (errno 97, EAFNOSUPPORT).
-_NO_CAN_HINT = ("; this kernel has no CAN: run it under `bevhil vcan-run -- bevhil run ...` (docs/vcan.md), or use --interface virtual")
+_NO_CAN_HINT = ("; this kernel has no CAN: run it under `bevhil vcan-run -- bevhil run ...` "
+                "(docs/vcan.md), or use --interface virtual")
 
 SOL_CAN_RAW = 101
 CAN_RAW_FILTER = 1
@@ -541,7 +550,8 @@ class RawSocket:
         self.fd = fd
         sock.setblocking(False)
         self.attach(np.zeros(CANFD_MTU, dtype=np.uint8), np.zeros(_CTLBUF, dtype=np.uint8))
-        self.channel_info = f"raw socketcan channel '{channel}'" if sock.family == getattr(socket, "AF_CAN", -1) else f"raw record socket {channel}"
+        is_can = sock.family == getattr(socket, "AF_CAN", -1)
+        self.channel_info = f"raw socketcan channel '{channel}'" if is_can else f"raw record socket {channel}"
 
     def attach(self, rxrow: np.ndarray, ctlrow: np.ndarray) -> None:
         """Receive into *rxrow* (72 bytes) with control messages in *ctlrow* (64 bytes):
@@ -555,7 +565,7 @@ class RawSocket:
         return self.sock.fileno()
 
     @classmethod
-    def open_can(cls, channel: str, filters=(), fd: bool = False, rcvbuf: int = 1 << 20) -> "RawSocket":
+    def open_can(cls, channel: str, filters=(), fd: bool = False, rcvbuf: int = 1 << 20) -> RawSocket:
         from bevhil.errors import BusError
 
         if not hasattr(socket, "AF_CAN"):
@@ -588,14 +598,14 @@ class RawSocket:
         return cls(sock, channel, filters, fd)
 
     @classmethod
-    def from_socket(cls, sock: socket.socket, name: str = "socketpair") -> "RawSocket":
+    def from_socket(cls, sock: socket.socket, name: str = "socketpair") -> RawSocket:
         try:
             sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
         except OSError:
             pass
         return cls(sock, name)
 
-    def reopen(self) -> "RawSocket":
+    def reopen(self) -> RawSocket:
         """A new socket with the same settings (a deleted interface unbinds the old one)."""
         if self.sock.family != getattr(socket, "AF_CAN", -1):
             raise OSError(_errno.ENOTSUP, "only AF_CAN sockets can be reopened")
@@ -614,7 +624,8 @@ def pack_frame(frame_id: int, data: bytes, *, extended: bool = False, fd: bool =
     """A ``struct can_frame`` (16 bytes) or ``canfd_frame`` (72 bytes) record."""
     cid = frame_id | (CAN_EFF_FLAG if extended else 0) | (CAN_RTR_FLAG if rtr else 0)
     if fd:
-        return struct.pack("=IBBBB", cid, len(data), CANFD_FDF | (CANFD_BRS if brs else 0), 0, 0) + bytes(data).ljust(64, b"\0")
+        head = struct.pack("=IBBBB", cid, len(data), CANFD_FDF | (CANFD_BRS if brs else 0), 0, 0)
+        return head + bytes(data).ljust(64, b"\0")
     return struct.pack("=IBBBB", cid, len(data), 0, 0, 0) + bytes(data).ljust(8, b"\0")
 
 

@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Iterable, Iterator
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -71,7 +71,7 @@ def _new_mdf(start: float):
     from asammdf.blocks.v4_constants import BUS_TYPE_CAN, SOURCE_BUS
 
     mdf = MDF(version="4.10")
-    mdf.header.start_time = datetime.fromtimestamp(start, tz=timezone.utc)
+    mdf.header.start_time = datetime.fromtimestamp(start, tz=UTC)
     src = SourceInformation(source_type=SOURCE_BUS, bus_type=BUS_TYPE_CAN)
     for name, dt in zip(("CAN_DataFrame", "CAN_ErrorFrame", "CAN_RemoteFrame"), _dtypes()):
         mdf.append(Signal(name=name, samples=np.array([], dtype=dt),

@@ -576,7 +576,7 @@ def recording_section(start: dict, loop: dict | None, writer: dict | None, *, st
         return f.get("missing") if f.get("missing") is not None else None
 
     errors = list(writer.get("errors") or [])
-    errors += [e for e in (loop or {}).get("errors", [])]
+    errors += list((loop or {}).get("errors", []))
     lost = any((f.get("missing") or 0) > 0 for n, f in files.items() if n != EVENTS_FILE)
     out = dict(start)
     out.update({

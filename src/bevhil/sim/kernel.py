@@ -8,8 +8,19 @@ from bevhil._jit import njit
 from bevhil._raw import f64_ptr_at
 from bevhil.integrate.rk4 import STEP_OK, rk4_advance_inline
 from bevhil.plant.indices import (
-    MODE_PACK_CURRENT, MODE_TORQUE, NU, NX, NY, P_GEAR, P_RADIUS, U_BRAKE_BLEND, U_GRADE,
-    U_MODE, U_PACK_CURRENT, U_TORQUE, X_OMEGA,
+    MODE_PACK_CURRENT,
+    MODE_TORQUE,
+    NU,
+    NX,
+    NY,
+    P_GEAR,
+    P_RADIUS,
+    U_BRAKE_BLEND,
+    U_GRADE,
+    U_MODE,
+    U_PACK_CURRENT,
+    U_TORQUE,
+    X_OMEGA,
 )
 from bevhil.plant.model import C_G_N, NC, dynamics, prepare
 from bevhil.plant.tables import interp

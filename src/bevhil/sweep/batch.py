@@ -28,15 +28,32 @@ Units: SI throughout (s, m/s, rad/s, rad, N*m, J).
 
 from __future__ import annotations
 
-
 import numpy as np
 from numba import prange
 
 from bevhil._jit import njit
 from bevhil.integrate.rk4 import STEP_OK, rk4_step
 from bevhil.plant.indices import (
-    MODE_TORQUE, NU, NX, NY, P_GEAR, P_RADIUS, U_BRAKE_BLEND, U_GRADE, U_MODE, U_TORQUE,
-    X_E_BRAKE, X_E_CHEM, X_E_CONV, X_E_CU, X_E_PACK, X_E_RES, X_IM, X_OMEGA, X_POS, X_SOC,
+    MODE_TORQUE,
+    NU,
+    NX,
+    NY,
+    P_GEAR,
+    P_RADIUS,
+    U_BRAKE_BLEND,
+    U_GRADE,
+    U_MODE,
+    U_TORQUE,
+    X_E_BRAKE,
+    X_E_CHEM,
+    X_E_CONV,
+    X_E_CU,
+    X_E_PACK,
+    X_E_RES,
+    X_IM,
+    X_OMEGA,
+    X_POS,
+    X_SOC,
 )
 from bevhil.plant.model import C_IREF, NC, dynamics, prepare
 from bevhil.plant.tables import interp

@@ -112,11 +112,11 @@ class BatchInputs:
     def n(self) -> int:
         return self.P.shape[0]
 
-    def rows(self, lo: int, hi: int) -> "BatchInputs":
+    def rows(self, lo: int, hi: int) -> BatchInputs:
         """The same inputs for configurations lo..hi-1 (a chunk)."""
         return self.take(np.arange(lo, hi))
 
-    def take(self, idx: np.ndarray) -> "BatchInputs":
+    def take(self, idx: np.ndarray) -> BatchInputs:
         """The same inputs for the configurations ``idx`` (row numbers), in that order."""
         kw = dict(self.__dict__)
         for k in ("X0", "P", "G", "BLEND", "NSUB", "TORQUE", "SOC_LO", "SOC_HI", "USABLE_J",

@@ -50,7 +50,7 @@ class Results:
             return None
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        pq.write_table(pa.table({k: v for k, v in self.columns.items()}), path)
+        pq.write_table(pa.table(dict(self.columns)), path)
         return path
 
 

@@ -21,12 +21,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from bevhil.config.load import read_toml
-
 import numpy as np
 
 from bevhil.config import Config, config_from_dict, load_config, to_dict
 from bevhil.config.fields import Check, boolean, build_section, choice, integer, num, pos, show
+from bevhil.config.load import read_toml
 from bevhil.config.schema import SECTIONS
 from bevhil.errors import ConfigError
 from bevhil.sweep.cycles import CYCLE_NAMES

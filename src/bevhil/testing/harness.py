@@ -15,6 +15,7 @@ from __future__ import annotations
 import csv
 import itertools
 import logging
+import math
 import socket
 import tempfile
 import threading
@@ -25,12 +26,9 @@ from pathlib import Path
 import can
 import numpy as np
 
-import math
-
 from bevhil.canio.bus import BusSettings, open_bus, resolve_bus_settings
-from bevhil.canio.seqpacket import SeqpacketBus, socket_pair
-from bevhil.rt.rawio import RawSocket
 from bevhil.canio.dbc import load_dbc
+from bevhil.canio.seqpacket import SeqpacketBus, socket_pair
 from bevhil.config import Config, as_config, with_overrides
 from bevhil.errors import BevhilError
 from bevhil.faults.engine import FaultHandle
@@ -38,6 +36,7 @@ from bevhil.node import quantities as q
 from bevhil.node.bits import field_bytes
 from bevhil.node.codec import TableCodec
 from bevhil.node.mapping import Mapping, mapping_for
+from bevhil.rt.rawio import RawSocket
 from bevhil.units import RAD_S_PER_RPM
 
 log = logging.getLogger(__name__)
@@ -84,10 +83,10 @@ class PlantHarness:
     enabled on the harness's plant (``control.plant_control_enabled``) so tests can set grade
     and SOC. ``interface``/``channel``: ``virtual`` with a unique channel by default;
     ``pair`` (the plant on the compiled raw path over an in-process AF_UNIX pair, the
-    clients on a virtual channel bridged to it); ``socketcan``/``vcan0`` for vcan. ``record_dir``: where the run directory goes (a
-    temporary folder by default). ``scenario``: a road (terrain) for the plant, e.g.
-    ``"hill-up"``. ``mapping``: a :class:`~bevhil.node.mapping.Mapping` (default: the
-    config's).
+    clients on a virtual channel bridged to it); ``socketcan``/``vcan0`` for vcan.
+    ``record_dir``: where the run directory goes (a temporary folder by default).
+    ``scenario``: a road (terrain) for the plant, e.g. ``"hill-up"``. ``mapping``: a
+    :class:`~bevhil.node.mapping.Mapping` (default: the config's).
     """
 
     def __init__(self, config: Config | str | None = None, *, interface: str = "virtual",
@@ -142,12 +141,11 @@ class PlantHarness:
     # ---- lifecycle ----
     def start(self, timeout_s: float = 120.0) -> PlantHarness:
         """Open both buses, start the loop thread, and return once it is past Init."""
-        from bevhil.sim.plant import Plant
+        from bevhil.node.tables import build_tables
         from bevhil.rt.loop import HilLoop
         from bevhil.rt.recorder import Recorder
+        from bevhil.sim.plant import Plant
         from bevhil.sim.scenarios import get_scenario
-
-        from bevhil.node.tables import build_tables
 
         rate = self.rate_hz or self.cfg.loop.rate_hz
         tables = build_tables(self.mapping, 1.0 / rate)

@@ -161,7 +161,8 @@ def verify_release(inrelease: bytes, keyring: Path = KEYRING) -> str:
     if gpgv is None:
         raise ProvisionError("gpgv: expected it on PATH to check the archive's signature, but it is not (Debian: gpgv)")
     if not keyring.is_file():
-        raise ProvisionError(f"{keyring}: expected Debian's archive keyring, but it does not exist (Debian: debian-archive-keyring)")
+        raise ProvisionError(f"{keyring}: expected Debian's archive keyring, but it does not exist "
+                             "(Debian: debian-archive-keyring)")
     with tempfile.TemporaryDirectory(prefix="bevhil-gpgv-") as tmp:
         signed = Path(tmp, "InRelease")
         signed.write_bytes(inrelease)
@@ -233,10 +234,12 @@ def _lock(prefix: Path) -> Iterator[None]:
 def _run(argv: Sequence[str]) -> None:
     tool = shutil.which(argv[0])
     if tool is None:
-        raise ProvisionError(f"{argv[0]}: expected it on PATH, but it is not installed (Debian: {argv[0] if argv[0] != 'dpkg-deb' else 'dpkg'})")
+        pkg = argv[0] if argv[0] != "dpkg-deb" else "dpkg"
+        raise ProvisionError(f"{argv[0]}: expected it on PATH, but it is not installed (Debian: {pkg})")
     proc = subprocess.run([tool, *argv[1:]], capture_output=True, text=True, check=False)
     if proc.returncode != 0:
-        raise ProvisionError(f"{' '.join(argv)}: expected exit status 0, but got {proc.returncode}: {proc.stderr.strip()}")
+        raise ProvisionError(f"{' '.join(argv)}: expected exit status 0, but got {proc.returncode}: "
+                             f"{proc.stderr.strip()}")
 
 
 def provision(
@@ -285,7 +288,8 @@ def provision(
         interpreter = staging / LIBC_REL / "ld-linux-x86-64.so.2"
         for path, what in ((staged_kernel, "the kernel"), (interpreter, "glibc's loader")):
             if not path.is_file():
-                raise ProvisionError(f"{path.relative_to(staging)}: expected {what} in the packages, but it is not there")
+                raise ProvisionError(f"{path.relative_to(staging)}: expected {what} in the packages, but "
+                                     "it is not there")
         # The final paths: patchelf writes them into the binary.
         _run([
             "patchelf",
@@ -359,7 +363,8 @@ def ensure(
         kernel = provision(prefix, mirror, suite)
         result = probe(str(kernel))
         if not result.ok:
-            raise ProvisionError(f"{kernel} (provisioned from Debian {suite}): expected it to boot here, but {result.reason}")
+            raise ProvisionError(f"{kernel} (provisioned from Debian {suite}): expected it to boot here, "
+                                 f"but {result.reason}")
         _point_current(prefix, kernel)
     log.warning(
         "provisioned %s from Debian %s in %.1f s (boot probe %.1f s)",
@@ -375,9 +380,12 @@ def main(argv: Sequence[str] | None = None, prog: str = "provision-uml") -> int:
         description="Probe the user-mode Linux kernels here with a short boot; where none "
         "boots, provision Debian's newest into a private prefix. Prints the kernel's path.",
     )
-    parser.add_argument("--prefix", type=Path, default=None, help=f"where to provision (default: ${PREFIX_ENV}, else ~/.cache/bevhil/uml)")
-    parser.add_argument("--mirror", default=None, help=f"Debian archive (default: ${MIRROR_ENV}, else {DEFAULT_MIRROR})")
-    parser.add_argument("--suite", default=DEFAULT_SUITE, help=f"Debian suite to take it from (default: {DEFAULT_SUITE})")
+    parser.add_argument("--prefix", type=Path, default=None, help="where to provision (default: "
+                                                                  f"${PREFIX_ENV}, else ~/.cache/bevhil/uml)")
+    parser.add_argument("--mirror", default=None, help=f"Debian archive (default: ${MIRROR_ENV}, else "
+                                                       f"{DEFAULT_MIRROR})")
+    parser.add_argument("--suite", default=DEFAULT_SUITE, help="Debian suite to take it from (default: "
+                                                               f"{DEFAULT_SUITE})")
     parser.add_argument("--check", action="store_true", help="probe only; never download")
     parser.add_argument("-v", "--verbose", action="count", default=0)
     args = parser.parse_args(sys.argv[1:] if argv is None else list(argv))

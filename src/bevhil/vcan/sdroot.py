@@ -34,8 +34,8 @@ import tempfile
 import time
 import tomllib
 from collections.abc import Iterator, Mapping, Sequence
-from typing import IO
 from pathlib import Path
+from typing import IO
 
 from bevhil.errors import BevhilError
 
