@@ -22,7 +22,7 @@ demo: $(STAMP)
 sysdeps:
 	@bash scripts/install-sysdeps
 
-# Host tests, then the vcan group in one guest (scripts/vcan-run, docs/vcan.md), then the
+# Lint (ruff, pyproject.toml), host tests, then the vcan group in one guest (scripts/vcan-run, docs/vcan.md), then the
 # systemd group: one boot of a guest with systemd as PID 1 (tests/systemd, docs/deployment.md).
 # pytest exits 5 when it collects nothing: only for the vcan group is that a pass.
 # Where vcan cannot be brought up at all (vcan-run exits 125 and says why), the vcan group
