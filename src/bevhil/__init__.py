@@ -47,7 +47,9 @@ def simulate(config: "Config | str | os.PathLike | None" = None, scenario: str =
     one line naming the parameter. numba compiles (or loads from its cache) the kernel on
     the first call.
     """
-    from bevhil.sim.offline import simulate as _simulate
+    # imported on use: the kernels load numpy and numba (~2 s), and `import bevhil` (the CLI,
+    # `bevhil --version`) stays light
+    from bevhil.sim.offline import simulate as _simulate  # noqa: PLC0415
 
     return _simulate(config, scenario, step_s=step_s, record_every_s=record_every_s,
                      driver_period_s=driver_period_s, grade_index=grade_index,

@@ -12,10 +12,12 @@ scenario) and the timing-jitter report.
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import json
 import logging
 import math
+import resource
 import subprocess
 import sys
 import threading
@@ -24,8 +26,16 @@ from pathlib import Path
 
 import numpy as np
 
-from bevhil.config import as_config
+from bevhil.canio.bus import open_bus, resolve_bus_settings
+from bevhil.config import as_config, with_overrides
+from bevhil.ecu.node import EcuNode
+from bevhil.errors import ConfigError
+from bevhil.node.mapping import mapping_for
+from bevhil.reports.paper_figures import plot_traces
+from bevhil.reports.runreport import write_report
+from bevhil.sim.offline import simulate
 from bevhil.sim.scenarios import get_scenario
+from bevhil.testing.harness import PlantHarness
 
 log = logging.getLogger(__name__)
 
@@ -53,8 +63,6 @@ class _TraceView:
 
 
 def _read_trace(path: Path) -> dict[str, np.ndarray]:
-    import csv
-
     with open(path, newline="") as fh:
         rows = list(csv.reader(fh))
     head = rows[0]
@@ -82,9 +90,7 @@ def _demo_scheduling(cfg):
     process may have it (CAP_SYS_NICE, or an RLIMIT_RTPRIO that allows it) and
     the config leaves the loop on normal scheduling: the demo shows the loop as a bench
     runs it. Elsewhere the config as it is, without a warning."""
-    import resource
 
-    from bevhil.config import with_overrides
 
     if cfg.loop.sched_fifo_priority:
         return cfg
@@ -101,23 +107,16 @@ def run_demo(config: str | None = None, scenario: str = "hill-up", *,
              bitrate: int | None = None, status: callable = None) -> DemoResult:
     """Run the demo; ``status(snapshot)`` is called ~5 times a second while it runs.
     ``bitrate`` (bit/s) is for an interface other than ``pair`` and ``virtual``; None: the config's."""
-    from bevhil.ecu.node import EcuNode
-    from bevhil.reports.paper_figures import plot_traces
-    from bevhil.reports.runreport import write_report
-    from bevhil.sim.offline import simulate
-    from bevhil.testing.harness import PlantHarness
 
     cfg = _demo_scheduling(as_config(config))
     sc = get_scenario(scenario, cfg.terrain.grade_index)
     if duration_s is not None and not (math.isfinite(duration_s) and duration_s > 0):
-        from bevhil.errors import ConfigError
 
         raise ConfigError(f"duration_s: expected a number > 0 (s), but got {duration_s!r}")
     if duration_s is not None:
         sc = dataclasses.replace(sc, duration_s=min(float(duration_s), sc.duration_s))
     two_process = interface not in ("pair", "virtual")
     if two_process and not channel:  # before the run folder: no empty folder left behind
-        from bevhil.errors import ConfigError
 
         raise ConfigError(f"channel: expected a channel (e.g. vcan0) with interface "
                           f"{interface}, but got none")
@@ -134,8 +133,6 @@ def run_demo(config: str | None = None, scenario: str = "hill-up", *,
             cmd += ["--config", str(config)]
         if bitrate is not None:
             cmd += ["--bitrate", str(int(bitrate))]
-        from bevhil.canio.bus import open_bus, resolve_bus_settings
-        from bevhil.node.mapping import mapping_for
 
         settings = resolve_bus_settings({"interface": interface, "channel": channel,
                                          "bitrate": bitrate}, cfg.bus)

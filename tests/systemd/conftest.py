@@ -26,7 +26,7 @@ import pytest
 from crccheck.crc import Crc8SaeJ1850
 
 from bevhil import _jit
-from bevhil.vcan import harness, provision, sdguest, sdroot
+from bevhil.vcan import provision, runner, sdguest, sdroot
 
 ROOT = Path(__file__).resolve().parents[2]
 GUEST_CHECKS = Path(__file__).with_name("guest_checks.py")
@@ -93,8 +93,8 @@ def bench(tmp_path_factory) -> Bench:
     if reason:
         _skip_or_fail(f"systemd group: {reason}")
     try:
-        kernel = harness.find_linux_uml()
-    except harness.VcanHarnessError as exc:
+        kernel = runner.find_linux_uml()
+    except runner.VcanHarnessError as exc:
         _skip_or_fail(f"systemd group: no user-mode Linux: {exc}")
     spec = sdroot.RootSpec(checkout=ROOT, modules=provision.modules_dir_for(kernel))
     cached = sdroot.cached_root(spec) is not None

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import pytest
 
-from bevhil.vcan import harness, provision
+from bevhil.vcan import provision, runner
 
 ROOT = Path(__file__).resolve().parents[2]
 VCAN_RUN = [str(ROOT / "scripts" / "vcan-run"), "--mode", "uml"]
@@ -39,8 +39,8 @@ def _skip_or_fail(reason: str) -> None:
 def _kernel_probe() -> tuple[str | None, str]:
     """(kernel, "") when the harness's kernel boots here, else (kernel or None, why not)."""
     try:
-        kernel = harness.find_linux_uml()
-    except harness.VcanHarnessError as exc:
+        kernel = runner.find_linux_uml()
+    except runner.VcanHarnessError as exc:
         return None, str(exc)
     result = provision.probe(kernel, timeout=60)
     return kernel, result.reason

@@ -12,6 +12,7 @@ from bevhil.config.fields import build_section, require
 from bevhil.config.schema import SECTIONS, Config
 from bevhil.config.shipped import resolve_config_path
 from bevhil.errors import ConfigError
+from bevhil.rundir.layout import check_recording
 
 
 def read_toml(path: str | os.PathLike) -> dict[str, Any]:
@@ -135,6 +136,5 @@ def validate(cfg: Config) -> None:
     v = cfg.vehicle
     require(not v.friction_brake or v.max_brake_force_n > 0, s, "vehicle.max_brake_force_n",
             "a number > 0 when vehicle.friction_brake = true", v.max_brake_force_n)
-    from bevhil.rundir.layout import check_recording
 
     check_recording(cfg)

@@ -9,7 +9,6 @@ by :class:`bevhil.node.codec.TableCodec`, the tables the plant itself runs on, s
 talks to a plant on any mapping.
 
 Phases (see docs/ecu.md):
-
 1. **Wait**: listen until a frame carrying ``plant_state`` (bevhil's DBC: PlantStatus)
    says Ready, Running or SafeState (a plant nobody commands sits in SafeState with
    CommandTimeout: that is its idle state, the ECU's frames recover it). Init keeps
@@ -56,6 +55,7 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
+from bevhil.canio.dbc import load_dbc
 from bevhil.config import Config
 from bevhil.ecu.runlog import ECU_COL, ECU_COLUMNS, EcuRunLog
 from bevhil.errors import BevhilError, ConfigError, ScenarioError
@@ -64,6 +64,7 @@ from bevhil.node import quantities as q
 from bevhil.node.codec import TableCodec
 from bevhil.node.mapping import DEFAULT_BUS, Mapping, mapping_for
 from bevhil.node.tables import B_LEN, FL_BRS, M_CTRB, M_E2E, M_FLAGS
+from bevhil.rt.clock import MonotonicClock
 from bevhil.sim.driver import D_KAW, D_PERIOD, NS, S_INT, driver_gains, driver_update
 from bevhil.sim.scenarios import KIND_SPEED, Scenario, get_scenario
 
@@ -215,8 +216,6 @@ class _PlantView:
 
 
 def _default_clock():
-    from bevhil.rt.clock import MonotonicClock
-
     return MonotonicClock()
 
 
@@ -280,7 +279,6 @@ def _plan(mapping: Mapping) -> _Plan:
 
 def _command_period_s(mapping: Mapping) -> float:
     """The DBC's GenMsgCycleTime of the command message in s (:data:`DEFAULT_PERIOD_S` if none)."""
-    from bevhil.canio.dbc import load_dbc
 
     try:
         ct = load_dbc(mapping.dbc_path).get_message_by_name(mapping.command.name).cycle_time
@@ -295,7 +293,6 @@ class EcuNode:
     ``EcuNode(cfg, scenario, bus, *, clock=None, mapping=None, codec=None, record_dir=None,
     start_timeout_s=5.0, engage_timeout_s=1.0, lost_timeout_s=1.0, period_s=None,
     disable_frames=5)``:
-
     - ``cfg``: :class:`Config` (``[driver]`` gains, ``[vehicle]`` gear and tyre radius,
       ``[bus]`` mapping or dbc, ``[loop] rate_hz``); ``scenario``: a :class:`Scenario` or a
       built-in name (speed cycles only); ``bus``: an open python-can bus on the mapping's

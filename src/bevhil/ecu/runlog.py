@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from bevhil.rundir import RunDirError, write_json_atomic
+
 __all__ = ["ECU_COLUMNS", "ECU_COL", "EcuRunLog"]
 
 #: Columns of ``ecu.csv`` and of :attr:`bevhil.ecu.node.EcuNode.trace`.
@@ -59,8 +61,6 @@ class EcuRunLog:
     FILES = ("ecu.csv", "ecu-summary.json")
 
     def __init__(self, run_dir: str | os.PathLike):
-        from bevhil.rundir import RunDirError
-
         self.dir = Path(run_dir)
         self.csv_path = self.dir / "ecu.csv"
         self.summary_path = self.dir / "ecu-summary.json"
@@ -92,8 +92,6 @@ class EcuRunLog:
         self.rows += len(block)
 
     def close(self, summary: dict | None = None) -> None:
-        from bevhil.rundir import write_json_atomic
-
         fh = self._open()
         if not fh.closed:
             fh.flush()

@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from bevhil.canio.dbc import load_dbc
 from bevhil.faults.spec import FaultDef, FaultSpecError, resolve
 from bevhil.node import fault_kernels as fk
 from bevhil.node.mapping import Mapping
@@ -150,7 +151,6 @@ class FaultEngine:
         key = (mname, sname)
         if key not in self._choices_cache:
             if self._db is None:
-                from bevhil.canio.dbc import load_dbc  # only for value-table names
 
                 self._db = load_dbc(self.mapping.dbc_path)
             sig = self._db.get_message_by_name(mname).get_signal_by_name(sname)

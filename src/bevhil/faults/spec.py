@@ -3,7 +3,6 @@ of the node's fault table (:mod:`bevhil.node.fault_kernels`).
 
 A definition is a mapping (a TOML table of a scenario, the keyword arguments of
 ``PlantHarness.fault``, a JSON request on the control socket), e.g.::
-
     {"kind": "stuck", "message": "BatteryStatus", "signal": "SOC", "value": 50.0}
     {"kind": "drop_every", "message": "MotorStatus", "every": 3}
     {"kind": "contactor_open"}
@@ -23,7 +22,7 @@ from typing import Any
 from bevhil.errors import ConfigError
 from bevhil.node import fault_kernels as fk
 from bevhil.node.mapping import Mapping
-from bevhil.node.tables import NodeTables
+from bevhil.node.tables import ROLE_TX, NodeTables
 
 __all__ = ["KINDS", "Kind", "FaultDef", "FaultSpecError", "resolve", "TIMING_KEYS"]
 
@@ -240,8 +239,6 @@ def resolve(spec: AbcMapping, tables: NodeTables, mapping: Mapping, period_s: fl
 
 
 def _message(where: str, mname: Any, tables: NodeTables, target: str) -> int:
-    from bevhil.node.tables import ROLE_TX
-
     roles = {"signal": "a transmitted", "message": "a transmitted", "rx": "a received"}
     if not isinstance(mname, str) or mname not in tables.names or not mname:
         names = [n for i, n in enumerate(tables.names) if n and (

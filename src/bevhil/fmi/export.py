@@ -46,7 +46,7 @@ def build_fmu(config: Config | str | os.PathLike | None, out: str | os.PathLike,
                           f"{terrain!r}")
     cfg = as_config(config)
     try:  # optional dependency: only `bevhil fmu` and the FMI tests need it
-        from pythonfmu import FmuBuilder
+        from pythonfmu import FmuBuilder  # noqa: PLC0415 (optional dependency: the fmi extra)
     except ImportError:
         raise ConfigError("bevhil fmu: expected pythonfmu installed (pip install "
                           "'bevhil[fmi]'), but it is not") from None

@@ -51,7 +51,7 @@ class FmuMapping:
 
 def read_model_description(path: str | os.PathLike):
     """fmpy's model description of the FMU at ``path``, checked: FMI 2.0, co-simulation."""
-    from fmpy import read_model_description as rmd  # optional: the fmi extra
+    from fmpy import read_model_description as rmd  # noqa: PLC0415 (optional dependency: the fmi extra)
 
     p = Path(path)
     if not p.is_file():

@@ -70,8 +70,8 @@ class FmuPlant(Plant):
                  parameters: dict | None = None):
         super().__init__(cfg, step_s, terrain)
         # fmpy is optional (the fmi extra): imported only for an FMU plant
-        from fmpy import extract
-        from fmpy.fmi2 import FMU2Slave
+        from fmpy import extract  # noqa: PLC0415 (optional dependency: the fmi extra)
+        from fmpy.fmi2 import FMU2Slave  # noqa: PLC0415 (optional dependency: the fmi extra)
 
         self.path = Path(path)
         self.mapping = mapping if mapping is not None else load_fmu_mapping(cfg, self.path)

@@ -18,6 +18,7 @@ from bevhil.fmi.plant import FmuPlant, open_fmu_plant
 from bevhil.plant import indices as ix
 from bevhil.plant.tables import interp
 from bevhil.sim.driver import NS, driver_gains, driver_update
+from bevhil.sim.offline import Trace  # offline imports this module lazily
 from bevhil.sim.scenarios import KIND_PACK_CURRENT, Scenario
 from bevhil.sim.trace import NCOL, fill_trace_row
 
@@ -28,7 +29,6 @@ def simulate_fmu(cfg: Config, sc: Scenario, h: float, rec_every: int, drv_every:
     The FMU owns its parameters and terrain: an FMU with a String parameter ``terrain``
     (bevhil's own) gets the scenario's name. Scenarios that change the configuration
     (pulse-discharge: one cell, limits on, its own SOC) need the built-in plant."""
-    from bevhil.sim.offline import Trace  # offline imports this module lazily
 
     if sc.single_cell or sc.force_limits or sc.initial_soc is not None:
         raise ConfigError(f"{cfg.source}: plant.fmu: expected a scenario that keeps the "

@@ -16,9 +16,12 @@ from collections.abc import Mapping as MappingABC
 from pathlib import Path
 from typing import Any
 
+from bevhil.canio.dbc import load_and_check, load_dbc
+from bevhil.canio.dbcpath import resolve_dbc_path
 from bevhil.config.fields import show
 from bevhil.config.load import read_toml
 from bevhil.errors import ConfigError
+from bevhil.node import e2e as e2e_mod
 from bevhil.node import quantities as q
 
 __all__ = ["Binding", "MessageMap", "Mapping", "load_mapping", "mapping_from_dict", "default_mapping_path"]
@@ -446,7 +449,6 @@ def _message(ctx: _Ctx, db, spec: Any, role: str, where: str, buses: dict) -> Me
             reserved[bit // 8] |= 1 << (bit % 8)
     e2e_row = None
     if e2e is not None:
-        from bevhil.node import e2e as e2e_mod
 
         e2e_row = e2e_mod.build(
             dict(e2e), length=int(msg.length), frame_id=int(msg.frame_id),
@@ -475,7 +477,6 @@ def mapping_from_dict(data: MappingABC[str, Any], source: str, base_dir: str | o
     dbc_path = Path(dbc_name)
     if not dbc_path.is_absolute():
         dbc_path = Path(base_dir) / dbc_path
-    from bevhil.canio.dbc import load_dbc
 
     db = load_dbc(dbc_path)
     buses = {DEFAULT_BUS: {}}
@@ -526,7 +527,6 @@ def load_mapping(path: str | os.PathLike[str], dbc: str | os.PathLike[str] | Non
 def mapping_for(cfg) -> Mapping:
     """The mapping a configuration uses: ``bus.mapping`` (relative to the config's folder,
     else the working directory), else bevhil's own mapping over ``bus.dbc``."""
-    from bevhil.canio.dbcpath import resolve_dbc_path
 
     if cfg.bus.mapping:
         path = Path(cfg.bus.mapping)
@@ -541,7 +541,6 @@ def mapping_for(cfg) -> Mapping:
                                   f"but {cfg.bus.mapping!r} is not in " + ", ".join(str(t.parent) for t in tried))
             path = found
         return load_mapping(path)
-    from bevhil.canio.dbc import load_and_check
 
     dbc = resolve_dbc_path(cfg.bus.dbc, cfg.source)
     load_and_check(dbc)  # bevhil's own signals: a DBC error names the DBC and the signal

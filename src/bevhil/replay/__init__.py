@@ -13,18 +13,18 @@
 
 from __future__ import annotations
 
+from bevhil.replay.engine import Replay, run_replay
+
 __all__ = ["open", "replay"]
 
 
 def open(run_dir, config=None, **kw):  # noqa: A001 - the issue's name: bevhil.replay.open
     """A :class:`bevhil.replay.engine.Replay` of *run_dir* (iterate it for the cycles)."""
-    from bevhil.replay.engine import Replay
 
     return Replay(run_dir, config=config, **kw)
 
 
 def replay(run_dir, out=None, config=None, **kw):
     """Replay *run_dir* to the end; see :func:`bevhil.replay.engine.run_replay`."""
-    from bevhil.replay.engine import run_replay
 
     return run_replay(run_dir, out=out, config=config, **kw)

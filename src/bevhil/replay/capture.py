@@ -13,10 +13,12 @@ from __future__ import annotations
 import json
 import math
 import shutil
+from importlib.metadata import version
 from pathlib import Path
 
 import numpy as np
 
+from bevhil.config.load import to_dict
 from bevhil.node import kernel as kn
 from bevhil.replay import record as rr
 from bevhil.rundir.atomic import write_atomic, write_json_atomic
@@ -27,7 +29,6 @@ __all__ = ["write_start", "config_toml", "bevhil_version"]
 
 def bevhil_version() -> str:
     try:
-        from importlib.metadata import version
 
         return version("bevhil")
     except Exception:  # pragma: no cover
@@ -56,7 +57,6 @@ def _toml_value(v) -> str:
 
 def config_toml(cfg) -> str:
     """Every key of *cfg* as TOML that loads back to the same Config (floats exact)."""
-    from bevhil.config.load import to_dict
 
     lines = [f"# the effective configuration of this run (from {cfg.source}), written by bevhil"]
     for sec, table in to_dict(cfg).items():

@@ -11,7 +11,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import cantools
 import numpy as np
+
+from bevhil.node.kernel import M_FLAGS, M_ID, M_ROLE
+from bevhil.node.tables import FL_EXT, ROLE_TX
+from bevhil.replay.capture import bevhil_version
+from bevhil.rt.loop import machine_facts
+from bevhil.rundir import records as rc
+from bevhil.rundir.reader import Run
+from bevhil.sim.trace import TRACE_COLUMNS
 
 __all__ = ["Comparison", "Divergence", "compare_run", "first_trace_divergence",
            "first_frame_divergence"]
@@ -116,10 +125,6 @@ def _recorded_sent(run_dir, tables) -> list:
     """(id, data) of every frame the plant sent, in the recorded CAN log's order: frames
     not marked received whose id (and 11/29-bit format) is one of the mapping's tx
     messages."""
-    from bevhil.node.kernel import M_FLAGS, M_ID, M_ROLE
-    from bevhil.node.tables import FL_EXT, ROLE_TX
-    from bevhil.rundir import records as rc
-    from bevhil.rundir.reader import Run
 
     msg = tables.msg
     ids = {(int(msg[m, M_ID]), bool(msg[m, M_FLAGS] & FL_EXT)) for m in range(msg.shape[0])
@@ -167,7 +172,6 @@ def first_frame_divergence(recorded: list, rp, res) -> tuple[Divergence | None, 
 
 def _signal_diff(rp, fid: int, a: bytes, b: bytes):
     try:
-        import cantools
 
         db = cantools.database.load_file(str(rp.record.file("dbc")))
         m = db.get_message_by_frame_id(fid)
@@ -183,8 +187,6 @@ def _signal_diff(rp, fid: int, a: bytes, b: bytes):
 
 def compare_run(rp, res) -> Comparison:
     """The replay *res* of :class:`bevhil.replay.engine.Replay` *rp* against its record."""
-    from bevhil.replay.capture import bevhil_version
-    from bevhil.sim.trace import TRACE_COLUMNS
 
     rec = rp.record
     notes = list(rec.notes)
@@ -218,7 +220,6 @@ def compare_run(rp, res) -> Comparison:
 def _stack_notes(recorded: dict) -> list[str]:
     """What differs in the numeric stack between the bench and here (the compiled code's
     bits depend on numba/LLVM, numpy, libm and the CPU): one note each."""
-    from bevhil.rt.loop import machine_facts
 
     here = machine_facts()
     out = []

@@ -9,7 +9,6 @@ after it. The same compiled :func:`bevhil.node.kernel.node_cycle` runs, so with 
 bevhil the trace and the frames sent are the recorded ones bit for bit.
 
 Two ways to run it:
-
 * :meth:`Replay.run` (``bevhil replay``): all cycles in compiled chunks
   (:func:`replay_chunk`), as fast as the machine goes;
 * iterating a :class:`Replay` (``bevhil.replay.open(run_dir)``): one :class:`CycleState`
@@ -24,16 +23,28 @@ to start and end at those cycles (:mod:`bevhil.replay.faults`).
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from bevhil._jit import njit
+from bevhil.config import Config
+from bevhil.config.load import config_from_dict, load_config, to_dict
 from bevhil.node import kernel as kn
+from bevhil.node.mapping import load_mapping
+from bevhil.node.node import PlantNode
 from bevhil.node.quantities import ControlCommand, PlantState
-from bevhil.replay.faults import fault_events
+from bevhil.node.tables import build_tables
+from bevhil.plant import indices as ix
+from bevhil.replay.compare import compare_run
+from bevhil.replay.faults import fault_events, load_recorded_faults
 from bevhil.replay.load import ReplayRecord, load_record
+from bevhil.replay.output import write_outputs
+from bevhil.rundir.reader import Run
+from bevhil.sim.plant import Plant
+from bevhil.sim.scenarios import Scenario
 from bevhil.sim.trace import NCOL, TRACE_COLUMNS, fill_trace_row
 
 __all__ = ["Replay", "CycleState", "replay_chunk", "run_replay", "apply_faults"]
@@ -49,7 +60,6 @@ def apply_faults(replay: Replay, faults: list[dict]) -> int:
     (:func:`bevhil.replay.faults.load_recorded_faults`); returns how many."""
     if not faults:
         return 0
-    from bevhil.replay.faults import load_recorded_faults
 
     return load_recorded_faults(replay.node, replay.tables, replay.mapping,
                                 replay.record.period_s, faults,
@@ -87,8 +97,6 @@ class CycleState:
 
 
 def _ix():
-    from bevhil.plant import indices as ix
-
     return ix
 
 
@@ -181,7 +189,6 @@ NODE_SECTIONS = ("loop", "control", "bus", "recording")
 def what_if_config(recorded, other):
     """*other*'s plant with *recorded*'s node sections (:data:`NODE_SECTIONS`), validated;
     its ``source`` is *other*'s."""
-    from bevhil.config.load import config_from_dict, to_dict
 
     data = to_dict(other)
     rec = to_dict(recorded)
@@ -197,15 +204,6 @@ class Replay:
     what-if; None: the run's own (``replay/config.toml``)."""
 
     def __init__(self, run_dir, config=None, *, record: ReplayRecord | None = None):
-        from bevhil.config import Config
-        from bevhil.config.load import load_config
-        from bevhil.node.mapping import load_mapping
-        from bevhil.node.node import PlantNode
-        from bevhil.node.tables import build_tables
-        from bevhil.rundir.reader import Run
-        from bevhil.sim.plant import Plant
-        from bevhil.sim.scenarios import Scenario
-
         self.record = rec = record if record is not None else load_record(run_dir)
         self.what_if = config is not None
         recorded = load_config(rec.file("config"))
@@ -368,7 +366,6 @@ class Replay:
     def run(self, chunk: int = 20000) -> ReplayResult:
         """Every cycle left, in compiled chunks; the trace, the frames sent and the
         node's events (see :class:`ReplayResult`)."""
-        import time
 
         rec = self.record
         node, plant = self.node, self.plant
@@ -447,13 +444,11 @@ def run_replay(run_dir, out=None, config=None, can_log: str = "can.blf"):
     """Replay *run_dir* to the end, compare with the recording and, with *out*, write the
     outputs (:func:`bevhil.replay.output.write_outputs`). Returns ``(Replay, ReplayResult,
     Comparison)``."""
-    from bevhil.replay.compare import compare_run
 
     rp = Replay(run_dir, config=config)
     res = rp.run()
     cmp = compare_run(rp, res)
     if out is not None:
-        from bevhil.replay.output import write_outputs
 
         write_outputs(Path(out), rp, res, cmp, can_log=can_log)
     return rp, res, cmp

@@ -20,6 +20,11 @@ from __future__ import annotations
 
 import math
 
+from bevhil.faults.engine import FaultEngine
+from bevhil.faults.spec import KINDS
+from bevhil.node import fault_kernels as fk
+from bevhil.replay.load import ReplayError
+
 __all__ = ["fault_events", "load_recorded_faults"]
 
 
@@ -36,7 +41,6 @@ def fault_events(events: list[dict]) -> list[dict]:
 
 def _spec(f: dict) -> dict:
     """The fault engine's spec of a recorded fault (its target split back into keys)."""
-    from bevhil.faults.spec import KINDS
 
     kind = KINDS[f["kind"]]
     spec = {"kind": f["kind"], **(f.get("params") or {})}
@@ -54,9 +58,6 @@ def load_recorded_faults(node, tables, mapping, period_s: float, faults: list[di
     """Load the recorded *faults* (:func:`fault_events`) into *node*'s fault table, each
     to start at its "applied" cycle and end at its "ended"/"cleared" cycle (never, if the
     run ended first). Returns the rows loaded."""
-    from bevhil.faults.engine import FaultEngine
-    from bevhil.node import fault_kernels as fk
-    from bevhil.replay.load import ReplayError
 
     eng = FaultEngine(node.flt, tables, mapping, period_s)
     by_id: dict = {}

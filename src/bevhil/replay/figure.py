@@ -7,6 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
+from bevhil.reports.paper_figures import _pyplot
+from bevhil.sim.trace import TRACE_COLUMNS
+
 __all__ = ["what_if_figure"]
 
 _PANELS = (("vehicle_speed_m_s", "Vehicle speed (m/s)", 1.0),
@@ -19,8 +22,6 @@ _PANELS = (("vehicle_speed_m_s", "Vehicle speed (m/s)", 1.0),
 
 def what_if_figure(path: Path, rp, res) -> Path:
     """Write *path* (PNG): each panel the recorded trace and the replayed one."""
-    from bevhil.reports.paper_figures import _pyplot
-    from bevhil.sim.trace import TRACE_COLUMNS
 
     plt = _pyplot()
     rec = rp.record

@@ -16,6 +16,7 @@ import numpy as np
 
 from bevhil.errors import BevhilError
 from bevhil.replay import record as rr
+from bevhil.rt.timing import read_timing
 from bevhil.rundir.layout import TIMING_FILE
 
 __all__ = ["ReplayError", "ReplayRecord", "load_record"]
@@ -116,7 +117,6 @@ def load_record(run_dir) -> ReplayRecord:
     init_p = _need(run, rr.INITIAL_FILE)
     with np.load(init_p) as z:
         initial = {k: z[k] for k in z.files}
-    from bevhil.rt.timing import read_timing
 
     try:
         _, timing = read_timing(_need(run, TIMING_FILE))

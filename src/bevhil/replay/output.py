@@ -7,9 +7,13 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import can
 import numpy as np
 
+from bevhil.node.tables import FL_BRS, FL_EXT, FL_FD
 from bevhil.replay import record as rr
+from bevhil.replay.figure import what_if_figure
+from bevhil.rundir import check_can_log, claim_run_dir
 from bevhil.rundir.atomic import write_atomic, write_json_atomic
 from bevhil.sim.trace import TRACE_COLUMNS
 
@@ -20,9 +24,7 @@ def write_can_log(path: Path, rp, res) -> int:
     """The frames the plant sent (not those whose send failed on the bench), python-can's
     writer for the suffix; timestamps = the cycle's deadline (s since the first).
     Returns the frames written."""
-    import can
 
-    from bevhil.node.tables import FL_BRS, FL_EXT, FL_FD
 
     period = rp.record.period_s
     names = rp.tables.bus_names
@@ -43,7 +45,6 @@ def write_can_log(path: Path, rp, res) -> int:
 def write_outputs(out: Path, rp, res, cmp, can_log: str = "can.blf") -> dict:
     """Write the replay's files into *out* (new or empty); returns the summary written as
     ``replay.json``."""
-    from bevhil.rundir import check_can_log, claim_run_dir
 
     check_can_log(can_log, "--can-log")
     claim_run_dir(out, what="--out")
@@ -59,7 +60,6 @@ def write_outputs(out: Path, rp, res, cmp, can_log: str = "can.blf") -> dict:
                "frames_sent": frames, "can_log": can_log,
                "events": res.events, "comparison": cmp.to_dict()}
     if rp.what_if:
-        from bevhil.replay.figure import what_if_figure
 
         what_if_figure(out / "fig.png", rp, res)
         summary["figure"] = "fig.png"

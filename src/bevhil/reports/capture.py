@@ -25,11 +25,14 @@ from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import can
+import cantools
 import numpy as np
 
 from bevhil._jit import njit
 from bevhil.errors import BevhilError, ConfigError, DbcError
 from bevhil.reports.periods import PeriodAnalyzer
+from bevhil.rundir import records as rc
 
 log = logging.getLogger(__name__)
 
@@ -174,7 +177,6 @@ def load_dbc_timing(dbc_path: str | os.PathLike) -> DbcTiming:
 
     A cycle time of 0 or none means "not cyclic": the period is then estimated.
     """
-    import cantools
 
     path = Path(dbc_path)
     if not path.is_file():
@@ -430,8 +432,6 @@ def _candump_chunks(path: Path, state: _ReadState, chunk: int) -> Iterator[_Fram
 
 
 def _logreader_chunks(path: Path, state: _ReadState, chunk: int) -> Iterator[_Frames]:
-    import can
-
     ids: list[int] = []
     ts: list[float] = []
     ext: list[bool] = []
@@ -486,7 +486,7 @@ def _logreader_chunks(path: Path, state: _ReadState, chunk: int) -> Iterator[_Fr
 def _mf4_chunks(path: Path, state: _ReadState, chunk: int) -> Iterator[_Frames]:
     """An MF4 bus log through bevhil's column reader (asammdf), not frame by frame."""
     try:
-        from bevhil.rundir.mf4 import chunks_from_mf4
+        from bevhil.rundir.mf4 import chunks_from_mf4  # noqa: PLC0415 (MDF4 only: can.io.mf4 loads asammdf (the optional mf4 extra))
 
         source = chunks_from_mf4(path, chunk)
         yield from _frames_of_chunks(source, state)
@@ -506,7 +506,6 @@ def _mf4_chunks(path: Path, state: _ReadState, chunk: int) -> Iterator[_Frames]:
 def _frames_of_chunks(chunks, state: _ReadState) -> Iterator[_Frames]:
     """bevhil.rundir FrameChunks -> the analysis's data-frame chunks (error and remote
     frames counted, not analysed; times relative to the first frame)."""
-    from bevhil.rundir import records as rc
 
     for fr in chunks:
         n = len(fr)

@@ -10,10 +10,10 @@ import numpy as np
 
 
 def _pyplot():
-    import matplotlib
+    import matplotlib  # noqa: PLC0415 (matplotlib costs ~0.5 s to import: only when a figure is drawn)
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # noqa: PLC0415 (matplotlib costs ~0.5 s to import: only when a figure is drawn)
 
     return plt
 
@@ -71,7 +71,7 @@ def plot_traces(traces: Sequence, path: str | os.PathLike) -> Path:
     for ax in axes.ravel():
         ax.grid(True, alpha=0.3)
     # one legend for the figure, above the panels: per-panel legends covered the curves
-    from matplotlib.lines import Line2D
+    from matplotlib.lines import Line2D  # noqa: PLC0415 (matplotlib costs ~0.5 s to import: only when a figure is drawn)
 
     handles = [Line2D([], [], color=line.get_color(), label=line.get_label())
                for line in ax_soc.get_lines()]

@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from bevhil.rt.timing import TC
+
 #: Per-message lateness histograms drawn (messages the DBC names first).
 MAX_MESSAGE_PANELS = 12
 _MISS_COLOR = "tab:red"
@@ -49,15 +51,13 @@ def _keep_off_the_frame(ax, hi: float) -> None:
     """x from a little below 0 to a little past ``hi``: the bars at 0 µs and at the maximum
     stand clear of the axes' frame instead of merging into it; five ticks at most, so the
     labels of wide ranges (µs up to 10^5) do not run into each other."""
-    from matplotlib.ticker import MaxNLocator
+    from matplotlib.ticker import MaxNLocator  # noqa: PLC0415 (matplotlib costs ~0.5 s to import: only when a figure is drawn)
 
     ax.set_xlim(-0.03 * hi, 1.03 * hi)
     ax.xaxis.set_major_locator(MaxNLocator(nbins=5, min_n_ticks=3))
 
 
 def _loop_panels(fig, gs, rows: np.ndarray, loop: dict) -> None:
-    from bevhil.rt.timing import TC
-
     late_us = rows[:, TC["late_s"]] * 1e6
     comp_us = rows[:, TC["compute_s"]] * 1e6
     ax = fig.add_subplot(gs[0, 0])
@@ -171,10 +171,10 @@ def _message_panel(ax, m: dict) -> None:
 def plot_report(report: dict, rows: np.ndarray, log_path: Path | None, path: Path) -> Path:
     """Draw report.png from ``report`` and the timing ``rows``; ``log_path`` is not read
     (the per-message figures come from the report) and is kept for callers."""
-    import matplotlib
+    import matplotlib  # noqa: PLC0415 (matplotlib costs ~0.5 s to import: only when a figure is drawn)
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # noqa: PLC0415 (matplotlib costs ~0.5 s to import: only when a figure is drawn)
 
     msgs = _cyclic(report)
     panels = msgs[:MAX_MESSAGE_PANELS]

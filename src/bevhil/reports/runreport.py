@@ -27,7 +27,16 @@ from typing import Any
 import jsonschema
 import numpy as np
 
+from bevhil.canio.codec import Codec
+from bevhil.canio.dbcpath import resolve_dbc_path
 from bevhil.errors import BevhilError
+from bevhil.reports.capture import CaptureError, ChunkAnalysis
+from bevhil.reports.html import render_html
+from bevhil.reports.runfigures import plot_report
+from bevhil.rt.timing import TC
+from bevhil.rundir import RunDirError, fsync_dir, open_run, write_atomic
+from bevhil.rundir import records as rc
+from bevhil.rundir.atomic import tmp_name
 
 SCHEMA_ID = "bevhil.report/2"
 MAX_EVENTS = 1000  # times listed per event kind (the counts are complete)
@@ -97,8 +106,6 @@ def load_run(run_dir: Path) -> tuple[dict, dict, np.ndarray, Path | None]:
 
 
 def _open(run_dir: Path):
-    from bevhil.rundir import RunDirError, open_run
-
     try:
         run = open_run(run_dir)
     except RunDirError as exc:
@@ -109,8 +116,6 @@ def _open(run_dir: Path):
 
 
 def _timing(run) -> tuple[dict, np.ndarray]:
-    from bevhil.rundir import RunDirError
-
     try:
         return run.timing()
     except RunDirError as exc:
@@ -118,8 +123,6 @@ def _timing(run) -> tuple[dict, np.ndarray]:
 
 
 def _loop_section(header: dict, rows: np.ndarray) -> dict:
-    from bevhil.rt.timing import TC
-
     period = float(header["period_s"])
     late_us = np.floor(rows[:, TC["late_s"]] * 1e6 + 1e-9)
     comp_us = np.floor(rows[:, TC["compute_s"]] * 1e6 + 1e-9)
@@ -160,7 +163,6 @@ class _Latency:
         self.commands = 0
         if not self.ok:
             return
-        from bevhil.canio.codec import Codec
 
         codec = Codec.from_file(dbc_path)
         self.cmd_id = codec.encoder("MotorCommand").frame_id
@@ -174,7 +176,6 @@ class _Latency:
     def add(self, fr) -> None:
         if not self.ok or not len(fr):
             return
-        from bevhil.rundir import records as rc
 
         plain = (fr.flags & (rc.F_ERROR | rc.F_REMOTE)) == 0
         sel = np.nonzero(plain & (fr.length == 8) & ((fr.ids == self.cmd_id)
@@ -216,14 +217,12 @@ def build_report(run_dir: str | os.PathLike, dbc_path: str | None = None) -> dic
 
 def _build(run_dir: Path, dbc_path: str | None) -> tuple[dict, np.ndarray]:
     """(report, timing rows): the CAN log is read once."""
-    from bevhil.reports.capture import CaptureError, ChunkAnalysis
 
     run = _open(run_dir)
     meta = run.meta
     header, rows = _timing(run)
     dbc = dbc_path or meta.get("dbc")
     if not dbc or not Path(dbc).exists():
-        from bevhil.canio.dbcpath import resolve_dbc_path
 
         try:  # the run's config names it relative to itself, cwd or the package
             dbc = str(resolve_dbc_path((meta.get("config") or {}).get("bus", {}).get(
@@ -310,10 +309,6 @@ def validate(report: dict, schema: dict = REPORT_SCHEMA, path: str = "report") -
 def write_report(run_dir: str | os.PathLike, dbc_path: str | None = None) -> dict[str, Path]:
     """Write report.json, report.png and report.html into ``run_dir`` (each atomically:
     temporary file, fsync, rename); returns the paths."""
-    from bevhil.reports.html import render_html
-    from bevhil.reports.runfigures import plot_report
-    from bevhil.rundir import fsync_dir, write_atomic
-    from bevhil.rundir.atomic import tmp_name
 
     run_dir = Path(run_dir)
     rep, rows = _build(run_dir, dbc_path)

@@ -55,6 +55,7 @@ from bevhil.rundir.records import (  # noqa: F401
     pack_simple,
     rows_head,
 )
+from bevhil.rundir.writer import RunFiles
 
 READ_BYTES = 1 << 20
 
@@ -145,7 +146,6 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(sig, signal.SIG_IGN)
     fd, cfg = int(argv[0]), json.loads(argv[1])
     status = _Status()
-    from bevhil.rundir.writer import RunFiles
 
     try:
         files = RunFiles(cfg["dir"], cfg["can_logs"], period_s=cfg["period_s"],

@@ -7,7 +7,6 @@ recorder flushed and closed. The bus is opened by the caller (``canio.bus.open_b
 handed in, so tests pass python-can's ``virtual`` bus or a fake one.
 
 One cycle (deadline index ``k``, see :mod:`bevhil.rt.schedule`):
-
 1. wait for the deadline (sleep, then spin ``loop.spin_s``); the previous cycle's timing
    row is completed with what the wait found (overrun, skipped) and committed;
 2. drain received frames without blocking, at most ``loop.max_rx_per_cycle``: every one is
@@ -58,15 +57,22 @@ import sys
 import threading
 import time
 from dataclasses import asdict, dataclass, field
+from importlib.metadata import version
 
 import can
+import cantools
+import numba
 import numpy as np
 
+from bevhil.canio.bus import reopener
 from bevhil.canio.codec import Codec
 from bevhil.config import Config
+from bevhil.config.load import to_dict
+from bevhil.errors import ConfigError
 from bevhil.faults.engine import FaultEngine
 from bevhil.faults.scenario import read_scenario, resolve_scenario_path
 from bevhil.faults.server import FaultServer
+from bevhil.fmi.plant import open_fmu_plant
 from bevhil.node import kernel as kn
 from bevhil.node.mapping import Mapping, mapping_for
 from bevhil.node.node import PlantNode
@@ -142,9 +148,6 @@ class LoopResult:
 
 
 def machine_facts() -> dict:
-    import cantools
-    import numba
-
     u = platform.uname()
     facts = {"hostname": u.node, "kernel": u.release, "kernel_version": u.version,
              "machine": u.machine, "cpu_count": os.cpu_count(),
@@ -216,14 +219,12 @@ class HilLoop:
         self.bus = bus
         self._bus_given = bus
         if reopen is None:
-            from bevhil.canio.bus import reopener
             reopen = bus.reopen if isinstance(bus, rawio.RawSocket) else reopener(bus)
         self._reopen = reopen
         self.clock = clock if clock is not None else MonotonicClock()
         lp = cfg.loop
         self.rate_hz = float(rate_hz if rate_hz is not None else lp.rate_hz)
         if not (math.isfinite(self.rate_hz) and 100.0 <= self.rate_hz <= 10000.0):
-            from bevhil.errors import ConfigError
             raise ConfigError(f"loop rate: expected 100..10000 Hz, but got {self.rate_hz:g}")
         self.period = 1.0 / self.rate_hz
         self.codec = codec
@@ -233,7 +234,6 @@ class HilLoop:
         extra = dict(buses or {})
         missing = [n for n in names[1:] if n not in extra]
         if missing:
-            from bevhil.errors import ConfigError
             raise ConfigError(f"{self.mapping.source}: buses: expected an open bus for "
                               f"{', '.join(missing)}, but none was given")
         #: the buses in the mapping's order (index = the frame records' bus column)
@@ -297,7 +297,6 @@ class HilLoop:
         #: the raw fast path: every bus is a raw socket (bevhil.rt.rawio)
         self.raw = all(isinstance(b, rawio.RawSocket) for b in self.bus_list)
         if self.raw and self.external:
-            from bevhil.errors import ConfigError
             raise ConfigError("plant.fmu: expected a python-can bus for an FMU plant (it steps "
                               "from Python), but got raw SocketCAN sockets: use --python-can")
         if self.raw:
@@ -392,14 +391,13 @@ class HilLoop:
                        math.nan, self.plant.y)
         if self.recorder is not None:
             self.recorder.start(self._meta_start())
-            from bevhil.replay.capture import write_start
+            # circular at module level: bevhil.replay's engine builds HilLoops
+            from bevhil.replay.capture import write_start  # noqa: PLC0415
 
             write_start(self)  # the replay record's copies and initial state (docs/replay.md)
         self._prepared = True
 
     def _meta_start(self) -> dict:
-        from bevhil.config.load import to_dict
-
         return {"bevhil": {"version": _version(), "started_utc":
                            time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())},
                 "config_source": self.cfg.source, "config": to_dict(self.cfg),
@@ -964,14 +962,12 @@ def _default_plant(cfg: Config, period: float) -> Plant:
     """The built-in plant, or the FMU of ``plant.fmu`` (fmpy is imported only then)."""
     if cfg.plant.fmu is None:
         return Plant(cfg, period)
-    from bevhil.fmi.plant import open_fmu_plant
 
     return open_fmu_plant(cfg, period)
 
 
 def _version() -> str:
     try:
-        from importlib.metadata import version
 
         return version("bevhil")
     except Exception:  # pragma: no cover

@@ -32,6 +32,7 @@ from numba.core import cgutils
 from numba.extending import intrinsic
 
 from bevhil._jit import njit
+from bevhil.errors import BusError
 from bevhil.node import kernel as kn
 from bevhil.node.tables import FL_BRS, FL_ERR, FL_EXT, FL_FD, FL_RTR
 from bevhil.rt.timing import (
@@ -566,8 +567,6 @@ class RawSocket:
 
     @classmethod
     def open_can(cls, channel: str, filters=(), fd: bool = False, rcvbuf: int = 1 << 20) -> RawSocket:
-        from bevhil.errors import BusError
-
         if not hasattr(socket, "AF_CAN"):
             raise BusError("bus socketcan: expected a Python with socket.AF_CAN, but this one has none")
         try:

@@ -44,11 +44,14 @@ import numpy as np
 
 from bevhil.errors import BevhilError
 from bevhil.replay import record as rr
+from bevhil.replay.pack import pack_node_rx, pack_ring_frames
 from bevhil.rt import logwriter as lw
 from bevhil.rt.timing import TIMING_COLUMNS, RowBuffer
 from bevhil.rundir.atomic import write_json_atomic
 from bevhil.rundir.create import claim_run_dir, point_latest
-from bevhil.rundir.layout import EVENTS_FILE, META_FILE, TIMING_FILE, TRACE_FILE, can_log_names
+from bevhil.rundir.frames import iter_frame_chunks
+from bevhil.rundir.layout import EVENTS_FILE, META_FILE, TIMING_FILE, TRACE_FILE, can_log_names, part_name
+from bevhil.rundir.reader import Run
 from bevhil.rundir.writer import recording_section
 from bevhil.sim.trace import NCOL, TRACE_COLUMNS
 
@@ -424,9 +427,6 @@ class Recorder:
 
     def _counted_on_disk(self, w: dict | None) -> dict:
         """The writer's last report with ``written`` replaced by what the files hold."""
-        from bevhil.rundir.frames import iter_frame_chunks
-        from bevhil.rundir.layout import part_name
-        from bevhil.rundir.reader import Run
 
         w = json.loads(json.dumps(w)) if w else {}
         files = w.setdefault("files", {})
@@ -557,7 +557,6 @@ class Recorder:
         row[n, 1] = now
         cb.commit()
         if nrx:
-            from bevhil.replay.pack import pack_node_rx
 
             pack_node_rx(k, rx_meta, rx_data, nrx, self._fr_scratch)
             self.replay_frames.extend(self._fr_words[:nrx])
@@ -579,7 +578,6 @@ class Recorder:
         if nt:
             self.cycles.extend(timing[:nt][:, [0, now_col]])
         if nf:
-            from bevhil.replay.pack import pack_ring_frames
 
             n = pack_ring_frames(frames, fdata, nf, self._fr_scratch)
             if n:

@@ -34,8 +34,9 @@ from bevhil.rundir.reader import Run, open_run
 
 
 def mf4_from_spool(*args, **kw):
-    """See :func:`bevhil.rundir.mf4.mf4_from_spool` (imported on use: asammdf is heavy)."""
-    from bevhil.rundir.mf4 import mf4_from_spool as f
+    """See :func:`bevhil.rundir.mf4.mf4_from_spool`."""
+    # imported on use: can.io.mf4 loads asammdf (an optional dependency, slow to import)
+    from bevhil.rundir.mf4 import mf4_from_spool as f  # noqa: PLC0415
 
     return f(*args, **kw)
 

@@ -12,6 +12,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import can
 import numpy as np
 
 from bevhil.rundir import records as rc
@@ -65,7 +66,6 @@ class FrameChunk:
 
     def messages(self) -> Iterator:
         """The frames as :class:`can.Message` (slow; for tests and small logs)."""
-        import can
 
         for i in range(len(self)):
             f = int(self.flags[i])
@@ -190,7 +190,6 @@ def chunks_from_logreader(path: str | os.PathLike, chunk: int = CHUNK,
                           errors: list | None = None) -> Iterator[FrameChunk]:
     """Frames of any log :class:`can.LogReader` reads. A log that breaks off (a writer
     killed mid-write) ends the iteration; the reason is appended to ``errors``."""
-    import can
 
     channels: list = []
     chan_ix: dict = {}
@@ -262,7 +261,7 @@ def iter_frame_chunks(path: str | os.PathLike, chunk: int = CHUNK,
     if path.name.endswith(".mf4.part"):
         yield from chunks_from_spool(path)
     elif path.suffix.lower() == ".mf4":
-        from bevhil.rundir.mf4 import chunks_from_mf4
+        from bevhil.rundir.mf4 import chunks_from_mf4  # noqa: PLC0415 (MDF4 only: can.io.mf4 loads asammdf (the optional mf4 extra))
 
         yield from chunks_from_mf4(path, chunk)
     else:

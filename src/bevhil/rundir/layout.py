@@ -17,6 +17,7 @@ newest run.
 
 from __future__ import annotations
 
+import importlib.util
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -66,7 +67,6 @@ def check_can_log(name, what: str = "recording.can_log") -> str:
         raise ConfigError(f"{what}: expected a file name ending in {_suffixes()}, "
                           f"but got {name!r}")
     if suffix == ".mf4":
-        import importlib.util
 
         if importlib.util.find_spec("asammdf") is None:
             raise ConfigError(f"{what}: expected asammdf to be installed for an .mf4 CAN log "

@@ -2,7 +2,6 @@
 
 Layout of a bevhil MF4 (MDF 4.10), the bus-logging form python-can's ``MF4Writer`` writes
 and CANape, asammdf (``extract_bus_logging`` with a DBC) and python-can's ``MF4Reader`` read:
-
 * group 0 ``CAN_DataFrame``, group 1 ``CAN_ErrorFrame``, group 2 ``CAN_RemoteFrame``: bus
   events (acquisition source: bus, CAN), one record per frame with the members
   ``BusChannel, ID, IDE, DLC, DataLength, DataBytes, Dir (0 Rx, 1 Tx), EDL, BRS, ESI``;
@@ -28,10 +27,13 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
+from can.io.mf4 import ERR_DTYPE, RTR_DTYPE, STD_DTYPE
+from can.util import channel2int
 
 from bevhil.rundir import records as rc
 from bevhil.rundir.atomic import fsync_dir, tmp_name
 from bevhil.rundir.frames import CHUNK, FrameChunk, chunks_from_spool
+from bevhil.sim.trace import TRACE_COLUMNS
 
 __all__ = ["unit_of", "write_mf4", "mf4_from_spool", "chunks_from_mf4", "read_mf4_trace",
            "TRACE_GROUP"]
@@ -54,8 +56,6 @@ def unit_of(column: str) -> str:
 
 
 def _dtypes():
-    from can.io.mf4 import ERR_DTYPE, RTR_DTYPE, STD_DTYPE
-
     return STD_DTYPE, ERR_DTYPE, RTR_DTYPE
 
 
@@ -66,9 +66,9 @@ def _len2dlc(n: np.ndarray) -> np.ndarray:
 
 
 def _new_mdf(start: float):
-    from asammdf import MDF, Signal
-    from asammdf.blocks.v4_blocks import SourceInformation
-    from asammdf.blocks.v4_constants import BUS_TYPE_CAN, SOURCE_BUS
+    from asammdf import MDF, Signal  # noqa: PLC0415 (optional dependency: the mf4 extra)
+    from asammdf.blocks.v4_blocks import SourceInformation  # noqa: PLC0415 (optional dependency: the mf4 extra)
+    from asammdf.blocks.v4_constants import BUS_TYPE_CAN, SOURCE_BUS  # noqa: PLC0415 (optional dependency: the mf4 extra)
 
     mdf = MDF(version="4.10")
     mdf.header.start_time = datetime.fromtimestamp(start, tz=UTC)
@@ -80,8 +80,6 @@ def _new_mdf(start: float):
 
 
 def _channel_numbers(names: list) -> np.ndarray:
-    from can.util import channel2int
-
     out = np.zeros(max(1, len(names) + 1), np.uint8)  # index -1 (none) -> the last: 0
     for i, name in enumerate(names):
         n = channel2int(name) if name is not None else None
@@ -155,7 +153,7 @@ def write_mf4(out: str | os.PathLike, frames: Iterable[FrameChunk],
         if isinstance(trace, list):  # arrays filled while the frames were read
             trace = np.concatenate(trace) if trace else None
         if trace is not None and len(trace) and cols:
-            from asammdf import Signal
+            from asammdf import Signal  # noqa: PLC0415 (optional dependency: the mf4 extra)
 
             t = np.ascontiguousarray(trace[:, 0]) + ((trace_t0 if trace_t0 is not None
                                                       else start) - start)
@@ -182,7 +180,6 @@ def mf4_from_spool(spool: str | os.PathLike, out: str | os.PathLike | None = Non
                    trace_columns: Iterable[str] | None = None, start: float | None = None,
                    compression: int = 2, remove: bool = True) -> dict:
     """Turn the spool of an MF4 run (``can.mf4.part``) into the MF4 (``can.mf4``)."""
-    from bevhil.sim.trace import TRACE_COLUMNS
 
     spool = Path(spool)
     out = Path(out) if out is not None else spool.with_name(spool.name[:-len(".part")])
@@ -213,7 +210,7 @@ def _spool_clock(spool: Path):
 
 # ---- reading ----
 def _groups(mdf) -> dict[str, list[int]]:
-    from asammdf.blocks.v4_constants import FLAG_CG_BUS_EVENT
+    from asammdf.blocks.v4_constants import FLAG_CG_BUS_EVENT  # noqa: PLC0415 (optional dependency: the mf4 extra)
 
     found: dict[str, list[int]] = {}
     for i, g in enumerate(mdf.groups):
@@ -286,7 +283,7 @@ def _concat(chunks: list[FrameChunk]) -> FrameChunk:
 def chunks_from_mf4(path: str | os.PathLike, chunk: int = CHUNK) -> Iterator[FrameChunk]:
     """The CAN frames of an MF4 bus log in time order (data frames read ``chunk`` at a
     time; error and remote frames, rare, read whole and merged in)."""
-    from asammdf import MDF
+    from asammdf import MDF  # noqa: PLC0415 (optional dependency: the mf4 extra)
 
     mdf = MDF(str(path))
     try:
@@ -322,7 +319,7 @@ def chunks_from_mf4(path: str | os.PathLike, chunk: int = CHUNK) -> Iterator[Fra
 
 def read_mf4_trace(path: str | os.PathLike) -> dict[str, np.ndarray] | None:
     """The trace group of a bevhil MF4 as columns (None if it has none)."""
-    from asammdf import MDF
+    from asammdf import MDF  # noqa: PLC0415 (optional dependency: the mf4 extra)
 
     mdf = MDF(str(path))
     try:

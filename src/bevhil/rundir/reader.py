@@ -7,7 +7,6 @@ writer was killed), the events, and :meth:`Run.losses`: what the recording says 
 checked against what the files hold.
 
 State of a run (``Run.state``, from meta.json ``recording.state``):
-
 ``stopped``          the recorder stopped and wrote its final counts (losses, if any, are
                      in them)
 ``writer-finished``  the loop's process ended without stopping (killed, crashed); the
@@ -28,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bevhil.rt.timing import read_timing
 from bevhil.rundir.frames import FrameChunk, iter_frame_chunks
 from bevhil.rundir.layout import (
     CAN_FORMATS,
@@ -120,8 +120,6 @@ class Run:
         return [m for ch in self.frame_chunks(name) for m in ch.messages()]
 
     def timing(self) -> tuple[dict, np.ndarray]:
-        from bevhil.rt.timing import read_timing
-
         p = self.path / TIMING_FILE
         if not p.exists():
             raise RunDirError(f"{self.path}: expected {TIMING_FILE} in the run directory, "
@@ -150,7 +148,7 @@ class Run:
             return {name: arr[:, i] for i, name in enumerate(head)}
         for name in self.can_log_names():
             if name.lower().endswith(".mf4") and (self.path / name).exists():
-                from bevhil.rundir.mf4 import read_mf4_trace
+                from bevhil.rundir.mf4 import read_mf4_trace  # noqa: PLC0415 (MDF4 only: can.io.mf4 loads asammdf (the optional mf4 extra))
 
                 tr = read_mf4_trace(self.path / name)
                 if tr is not None:

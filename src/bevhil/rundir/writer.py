@@ -5,7 +5,6 @@ turns the loop's records (:mod:`bevhil.rundir.records`) into the files. Each fil
 *sink* with its own counts and its own error: a file that fails (``EFBIG`` under ``ulimit
 -f``, ``ENOSPC``, ``EIO``) stops, says why once (events.jsonl, stderr) and counts what it
 could not take as lost, and the other files go on. Counts per file:
-
 ``received``  records of its stream that reached the writer
 ``written``   of those, the ones whose bytes the operating system took (rows, lines,
               frames; a CAN log written by python-can counts a frame once a flush that
@@ -22,11 +21,16 @@ from __future__ import annotations
 import errno as errno_mod
 import json
 import os
+import struct
 import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
 
+import can
+
+from bevhil.replay import record as rr
+from bevhil.rt.timing import HEADER_SIZE, timing_header
 from bevhil.rundir import records as rc
 from bevhil.rundir.atomic import fsync_dir, write_json_atomic
 from bevhil.rundir.layout import EVENTS_FILE, META_FILE, TIMING_FILE, TRACE_FILE, part_name
@@ -148,8 +152,6 @@ class _TimingSink(_FdSink):
     stream = "timing"
 
     def __init__(self, run_dir: Path, period_s: float, columns, on_error):
-        from bevhil.rt.timing import HEADER_SIZE, timing_header
-
         self.header_size = HEADER_SIZE
         self.ncols = len(columns)
         super().__init__(run_dir / TIMING_FILE, TIMING_FILE, timing_header(period_s, columns),
@@ -161,10 +163,8 @@ class _BinSink(_FdSink):
 
     def __init__(self, run_dir: Path, name: str, stream: str, header: bytes, unit: int,
                  on_error):
-        from bevhil.replay.record import HEADER_SIZE
-
         self.stream = stream
-        self.header_size = HEADER_SIZE
+        self.header_size = rr.HEADER_SIZE
         (run_dir / name).parent.mkdir(exist_ok=True)
         super().__init__(run_dir / name, name, header, unit, on_error)
 
@@ -203,8 +203,6 @@ class _CanLogSink(_Sink):
     stream = "frames"
 
     def __init__(self, run_dir: Path, name: str, on_error):
-        import can
-
         super().__init__(name, on_error)
         self.can = can
         self.path = run_dir / name
@@ -323,7 +321,7 @@ class _Mf4Sink(_Sink):
             pass
         t0 = time.monotonic()
         try:  # also after a spool error: what the spool holds still goes into the MF4
-            from bevhil.rundir.mf4 import mf4_from_spool
+            from bevhil.rundir.mf4 import mf4_from_spool  # noqa: PLC0415 (MDF4 only: can.io.mf4 loads asammdf (the optional mf4 extra))
 
             res = mf4_from_spool(self.part, self.path, trace_columns=self.trace_columns)
             self.written = res["frames"]
@@ -346,8 +344,6 @@ class RunFiles:
 
     def __init__(self, run_dir: str | os.PathLike, can_logs, *, period_s: float,
                  trace_columns, timing_columns, say_error: Callable[[str], None] | None = None):
-        import can
-
         self.can = can
         self.dir = Path(run_dir)
         self.trace_columns = list(trace_columns)
@@ -355,7 +351,6 @@ class RunFiles:
         self.events = _EventsSink(self.dir, self._file_failed)
         self.timing = _TimingSink(self.dir, period_s, list(timing_columns), self._file_failed)
         self.trace = _TraceSink(self.dir, self.trace_columns, self._file_failed)
-        from bevhil.replay import record as rr
 
         self.cycles = _BinSink(self.dir, rr.CYCLES_FILE, "cycles", rr.binary_header(
             rr.FORMATS[rr.CYCLES_FILE], rr.CYCLE_COLUMNS, {"period_s": period_s}),
@@ -415,7 +410,6 @@ class RunFiles:
             else:
                 self.trace_bin.add(data, rows)
                 self.trace_rows += rows
-                import struct
 
                 self.trace.add_rows(struct.unpack(f"<{rows * cols}d", data), rows, cols)
                 for s in self.mf4:
@@ -542,7 +536,6 @@ def recording_section(start: dict, loop: dict | None, writer: dict | None, *, st
                        if lp.get("queued") is not None and writer.get(key) is not None
                        else None}
     files: dict[str, dict] = {}
-    from bevhil.replay import record as rr
 
     replay_streams = {rr.CYCLES_FILE: "cycles", rr.FRAMES_FILE: "replay_frames",
                       rr.TRACE_BIN_FILE: "trace"}

@@ -212,7 +212,7 @@ def simulate(config: Config | str | os.PathLike | None = None, scenario: str | S
         if initial_soc is not None:
             raise ConfigError(f"{cfg.source}: plant.fmu: expected no initial_soc with an FMU "
                               f"plant (its SOC is its own), but got {initial_soc}")
-        from bevhil.fmi.simulate import simulate_fmu
+        from bevhil.fmi.simulate import simulate_fmu  # noqa: PLC0415 (FMU plants only: fmpy is the optional fmi extra)
 
         return simulate_fmu(cfg, sc, h, rec_every, drv_every)
     nsteps = int(round(sc.duration_s / h))

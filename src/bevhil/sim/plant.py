@@ -15,7 +15,7 @@ import numpy as np
 from bevhil.config import Config
 from bevhil.integrate.rk4 import STEP_OK, packed_layout, plant_step_at
 from bevhil.plant import indices as ix
-from bevhil.plant.model import forget_terrain
+from bevhil.plant.model import dynamics, forget_terrain, prepare
 from bevhil.plant.params import build_params, initial_state, substeps_for
 from bevhil.sim.scenarios import Scenario, get_scenario
 from bevhil.units import RPM_PER_RAD_S
@@ -112,7 +112,6 @@ class Plant:
 
     def refresh(self) -> None:
         """Recompute the outputs :attr:`y` at the current state without stepping."""
-        from bevhil.plant.model import dynamics, prepare
 
         prepare(self.t, self.x, self.u, self.p, self.gx, self.gy, self.c)
         dynamics(self.t, self.x, self.c, self.p, self.gx, self.gy, self.work[0], self.y,

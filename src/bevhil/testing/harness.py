@@ -36,7 +36,12 @@ from bevhil.node import quantities as q
 from bevhil.node.bits import field_bytes
 from bevhil.node.codec import TableCodec
 from bevhil.node.mapping import Mapping, mapping_for
+from bevhil.node.tables import build_tables
+from bevhil.rt.loop import HilLoop
 from bevhil.rt.rawio import RawSocket
+from bevhil.rt.recorder import Recorder
+from bevhil.sim.plant import Plant
+from bevhil.sim.scenarios import get_scenario
 from bevhil.units import RAD_S_PER_RPM
 
 log = logging.getLogger(__name__)
@@ -141,11 +146,6 @@ class PlantHarness:
     # ---- lifecycle ----
     def start(self, timeout_s: float = 120.0) -> PlantHarness:
         """Open both buses, start the loop thread, and return once it is past Init."""
-        from bevhil.node.tables import build_tables
-        from bevhil.rt.loop import HilLoop
-        from bevhil.rt.recorder import Recorder
-        from bevhil.sim.plant import Plant
-        from bevhil.sim.scenarios import get_scenario
 
         rate = self.rate_hz or self.cfg.loop.rate_hz
         tables = build_tables(self.mapping, 1.0 / rate)

@@ -10,7 +10,6 @@ unstable's ``user-mode-linux`` (7.2 and later) boots there.
 running ``true`` with vcan0 up) and returns the first that works: ``$BEVHIL_LINUX_UML``
 if set (never replaced), a kernel provisioned earlier, ``linux.uml`` on PATH. Where
 none boots it provisions one into a private prefix, never over the system's files:
-
 1. ``dists/<suite>/InRelease`` from Debian's archive, its signature checked with
    ``gpgv`` against Debian's archive keyring;
 2. ``main/binary-amd64/Packages.xz``, checked against the SHA256 that InRelease gives;
@@ -30,6 +29,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import fcntl
 import hashlib
 import json
 import logging
@@ -107,7 +107,7 @@ class Probe:
 
 def probe(kernel: str, timeout: float = PROBE_TIMEOUT_S, modules: str | None = None) -> Probe:
     """Boot *kernel* with the harness's guest, run ``true`` with vcan0 up, power off."""
-    from bevhil.vcan import runner  # the harness imports this module for its defaults
+    from bevhil.vcan import runner  # noqa: PLC0415  (circular: runner imports this module)
 
     env = dict(os.environ)
     env.pop(runner.LINUX_UML_ENV, None)
@@ -223,8 +223,6 @@ def parse_packages(text: str, wanted: Sequence[str] = PACKAGES) -> dict[str, dic
 
 @contextlib.contextmanager
 def _lock(prefix: Path) -> Iterator[None]:
-    import fcntl
-
     prefix.mkdir(parents=True, exist_ok=True)
     with open(prefix / ".lock", "w") as fh:
         fcntl.flock(fh, fcntl.LOCK_EX)
@@ -318,7 +316,7 @@ def _point_current(prefix: Path, kernel: Path) -> None:
 
 def candidates(prefix: Path, env: Mapping[str, str]) -> list[tuple[str, str]]:
     """(where, kernel) in the harness's order of preference, existing ones only."""
-    from bevhil.vcan.runner import LINUX_UML_ENV
+    from bevhil.vcan.runner import LINUX_UML_ENV  # noqa: PLC0415  (circular, as above)
 
     found: list[tuple[str, str]] = []
     if env.get(LINUX_UML_ENV):

@@ -3,7 +3,6 @@
 A user-mode Linux guest can boot with systemd as PID 1 from a folder of the host
 (``rootfstype=hostfs hostfs=DIR``, see :mod:`bevhil.vcan.sdguest`). This module makes that
 folder, the way a bench PC is set up (README, "A bench from scratch"):
-
 1. ``debootstrap --variant=minbase --include=PACKAGES bookworm`` from Debian's archive;
 2. the guest kernel's CAN modules copied to ``lib/modules/<release>/`` (the guest's
    ``modprobe`` and systemd-networkd look there);
@@ -38,6 +37,7 @@ from pathlib import Path
 from typing import IO
 
 from bevhil.errors import BevhilError
+from bevhil.vcan import provision, runner
 
 log = logging.getLogger(__name__)
 
@@ -278,7 +278,6 @@ def prebuild(checkout: Path) -> int:
     group can run here at all (else nothing: the group itself says why). ``make test``
     runs it in the background during the vcan group, so the group does not wait for
     debootstrap."""
-    from bevhil.vcan import provision, runner
 
     if unavailable_reason():
         return 0
