@@ -9,7 +9,7 @@ from bevhil.errors import BevhilError, BusError, ConfigError, DbcError, Deadline
 
 if TYPE_CHECKING:  # annotations only: importing these here would load numpy and numba
     from bevhil.config import Config
-    from bevhil.sim.trace import Trace
+    from bevhil.sim.offline import Trace
 
 __all__ = [
     "BevhilError",

@@ -85,7 +85,7 @@ def test_overlay_figure_has_one_legend_above_the_panels(tmp_path):
     import matplotlib.pyplot as plt
 
     import bevhil
-    from bevhil.reports import plots
+    from bevhil.reports import paper_figures as plots
 
     traces = [bevhil.simulate(None, n, step_s=0.01) for n in ("hard", "hill-up")]
     seen = {}
@@ -113,7 +113,7 @@ def test_pulse_figure_keeps_the_curve_off_the_frame(tmp_path):
     import matplotlib.pyplot as plt
 
     import bevhil
-    from bevhil.reports import plots
+    from bevhil.reports import paper_figures as plots
 
     tr = bevhil.simulate(None, "pulse-discharge")
     seen = {}

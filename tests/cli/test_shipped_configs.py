@@ -32,10 +32,10 @@ def elsewhere(tmp_path, monkeypatch):
 
 
 @pytest.mark.parametrize("name", NAMES)
-def test_package_copies_equal_the_checkouts_configs(name):
-    assert (SHIPPED_DIR / f"{name}.toml").read_bytes() == (
-        REPO / "configs" / f"{name}.toml").read_bytes(), (
-        f"configs/{name}.toml changed: copy it to src/bevhil/data/configs/")
+def test_the_checkouts_configs_are_the_package_files(name):
+    link = REPO / "configs" / f"{name}.toml"
+    assert link.is_symlink(), f"configs/{name}.toml: expected a link to src/bevhil/data/configs/"
+    assert link.resolve() == (SHIPPED_DIR / f"{name}.toml").resolve()
 
 
 def test_package_data_includes_the_configs():

@@ -207,13 +207,11 @@ def test_dropin_binds_to_can0():
     assert values(e, "Service", "Environment") == ['BEVHIL_RUN_ARGS="--interface socketcan --channel can0"']
 
 
-def test_package_data_copies_match_the_checkout():
+def test_the_checkouts_systemd_folder_is_the_package_data():
+    """One copy: systemd/ in the checkout links to the package data the wheel ships."""
     data = Path(bevhil.__file__).resolve().parent / "data" / "systemd"
-    src_files = sorted(p.relative_to(SYSTEMD) for p in SYSTEMD.rglob("*") if p.is_file())
-    data_files = sorted(p.relative_to(data) for p in data.rglob("*") if p.is_file())
-    assert data_files == src_files
-    for rel in src_files:
-        assert (data / rel).read_bytes() == (SYSTEMD / rel).read_bytes(), f"{rel}: copy is stale"
+    assert SYSTEMD.is_symlink() and SYSTEMD.resolve() == data.resolve()
+    assert sorted(p.name for p in SYSTEMD.rglob("*.service")) == ["bevhil@.service"]
 
 
 # ---- networkd files against this systemd's manual ----------------------------------
