@@ -97,3 +97,60 @@ def _events(run_dir: Path) -> list[dict]:
         except ValueError:
             pass
     return out
+
+
+MOTOR, PSTAT = 0x200, 0x310
+
+
+def _window(obs, fid, t0, t1):
+    return [m for m in list(obs.frames) if m.arbitration_id == fid and t0 <= m.timestamp <= t1]
+
+
+def _vals(obs, fid, sig, t0, t1):
+    return np.array([DB.decode_message(fid, bytes(m.data), decode_choices=False)[sig]
+                     for m in _window(obs, fid, t0, t1)])
+
+
+def test_one_fault_of_each_family_between_processes(tmp_path, start_plant, start_ecu, observe):
+    """Signal, message, rx and plant faults applied through the control socket of a
+    separate ``bevhil run`` process on vcan0 while the ECU process drives it; the frames
+    the test's own socket saw during each fault, decoded with cantools."""
+    from bevhil.faults.server import request
+
+    sock = tmp_path / "faults.sock"
+    obs = observe("vcan0")
+    plant = start_plant("vcan0", "--fault-socket", str(sock))
+    plant.wait_up(obs)
+    ecu = start_ecu("vcan0", 40.0)
+    obs.wait_running(120.0, since=len(obs.frames), sim_s=0.5)
+
+    def during(spec, hold=0.8):
+        """Apply *spec* for 0.6 s; the window well inside it (wall clock, s)."""
+        t = time.time()
+        request(sock, {"op": "apply", "fault": {**spec, "duration": 0.6}})
+        time.sleep(hold)
+        return t + 0.15, t + 0.5
+
+    w = during({"kind": "offset", "message": "VehicleStatus", "signal": "Grade", "offset": 4.5})
+    g = _vals(obs, VEH, "Grade", *w)
+    assert g.size >= 10 and np.all(g == 4.5)
+    w = during({"kind": "drop_every", "message": "MotorStatus", "every": 2})
+    n_motor, n_batt = len(_window(obs, MOTOR, *w)), len(_window(obs, BATT, *w))
+    assert n_batt >= 20 and abs(n_motor - n_batt / 2) <= 3
+    w = during({"kind": "duplicate", "message": "BatteryStatus"})
+    assert len(_window(obs, BATT, *w)) >= 1.6 * len(_window(obs, MOTOR, *w))
+    w = during({"kind": "ignore", "message": "MotorCommand"})
+    st = _vals(obs, PSTAT, "PlantState", w[0], w[1] + 0.1)
+    assert 3 in st  # SafeState: the command timed out although the ECU process kept sending
+    w = during({"kind": "contactor_open"})
+    cur = _vals(obs, BATT, "PackCurrent", *w)
+    assert cur.size >= 20 and np.all(cur == 0.0)
+    time.sleep(0.5)
+    assert _vals(obs, PSTAT, "PlantState", time.time() - 0.3, time.time())[-1] == 2  # Running
+    ecu.stop()
+    assert plant.stop() == 0, plant.stderr()[-3000:]
+    faults = plant.loop()["faults"]
+    assert [(f["kind"], f["end"]) for f in faults] == [
+        ("offset", "ended"), ("drop_every", "ended"), ("duplicate", "ended"), ("ignore", "ended"),
+        ("contactor_open", "ended")]
+    assert plant.loop()["fault_effects"]["rx_ignored"] >= 30
