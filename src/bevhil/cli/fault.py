@@ -3,10 +3,10 @@
 The plant serves the socket when started with ``--fault-socket PATH`` or
 ``faults.control_socket`` in its config (docs/faults.md):
 
-    bevhil fault --socket /run/bevhil/faults.sock apply stuck message=BatteryStatus \\
+    bevhil fault --socket /run/bevhil/bench/faults.sock apply stuck message=BatteryStatus \\
         signal=SOC value=50 duration=2
-    bevhil fault --socket /run/bevhil/faults.sock list
-    bevhil fault --socket /run/bevhil/faults.sock clear 3
+    bevhil fault --socket /run/bevhil/bench/faults.sock list
+    bevhil fault --socket /run/bevhil/bench/faults.sock clear 3
     bevhil fault kinds
 """
 
