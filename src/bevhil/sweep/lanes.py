@@ -42,7 +42,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from llvmlite import ir
 from numba import prange
+from numba.core import cgutils, types
+from numba.extending import intrinsic
 
 from bevhil._jit import njit
 from bevhil.plant.battery import EXP_CACHE_REACH, _cell_exps, _exp_small
@@ -167,6 +170,39 @@ def _refresh_exps(T, E):
         E[E_CTL, j] = e_ctl
 
 
+@intrinsic
+def _tanh(typingctx, x):
+    """libm's ``tanh`` (what numba's ``math.tanh`` calls) as the LLVM intrinsic
+    ``llvm.tanh.f64``: the loop vectorizer takes an intrinsic (and the backend splits the
+    vector call back into libm calls, so the values are the plant's bit for bit), while a
+    plain call to ``tanh`` stops it (no vector library: numba's SVML needs an SVML-patched
+    llvmlite, docs/sweep.md)."""
+    if not isinstance(x, types.Float):
+        return None
+
+    def codegen(context, builder, sig, args):
+        v = context.cast(builder, args[0], sig.args[0], types.float64)
+        fnty = ir.FunctionType(ir.DoubleType(), [ir.DoubleType()])
+        fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.tanh.f64")
+        return builder.call(fn, [v])
+
+    return types.float64(x), codegen
+
+
+@njit(inline="always")
+def _fmin(a, b):
+    """min(a, b) exactly as numba's builtin computes it (``b if b < a else a``), written out:
+    the builtin is a call to a separately compiled overload, and those calls are what stopped
+    the loop vectorizer on the substep loop ("call instruction cannot be vectorized")."""
+    return b if b < a else a
+
+
+@njit(inline="always")
+def _fmax(a, b):
+    """max(a, b) as numba's builtin: ``b if b > a else a`` (see :func:`_fmin`)."""
+    return b if b > a else a
+
+
 @njit(inline="always")
 def _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0, dbts, atl0,
            datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j, sin_a, cos_a):
@@ -190,7 +226,7 @@ def _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0,
     veps = K[K_VEPS, j]
     road = K[K_ROAD, j] > 0.5
     inv_jeq = K[K_INVJEQ, j]
-    s = min(max(soc, 0.0), 1.0)
+    s = _fmin(_fmax(soc, 0.0), 1.0)
     ds = s - s0
     voc = voc0 + dvoc * ds
     r_s = rs0 + drs * ds
@@ -214,16 +250,12 @@ def _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0,
     dsoc = ip * dsoc_k
     v = omega * r_g
     f_grav = mass * g * sin_a
-    f_res = 0.0
-    f_brake = 0.0
-    # a branch, as in the plant: the fused loop does not vectorize (module docstring), and
-    # libm's tanh where the plant calls it is both exact and cheaper than computing always
-    if road or fbm > 0.0:
-        th = math.tanh(v / veps)
-        if road:
-            f_res = crr * mass * g * cos_a * th + 0.5 * rho * cda * v * abs(v)
-        if fbm > 0.0:
-            f_brake = fbm * th
+    # the plant calls tanh only under ``road or fbm > 0``: computed always here and selected
+    th = _tanh(v / veps)
+    f_res_r = crr * mass * g * cos_a * th + 0.5 * rho * cda * v * abs(v)
+    f_res = f_res_r if road else 0.0
+    f_brake_b = fbm * th
+    f_brake = f_brake_b if fbm > 0.0 else 0.0
     tau_load = (f_grav + f_res + f_brake) * r_g
     dvts = a_ts * ip - b_ts * vts
     dvtl = a_tl * ip - b_tl * vtl
@@ -243,7 +275,7 @@ def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4)
     vts = T[T_VTS, j]
     vtl = T[T_VTL, j]
     omega = T[T_OMEGA, j]
-    s = min(max(soc, 0.0), 1.0)
+    s = _fmin(_fmax(soc, 0.0), 1.0)
     # battery.cell_params_cached (the refresh pass made d = 0 where it re-evaluated)
     d = s - E[E_REF, j]
     e_voc = E[E_VOC, j] * _exp_small(-35.0 * d)
@@ -305,18 +337,18 @@ def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4)
     v_i_lo = (e_th - ns * K[K_VCMAX, j]) * inv_rs
     # both arms of every select are computed first: an expression in an arm would be
     # computed under a branch, which the vectorizer does not take
-    i_hi_l = min(min(i_hi, v_i_hi), rate_hi)
-    i_lo_l = max(max(i_lo, v_i_lo), rate_lo)
+    i_hi_l = _fmin(_fmin(i_hi, v_i_hi), rate_hi)
+    i_lo_l = _fmax(_fmax(i_lo, v_i_lo), rate_lo)
     i_hi = i_hi_l if limits else i_hi
     i_lo = i_lo_l if limits else i_lo
-    i_hi = max(i_hi, 0.0)
-    i_lo = min(i_lo, 0.0)
+    i_hi = _fmax(i_hi, 0.0)
+    i_lo = _fmin(i_lo, 0.0)
     p_hi = (e_th - c_rs * i_hi) * i_hi
     p_lo = (e_th - c_rs * i_lo) * i_lo
     p_lo = -INF if i_lo < -BIG else p_lo
     pmax = K[K_PMAX, j]
-    p_hi_l = min(p_hi, pmax)
-    p_lo_l = max(p_lo, -pmax)
+    p_hi_l = _fmin(p_hi, pmax)
+    p_lo_l = _fmax(p_lo, -pmax)
     p_hi = p_hi_l if limits else p_hi
     p_lo = p_lo_l if limits else p_lo
     # 2. converter.motor_current_window as selects
@@ -345,16 +377,16 @@ def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4)
     i_unsat = torque / k
     ipk = K[K_IPEAK, j]
     ppk = K[K_PPEAK, j]
-    ipk_w = min(ipk, ppk / (k * abs(omega)))
+    ipk_w = _fmin(ipk, ppk / (k * abs(omega)))
     ipk = ipk_w if omega != 0.0 else ipk
-    m_hi_l = min(im_hi, ipk)
-    m_lo_l = max(im_lo, -ipk)
+    m_hi_l = _fmin(im_hi, ipk)
+    m_lo_l = _fmax(im_lo, -ipk)
     m_hi = m_hi_l if limits else im_hi
     m_lo = m_lo_l if limits else im_lo
     i_ref = m_hi if i_unsat > m_hi else (m_lo if i_unsat < m_lo else i_unsat)
     # 4. friction brake
     short_nm = torque - k * i_ref
-    fbm = min(-short_nm * K[K_GEAR, j] / K[K_RADIUS, j], K[K_BRAKEMAX, j])
+    fbm = _fmin(-short_nm * K[K_GEAR, j] / K[K_RADIUS, j], K[K_BRAKEMAX, j])
     fbm = fbm if ((blend > 0.5) & (short_nm < 0.0)) else 0.0
 
     im_x = T[T_IM, j]
@@ -519,7 +551,7 @@ def _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_e
                 M[M_HAVE_PREV, j] = 1.0
                 u_unsat = M[M_KP, j] * e + M[M_INT, j] + M[M_KD, j] * deriv
                 tmax = M[M_TMAX, j]
-                u = min(max(u_unsat, -tmax), tmax)
+                u = _fmin(_fmax(u_unsat, -tmax), tmax)
                 M[M_INT, j] += dt * (M[M_KI, j] * e + M[M_KAW, j] * (u - u_unsat))
                 K[K_TORQUE, j] = u
         _step(T, K, E, M, B, step, t, h, nsub, qs, gx, gy, cg, np.nan)
