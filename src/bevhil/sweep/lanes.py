@@ -151,14 +151,22 @@ def _load_tile(lo, cnt, X0, P, TORQUE, BLEND, T, K, E, M):
         M[M_ALIVE, j] = 1.0
 
 
-@njit
-def _refresh_exps(T, E):
+@njit(inline="always")
+def _refresh_exps(T, E, R):
     """Re-evaluate the six cell exponentials of lanes whose SOC left the cache's reach
-    (battery.cell_params_cached's rule), in its own loop: exp is a libm call here."""
+    (battery.cell_params_cached's rule). In two passes: the lanes due (a few every few dozen
+    steps) are gathered into ``R`` first, then only those call exp. In one loop LLVM
+    vectorizes the lane loop, speculates the six exps for every lane (scalarized libm
+    calls, 192 a substep) and masks the stores: a quarter of the kernel's time."""
+    n = 0
     for j in range(W):
-        s = min(max(T[T_SOC, j], 0.0), 1.0)
-        if E[E_VALID, j] == 1.0 and abs(s - E[E_REF, j]) <= EXP_CACHE_REACH:
-            continue
+        s = _fmin(_fmax(T[T_SOC, j], 0.0), 1.0)
+        keep = (E[E_VALID, j] == 1.0) & (abs(s - E[E_REF, j]) <= EXP_CACHE_REACH)
+        R[n] = j
+        n += 0 if keep else 1
+    for q in range(n):
+        j = R[q]
+        s = _fmin(_fmax(T[T_SOC, j], 0.0), 1.0)
         e_voc, e_rs, e_rts, e_cts, e_rtl, e_ctl = _cell_exps(s)
         E[E_VALID, j] = 1.0 if s == s else 0.0
         E[E_REF, j] = s
@@ -187,6 +195,52 @@ def _tanh(typingctx, x):
         return builder.call(fn, [v])
 
     return types.float64(x), codegen
+
+
+@intrinsic
+def _pow2(typingctx, k):
+    """2.0**k for an integer ``k`` in [-1022, 1023]: the exponent field written directly
+    (add, shl, bitcast), which vectorizes (``math.ldexp`` is a libm call)."""
+    if not isinstance(k, types.Integer):
+        return None
+
+    def codegen(context, builder, sig, args):
+        i64 = ir.IntType(64)
+        n = context.cast(builder, args[0], sig.args[0], types.int64)
+        bits = builder.shl(builder.add(n, ir.Constant(i64, 1023)), ir.Constant(i64, 52))
+        return builder.bitcast(bits, ir.DoubleType())
+
+    return types.float64(k), codegen
+
+
+LN2_HI = 6.93147180369123816490e-01  # fdlibm's split of ln 2: k * LN2_HI exact for |k| < 2^11
+LN2_LO = 1.90821492927058770002e-10
+INV_LN2 = 1.44269504088896338700e+00
+
+
+@njit(inline="always")
+def _tanh_poly(x):
+    """tanh(x) in straight-line arithmetic that vectorizes fully (no call): ``-m / (2 + m)``
+    with ``m = expm1(-2|x|)``, ``expm1`` by Cody-Waite reduction (fdlibm's split of ln 2) and a
+    degree-13 Taylor series on |r| <= ln2/2 (truncation < 5e-18), written as ``(2^k - 1) +
+    2^k q`` so that small |x| keep full relative accuracy. Within a few ulps of libm's
+    ``tanh`` (measured: docs/sweep.md); |x| >= 20 gives +-1 exactly as libm does, NaN gives
+    NaN."""
+    ax = abs(x)
+    y = -2.0 * (20.0 if 20.0 < ax else ax)  # tanh(20) is 1.0 in double; NaN stays NaN
+    yc = y if y == y else 0.0  # fptosi of NaN is poison: the exponent from a number
+    kf = math.floor(yc * INV_LN2 + 0.5)  # an int64 (fptosi of llvm.floor)
+    r = (y - kf * LN2_HI) - kf * LN2_LO
+    q = r * (1.0 + r * (0.5 + r * (1.6666666666666666e-01 + r * (4.1666666666666664e-02
+        + r * (8.3333333333333332e-03 + r * (1.3888888888888889e-03 + r * (
+            1.9841269841269841e-04 + r * (2.4801587301587302e-05 + r * (
+                2.7557319223985893e-06 + r * (2.7557319223985888e-07 + r * (
+                    2.5052108385441720e-08 + r * (2.0876756987868100e-09 + r * (
+                        1.6059043836821613e-10)))))))))))))
+    sc = _pow2(kf)
+    m = (sc - 1.0) + sc * q
+    t = -m / (2.0 + m)
+    return t if x >= 0.0 else -t
 
 
 @njit(inline="always")
@@ -251,7 +305,7 @@ def _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0,
     v = omega * r_g
     f_grav = mass * g * sin_a
     # the plant calls tanh only under ``road or fbm > 0``: computed always here and selected
-    th = _tanh(v / veps)
+    th = _tanh_poly(v / veps)
     f_res_r = crr * mass * g * cos_a * th + 0.5 * rho * cda * v * abs(v)
     f_res = f_res_r if road else 0.0
     f_brake_b = fbm * th
@@ -477,7 +531,7 @@ def _shared_grade(ts, hs, gx, gy, cg, const_grade):
 
 
 @njit(inline="always")
-def _step(T, K, E, M, B, step, t, h, nsub, qs, gx, gy, cg, const_grade):
+def _step(T, K, E, M, B, R, step, t, h, nsub, qs, gx, gy, cg, const_grade):
     """One plant step of every lane: ``nsub`` RK4 substeps, roll-back of lanes whose
     increment was not finite (``M_DONE`` = ``step``, lane dead), SOC clamp."""
     if nsub > 1:
@@ -488,7 +542,7 @@ def _step(T, K, E, M, B, step, t, h, nsub, qs, gx, gy, cg, const_grade):
     for sub in range(nsub):
         ts = t + sub * hs
         sa1, ca1, sa2, ca2, sa4, ca4 = _shared_grade(ts, hs, gx, gy, cg, const_grade)
-        _refresh_exps(T, E)
+        _refresh_exps(T, E, R)
         for j in range(W):
             ok = _substep(T, K, E, M, j, hs, K[K_TORQUE, j], K[K_BLEND, j], qs, sa1, ca1,
                           sa2, ca2, sa4, ca4)
@@ -518,6 +572,7 @@ def _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_e
     E = np.empty((NE, W))
     M = np.empty((NM, W))
     B = np.empty((NT, W))
+    R = np.empty(W, np.int64)
     cg = np.zeros(NC)
     _load_tile(lo, cnt, X0, P, np.zeros(X0.shape[0]), BLEND, T, K, E, M)
     for j in range(W):
@@ -554,7 +609,7 @@ def _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_e
                 u = _fmin(_fmax(u_unsat, -tmax), tmax)
                 M[M_INT, j] += dt * (M[M_KI, j] * e + M[M_KAW, j] * (u - u_unsat))
                 K[K_TORQUE, j] = u
-        _step(T, K, E, M, B, step, t, h, nsub, qs, gx, gy, cg, np.nan)
+        _step(T, K, E, M, B, R, step, t, h, nsub, qs, gx, gy, cg, np.nan)
         if step % 64 == 63:
             n_alive = 0.0
             for j in range(W):
@@ -585,6 +640,7 @@ def _accel_tile(lo, cnt, X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC)
     E = np.empty((NE, W))
     M = np.empty((NM, W))
     B = np.empty((NT, W))
+    R = np.empty(W, np.int64)
     cg = np.zeros(NC)
     flat = np.zeros(1)  # no terrain table: the grade is 0 (const_grade)
     _load_tile(lo, cnt, X0, P, TORQUE, np.zeros(X0.shape[0]), T, K, E, M)
@@ -594,7 +650,7 @@ def _accel_tile(lo, cnt, X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC)
         M[M_DONE, j] = max_steps
         M[M_VPREV, j] = T[T_OMEGA, j] * K[K_RG, j]
     for step in range(max_steps):
-        _step(T, K, E, M, B, step, step * h, h, nsub, qs, flat, flat, cg, 0.0)
+        _step(T, K, E, M, B, R, step, step * h, h, nsub, qs, flat, flat, cg, 0.0)
         for k in range(m):
             tk = targets[k]
             for j in range(W):
