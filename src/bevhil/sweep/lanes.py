@@ -218,27 +218,53 @@ LN2_LO = 1.90821492927058770002e-10
 INV_LN2 = 1.44269504088896338700e+00
 
 
+@intrinsic
+def _fma(typingctx, a, b, c):
+    """a * b + c rounded once (``llvm.fma.f64``, a vfmadd; vectorizes). Only in
+    :func:`_tanh_poly`: the plant's own arithmetic stays unfused (bit for bit the rows)."""
+    if not all(isinstance(t, types.Float) for t in (a, b, c)):
+        return None
+
+    def codegen(context, builder, sig, args):
+        v = [context.cast(builder, x, t, types.float64) for x, t in zip(args, sig.args)]
+        fnty = ir.FunctionType(ir.DoubleType(), [ir.DoubleType()] * 3)
+        fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.fma.f64")
+        return builder.call(fn, v)
+
+    return types.float64(a, b, c), codegen
+
+
+# 1/(i+1)! for i = 0..12: expm1(r) = r * sum a_i r^i (Taylor, truncation < 5e-18 on |r| <= ln2/2)
+_A0, _A1, _A2, _A3 = 1.0, 0.5, 1.6666666666666666e-01, 4.1666666666666664e-02
+_A4, _A5, _A6 = 8.3333333333333332e-03, 1.3888888888888889e-03, 1.9841269841269841e-04
+_A7, _A8, _A9 = 2.4801587301587302e-05, 2.7557319223985893e-06, 2.7557319223985888e-07
+_A10, _A11, _A12 = 2.5052108385441720e-08, 2.0876756987868100e-09, 1.6059043836821613e-10
+
+
 @njit(inline="always")
 def _tanh_poly(x):
     """tanh(x) in straight-line arithmetic that vectorizes fully (no call): ``-m / (2 + m)``
-    with ``m = expm1(-2|x|)``, ``expm1`` by Cody-Waite reduction (fdlibm's split of ln 2) and a
-    degree-13 Taylor series on |r| <= ln2/2 (truncation < 5e-18), written as ``(2^k - 1) +
-    2^k q`` so that small |x| keep full relative accuracy. Within a few ulps of libm's
-    ``tanh`` (measured: docs/sweep.md); |x| >= 20 gives +-1 exactly as libm does, NaN gives
-    NaN."""
+    with ``m = expm1(-2|x|)``; ``expm1`` by Cody-Waite reduction (fdlibm's split of ln 2), a
+    degree-13 Taylor series on |r| <= ln2/2 in Estrin's scheme with fused multiply-adds (its
+    latency is what the substep waits on: 5 levels instead of 13 multiply-add pairs), and
+    ``(2^k - 1) + 2^k q`` so that small |x| keep full relative accuracy. Within 4 ulps of
+    libm's ``tanh`` (tests/sweep/test_lanes.py); |x| >= 20 gives +-1 exactly as libm does,
+    NaN gives NaN."""
     ax = abs(x)
     y = -2.0 * (20.0 if 20.0 < ax else ax)  # tanh(20) is 1.0 in double; NaN stays NaN
     yc = y if y == y else 0.0  # fptosi of NaN is poison: the exponent from a number
-    kf = math.floor(yc * INV_LN2 + 0.5)  # an int64 (fptosi of llvm.floor)
-    r = (y - kf * LN2_HI) - kf * LN2_LO
-    q = r * (1.0 + r * (0.5 + r * (1.6666666666666666e-01 + r * (4.1666666666666664e-02
-        + r * (8.3333333333333332e-03 + r * (1.3888888888888889e-03 + r * (
-            1.9841269841269841e-04 + r * (2.4801587301587302e-05 + r * (
-                2.7557319223985893e-06 + r * (2.7557319223985888e-07 + r * (
-                    2.5052108385441720e-08 + r * (2.0876756987868100e-09 + r * (
-                        1.6059043836821613e-10)))))))))))))
-    sc = _pow2(kf)
-    m = (sc - 1.0) + sc * q
+    k = math.floor(yc * INV_LN2 + 0.5)  # an int64 (fptosi of llvm.floor)
+    kf = float(k)
+    r = _fma(-kf, LN2_LO, _fma(-kf, LN2_HI, y))
+    r2 = r * r
+    r4 = r2 * r2
+    r8 = r4 * r4
+    q0 = _fma(_fma(_A3, r, _A2), r2, _fma(_A1, r, _A0))
+    q1 = _fma(_fma(_A7, r, _A6), r2, _fma(_A5, r, _A4))
+    q2 = _fma(_fma(_A11, r, _A10), r2, _fma(_A9, r, _A8))
+    p = _fma(_fma(_A12, r4, q2), r8, _fma(q1, r4, q0))
+    sc = _pow2(k)
+    m = _fma(sc, r * p, sc - 1.0)
     t = -m / (2.0 + m)
     return t if x >= 0.0 else -t
 
