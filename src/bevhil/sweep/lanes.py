@@ -179,6 +179,21 @@ def _refresh_exps(T, E, R):
 
 
 @intrinsic
+def _prefer_512_bit(typingctx):
+    """Give the function being compiled LLVM's ``"prefer-vector-width"="512"``: where the
+    CPU has AVX-512, the lane loops then use 8 doubles a vector instead of the 4 that LLVM's
+    tuning for recent Intel cores prefers (their 512-bit units clock down on long stretches
+    of heavy code; here the substep is latency-bound and 8 lanes per chain measured 1.2x,
+    docs/sweep.md). Elsewhere a no-op. llvmlite's attribute set accepts only keywords, so
+    the string attribute goes in through ``set.add``."""
+    def codegen(context, builder, sig, args):
+        set.add(builder.function.attributes, '"prefer-vector-width"="512"')
+        return context.get_dummy_value()
+
+    return types.none(), codegen
+
+
+@intrinsic
 def _tanh(typingctx, x):
     """libm's ``tanh`` (what numba's ``math.tanh`` calls) as the LLVM intrinsic
     ``llvm.tanh.f64``: the loop vectorizer takes an intrinsic (and the backend splits the
@@ -557,6 +572,20 @@ def _shared_grade(ts, hs, gx, gy, cg, const_grade):
 
 
 @njit(inline="always")
+def _lane_substep(T, K, E, M, j, step, hs, qs, sa1, ca1, sa2, ca2, sa4, ca4):
+    """:func:`_substep` of lane ``j`` and its bookkeeping (a lane whose increment was not
+    finite dies at ``step``). (Calling it for lanes ``j`` and ``j + W/2`` in one iteration,
+    two dependency chains per vector iteration, measured no better than 8-wide vectors.)"""
+    ok = _substep(T, K, E, M, j, hs, K[K_TORQUE, j], K[K_BLEND, j], qs, sa1, ca1,
+                  sa2, ca2, sa4, ca4)
+    alive = M[M_ALIVE, j]
+    done = M[M_DONE, j]
+    dead = (not ok) & (alive > 0.5)
+    M[M_DONE, j] = step if dead else done
+    M[M_ALIVE, j] = 0.0 if dead else alive
+
+
+@njit(inline="always")
 def _step(T, K, E, M, B, R, step, t, h, nsub, qs, gx, gy, cg, const_grade):
     """One plant step of every lane: ``nsub`` RK4 substeps, roll-back of lanes whose
     increment was not finite (``M_DONE`` = ``step``, lane dead), SOC clamp."""
@@ -570,13 +599,7 @@ def _step(T, K, E, M, B, R, step, t, h, nsub, qs, gx, gy, cg, const_grade):
         sa1, ca1, sa2, ca2, sa4, ca4 = _shared_grade(ts, hs, gx, gy, cg, const_grade)
         _refresh_exps(T, E, R)
         for j in range(W):
-            ok = _substep(T, K, E, M, j, hs, K[K_TORQUE, j], K[K_BLEND, j], qs, sa1, ca1,
-                          sa2, ca2, sa4, ca4)
-            alive = M[M_ALIVE, j]
-            done = M[M_DONE, j]
-            dead = (not ok) & (alive > 0.5)
-            M[M_DONE, j] = step if dead else done
-            M[M_ALIVE, j] = 0.0 if dead else alive
+            _lane_substep(T, K, E, M, j, step, hs, qs, sa1, ca1, sa2, ca2, sa4, ca4)
     any_dead_now = False
     for j in range(W):
         any_dead_now |= M[M_DONE, j] == step and M[M_ALIVE, j] < 0.5
@@ -593,6 +616,7 @@ def _step(T, K, E, M, B, R, step, t, h, nsub, qs, gx, gy, cg, const_grade):
 def _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs,
                 CY):
     """batch.cycle_one for configurations lo..lo+cnt-1 advanced together."""
+    _prefer_512_bit()
     T = np.empty((NT, W))
     K = np.empty((NK, W))
     E = np.empty((NE, W))
@@ -661,6 +685,7 @@ def _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_e
 def _accel_tile(lo, cnt, X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC):
     """batch.accel_one for configurations lo..lo+cnt-1 advanced together (flat, torque mode
     at ``TORQUE``, no brake blending); a lane stops once it reached the last target."""
+    _prefer_512_bit()
     T = np.empty((NT, W))
     K = np.empty((NK, W))
     E = np.empty((NE, W))
