@@ -79,8 +79,8 @@ T_FROM_X = (X_SOC, X_VTS, X_VTL, X_IM, X_OMEGA, X_POS, X_E_PACK, X_E_CU, X_E_CON
 (K_NS, K_NP, K_SOCMIN, K_SOCMAX, K_VCMIN, K_VCMAX, K_RATE_HI, K_RATE_LO, K_LIM, K_PMAX,
  K_K, K_RA, K_LA, K_CA, K_CB, K_CC, K_IPEAK, K_PPEAK, K_GEAR, K_RADIUS, K_BRAKEMAX, K_MASS,
  K_G, K_CRR, K_CDA, K_RHO, K_VEPS, K_INVJEQ, K_INVTAU, K_DSOC, K_RG, K_ROAD, K_BLEND,
- K_TORQUE) = range(34)
-NK = 34
+ K_TORQUE, K_INVVEPS, K_SR, K_IUNSAT) = range(37)
+NK = 37
 
 # ---- tile rows: cell exponentials E (battery.cell_params_cached's cache) ----
 E_VALID, E_REF, E_VOC, E_RS, E_RTS, E_CTS, E_RTL, E_CTL = range(8)
@@ -144,6 +144,9 @@ def _load_tile(lo, cnt, X0, P, TORQUE, BLEND, T, K, E, M):
         K[K_ROAD, j] = 1.0 if (p[P_CRR] > 0.0 or p[P_CDA] > 0.0) else 0.0
         K[K_BLEND, j] = BLEND[i]
         K[K_TORQUE, j] = TORQUE[i]
+        K[K_INVVEPS, j] = 1.0 / p[P_V_EPS]
+        K[K_SR, j] = p[P_NS] / p[P_NP]
+        K[K_IUNSAT, j] = TORQUE[i] / p[P_K]
         for r in range(NE):
             E[r, j] = 0.0
         for r in range(NM):
@@ -212,20 +215,25 @@ def _tanh(typingctx, x):
     return types.float64(x), codegen
 
 
+_SHIFT = 6755399441055744.0  # 1.5 * 2^52: x + _SHIFT rounds x to an integer in its low bits
+
+
 @intrinsic
-def _pow2(typingctx, k):
-    """2.0**k for an integer ``k`` in [-1022, 1023]: the exponent field written directly
-    (add, shl, bitcast), which vectorizes (``math.ldexp`` is a libm call)."""
-    if not isinstance(k, types.Integer):
+def _pow2_shifted(typingctx, sh):
+    """2.0**k from ``sh = k + 1.5 * 2^52`` (|k| < 1022): the integer difference of the bit
+    patterns of ``sh`` and 1.5 * 2^52 is k, added to 1023 and shifted into the exponent
+    field (bitcast, sub, add, shl: vectorizes)."""
+    if not isinstance(sh, types.Float):
         return None
 
     def codegen(context, builder, sig, args):
         i64 = ir.IntType(64)
-        n = context.cast(builder, args[0], sig.args[0], types.int64)
-        bits = builder.shl(builder.add(n, ir.Constant(i64, 1023)), ir.Constant(i64, 52))
+        v = context.cast(builder, args[0], sig.args[0], types.float64)
+        k = builder.sub(builder.bitcast(v, i64), ir.Constant(i64, 0x4338000000000000))
+        bits = builder.shl(builder.add(k, ir.Constant(i64, 1023)), ir.Constant(i64, 52))
         return builder.bitcast(bits, ir.DoubleType())
 
-    return types.float64(k), codegen
+    return types.float64(sh), codegen
 
 
 LN2_HI = 6.93147180369123816490e-01  # fdlibm's split of ln 2: k * LN2_HI exact for |k| < 2^11
@@ -267,9 +275,11 @@ def _tanh_poly(x):
     NaN gives NaN."""
     ax = abs(x)
     y = -2.0 * (20.0 if 20.0 < ax else ax)  # tanh(20) is 1.0 in double; NaN stays NaN
-    yc = y if y == y else 0.0  # fptosi of NaN is poison: the exponent from a number
-    k = math.floor(yc * INV_LN2 + 0.5)  # an int64 (fptosi of llvm.floor)
-    kf = float(k)
+    yc = y if y == y else 0.0  # NaN: the exponent from a number (r stays NaN)
+    # k = round(y / ln 2) by the 1.5 * 2^52 shift (two adds, no conversion on the critical
+    # path: strict IEEE arithmetic keeps them as written); 2^k from the shifted value's bits
+    sh = yc * INV_LN2 + _SHIFT
+    kf = sh - _SHIFT
     r = _fma(-kf, LN2_LO, _fma(-kf, LN2_HI, y))
     r2 = r * r
     r4 = r2 * r2
@@ -278,10 +288,10 @@ def _tanh_poly(x):
     q1 = _fma(_fma(_A7, r, _A6), r2, _fma(_A5, r, _A4))
     q2 = _fma(_fma(_A11, r, _A10), r2, _fma(_A9, r, _A8))
     p = _fma(_fma(_A12, r4, q2), r8, _fma(q1, r4, q0))
-    sc = _pow2(k)
+    sc = _pow2_shifted(sh)
     m = _fma(sc, r * p, sc - 1.0)
-    t = -m / (2.0 + m)
-    return t if x >= 0.0 else -t
+    t = abs(m) / (2.0 + m)  # m <= 0; abs: +0.0 at x = 0
+    return math.copysign(t, x)  # llvm.copysign: tanh(-0.0) is -0.0
 
 
 @njit(inline="always")
@@ -318,7 +328,7 @@ def _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0,
     crr = K[K_CRR, j]
     cda = K[K_CDA, j]
     rho = K[K_RHO, j]
-    veps = K[K_VEPS, j]
+    inv_veps = K[K_INVVEPS, j]
     road = K[K_ROAD, j] > 0.5
     inv_jeq = K[K_INVJEQ, j]
     s = _fmin(_fmax(soc, 0.0), 1.0)
@@ -346,7 +356,7 @@ def _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0,
     v = omega * r_g
     f_grav = mass * g * sin_a
     # the plant calls tanh only under ``road or fbm > 0``: computed always here and selected
-    th = _tanh_poly(v / veps)
+    th = _tanh_poly(v * inv_veps)  # the plant divides: tanh's argument to an ulp
     f_res_r = crr * mass * g * cos_a * th + 0.5 * rho * cda * v * abs(v)
     f_res = f_res_r if road else 0.0
     f_brake_b = fbm * th
@@ -396,7 +406,7 @@ def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4)
     ctl = -6056.0 * e_ctl + 4475.0
     dctl = 27.12 * 6056.0 * e_ctl
     # model._pack_coeffs
-    sr = ns / npar
+    sr = K[K_SR, j]  # ns / npar, as _pack_coeffs computes it
     g_ts = 1.0 / rts
     g_tl = 1.0 / rtl
     e_ts = 1.0 / cts
@@ -469,7 +479,7 @@ def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4)
     im_lo = -INF if ((B <= 0.0) | (dd < 0.0)) else im_lo
     im_lo = -INF if p_lo < -BIG else im_lo
     # 3. current reference (torque mode)
-    i_unsat = torque / k
+    i_unsat = K[K_IUNSAT, j]  # torque / k, computed where the torque is set
     ipk = K[K_IPEAK, j]
     ppk = K[K_PPEAK, j]
     ipk_w = _fmin(ipk, ppk / (k * abs(omega)))
@@ -659,6 +669,7 @@ def _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_e
                 u = _fmin(_fmax(u_unsat, -tmax), tmax)
                 M[M_INT, j] += dt * (M[M_KI, j] * e + M[M_KAW, j] * (u - u_unsat))
                 K[K_TORQUE, j] = u
+                K[K_IUNSAT, j] = u / K[K_K, j]
         _step(T, K, E, M, B, R, step, t, h, nsub, qs, gx, gy, cg, np.nan)
         if step % 64 == 63:
             n_alive = 0.0
