@@ -16,10 +16,12 @@ then UDDS (1,369 s) at 0.1 s steps, quasi-static, every metric, configurations p
 per core (serial) and on all cores (prange), beside FASTSim 3's Renault Zoe on UDDS at its
 1 s steps on one core (skipped with the reason when fastsim cannot be imported).
 
-``--vector-variants`` reruns the lane tiles (quasi-static, serial) in child processes with a
-fresh numba cache each: as built; ``NUMBA_LOOP_VECTORIZE=0``; ``NUMBA_CPU_NAME=generic``
-(x86-64 baseline, SSE2); the host CPU with 512-bit vectors preferred
-(``NUMBA_CPU_FEATURES=<host>,-prefer-256-bit``). Each compiles for a minute or two.
+``--vector-variants`` reruns the lane tiles (quasi-static and full plant, serial) in child
+processes with a fresh numba cache each: as built (the tiles ask LLVM for 512-bit vectors:
+8 doubles on AVX-512); ``NUMBA_LOOP_VECTORIZE=0`` (no vector units: each lane scalar code);
+``NUMBA_CPU_NAME=generic`` (x86-64 baseline, SSE2: 2 doubles a vector); the host without
+AVX-512 (``NUMBA_CPU_FEATURES=<host>,-avx512f``: AVX2, 4 doubles). Each compiles for a
+minute or two.
 
 The configurations differ (mass and gear ratio spread). Asserts nothing about time;
 compile time is excluded (one warm-up call each). Checks that lanes and rows agree.
@@ -92,26 +94,28 @@ def fastsim_udds(runs: int) -> tuple[float | None, str]:
 
 
 def lane_rate_child(config: str, n: int) -> None:
-    """--child: print the lane tiles' quasi-static serial rate as JSON (one line)."""
+    """--child: print the lane tiles' serial rates (quasi-static, full) as JSON (one line)."""
     import numba  # noqa: PLC0415
 
     cfgs = configs(load_config(config), n)
-    b = prepare_batch(cfgs, MetricOptions(cycle="hard", step_s=0.01, plant="quasi-static"))
-    r, _ = rate(cycle_lanes, b, False)
-    print(json.dumps({"rate": r, "cpu": numba.config.CPU_NAME or "host",
-                      "vectorize": numba.config.LOOP_VECTORIZE}))
+    out = {"cpu": numba.config.CPU_NAME or "host", "vectorize": numba.config.LOOP_VECTORIZE}
+    for plant in ("quasi-static", "full"):
+        b = prepare_batch(cfgs, MetricOptions(cycle="hard", step_s=0.01, plant=plant))
+        out[plant], _ = rate(cycle_lanes, b, False)
+    print(json.dumps(out))
 
 
 def vector_variants(config: str, n: int) -> None:
     import llvmlite.binding as llb  # noqa: PLC0415
 
     feats = llb.get_host_cpu_features().flatten()
-    variants = [("as built (host CPU, LLVM's default 256-bit preference)", {}),
-                ("NUMBA_LOOP_VECTORIZE=0", {"NUMBA_LOOP_VECTORIZE": "0"}),
-                ("NUMBA_CPU_NAME=generic (SSE2)", {"NUMBA_CPU_NAME": "generic"}),
-                ("host, 512-bit vectors preferred", {"NUMBA_CPU_FEATURES":
-                                                     feats + ",-prefer-256-bit"})]
-    print("  lane tiles, quasi-static, serial, by code generation (fresh cache each):")
+    variants = [("as built (host CPU, 512-bit vectors asked for)", {}),
+                ("NUMBA_LOOP_VECTORIZE=0 (scalar lanes)", {"NUMBA_LOOP_VECTORIZE": "0"}),
+                ("NUMBA_CPU_NAME=generic (SSE2, 2 doubles)", {"NUMBA_CPU_NAME": "generic"}),
+                ("host without AVX-512 (AVX2, 4 doubles)", {"NUMBA_CPU_FEATURES":
+                                                            feats + ",-avx512f"})]
+    print("  lane tiles, serial, by code generation (fresh cache each), sims/s:")
+    print(f"    {'':55s}{'quasi-static':>14s}{'full':>10s}")
     for label, env in variants:
         with tempfile.TemporaryDirectory() as cache:
             e = dict(os.environ, NUMBA_CACHE_DIR=cache, **env)
@@ -120,8 +124,8 @@ def vector_variants(config: str, n: int) -> None:
         if out.returncode != 0:
             print(f"    {label:55s} failed: {out.stderr.strip().splitlines()[-1]}")
             continue
-        r = json.loads(out.stdout.strip().splitlines()[-1])["rate"]
-        print(f"    {label:55s}{r:10.1f} sims/s")
+        r = json.loads(out.stdout.strip().splitlines()[-1])
+        print(f"    {label:55s}{r['quasi-static']:14.1f}{r['full']:10.1f}")
 
 
 def main() -> int:
