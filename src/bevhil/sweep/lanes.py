@@ -10,29 +10,35 @@ condition, no ``math.isinf``/``isfinite`` (they become ``llvm.is.fpclass``), no 
 each row pair needs a run-time alias check and LLVM gives up; on a tile of constant shape
 every row offset is a compile-time constant.
 
-What the compiler makes of it (numba 0.68.1, its LLVM; docs/sweep.md): each piece of the
-substep (a dynamics stage, the current window, the limits, the cell functions) vectorizes
-on its own in a lane loop (4 doubles a vector), but the whole substep loop does not: LLVM's
-loop vectorizer reports "call instruction cannot be vectorized" for it, and we have not
-found which call. The tiles are still faster than the row kernels (docs/performance.md):
-the grade and the cycle are looked up once per tile, and no per-configuration scratch.
+What the compiler makes of it (numba 0.68.1, LLVM 22; docs/sweep.md, "The vector units"):
+the whole substep loop vectorizes, 8 doubles a vector on AVX-512 (:func:`_prefer_512_bit`),
+4 with AVX2. What had stopped it was numba's builtin ``min``/``max`` on floats: each is a
+call to a separately compiled overload, and LLVM's loop vectorizer ("call instruction cannot
+be vectorized") ran before those calls were inlined. Here they are :func:`_fmin` /
+:func:`_fmax`, the same selects written out. libm's ``tanh`` is a call too, and with no
+vector math library (numba's SVML path needs an SVML-patched llvmlite, which the PyPI
+wheels are not) it cannot be vectorized: :func:`_tanh_poly` is a straight-line series.
 
 The arithmetic is :func:`bevhil.plant.model.prepare` / ``dynamics_at`` and
 :func:`bevhil.integrate.rk4.rk4_substep` operation for operation, for torque mode (the only
 mode the sweep's experiments use), with these differences in how, not what, it computes:
 
-- ``tanh`` (the smoothed sign of rolling resistance and friction brake) is libm's under a
-  branch, only where the plant calls it (a branch-free polynomial version was used while
-  trying for the vector units; since the fused loop does not vectorize, skipping the work
-  as the plant does is the better trade);
+- ``tanh`` (the smoothed sign of rolling resistance and friction brake) is
+  :func:`_tanh_poly`, within 4 ulps of libm's (tested), of ``v * (1 / v_eps)`` where the
+  plant divides (an ulp), computed in every stage and selected where the plant calls it
+  under a branch; it is 1.0 exactly beyond |v| = 20 v_eps (1 m/s), as libm's is;
+- ``n_s / n_p``, ``1 / v_eps`` and ``torque / k`` are computed once per configuration or
+  per driver update and kept in tile rows (the same divisions, the same bits);
 - the cell exponentials are refreshed in a scalar pass before the vector loop, with the same
-  rule as :func:`bevhil.plant.battery.cell_params_cached` (bit-identical values);
+  rule as :func:`bevhil.plant.battery.cell_params_cached` (bit-identical values), for the
+  lanes due only;
 - the grade is a function of time only, so it is looked up once per stage for the whole
   tile (the terrain cache of ``prepare``, same values). Grade-by-distance terrain would need
   a table search per lane: :func:`supported` says so and the caller uses ``batch``.
 
-So a lane equals the row kernels bit for bit (tests/sweep/test_lanes.py), and through them
-``simulate()`` for the full plant.
+So a lane equals the row kernels (and through them ``simulate()`` for the full plant) to
+the tanh series' last bits: within 3e-16 relative on the tested cycles, stated tolerance
+1e-9 (tests/sweep/test_lanes.py); a configuration's result does not depend on its tile.
 
 Units: SI throughout (s, m/s, rad/s, rad, N*m, J).
 """
