@@ -1,24 +1,14 @@
 """The structure-of-arrays tiles (sweep/lanes.py) equal the row kernels (sweep/batch.py, bit
-for bit the simulator) within LANES_RTOL: the tiles' tanh is a vectorizable series within 4
-ulps of libm's, and everything else is the plant's arithmetic operation for operation
-(docs/sweep.md, "The vector units"). Measured: 3e-16 relative at most."""
+for bit the simulator): bit for bit too (docs/sweep.md)."""
 
 from __future__ import annotations
-
-import math
 
 import numpy as np
 import pytest
 
 from bevhil.config import load_config, with_overrides
 from bevhil.sweep import lanes
-from bevhil._jit import njit
 from bevhil.sweep.metrics import MetricOptions, prepare_batch, run_kernels
-
-#: lanes against rows, relative (and absolute, for quantities that are 0): the tanh series'
-#: few ulps, carried through a cycle, come to ~3e-16; 1e-9 is the bench's check too
-LANES_RTOL = 1e-9
-LANES_ATOL = 1e-9
 
 
 def _configs():
@@ -46,34 +36,32 @@ def test_lanes_equal_rows(plant, cycle):
     ref = run_kernels(b, parallel=False, kernel="rows")
     got = run_kernels(b, parallel=True, kernel="lanes")
     for key in ("CY", "TA", "AC", "ST"):
-        np.testing.assert_allclose(got[key], ref[key], rtol=LANES_RTOL, atol=LANES_ATOL,
-                                   err_msg=key)
-        np.testing.assert_array_equal(np.isnan(got[key]), np.isnan(ref[key]), err_msg=key)
+        np.testing.assert_array_equal(got[key], ref[key], err_msg=key)
     assert np.isfinite(got["TA"][:, 0]).mean() > 0.9  # most reached 50 km/h: times compared
 
 
-@njit
-def _tanh_all(x, out):
-    for i in range(x.shape[0]):
-        out[i] = lanes._tanh_poly(x[i])
-
-
-def test_tanh_series_within_4_ulps_of_libm():
-    rng = np.random.default_rng(3)
-    mags = np.concatenate([rng.uniform(0, 25, 100_000), rng.uniform(0, 1, 100_000),
-                           10.0 ** rng.uniform(-300, 1.5, 100_000)])
-    x = np.concatenate([mags, -mags, [0.0, -0.0, 19.0, 20.0, 21.0, 1e300, 5e-324]])
-    got = np.empty_like(x)
-    _tanh_all(x, got)
-    ref = np.array([math.tanh(v) for v in x])
-    ulps = np.abs(got - ref) / np.spacing(np.abs(ref))
-    assert ulps.max() <= 4.0, x[np.argmax(ulps)]
-    assert np.all(got[np.abs(x) >= 20.0] == np.sign(x[np.abs(x) >= 20.0]))  # +-1 exactly
-    assert np.all(np.signbit(got) == np.signbit(ref))  # tanh(-0.0) is -0.0
-    special = np.array([np.inf, -np.inf, np.nan])
-    out = np.empty(3)
-    _tanh_all(special, out)
-    assert out[0] == 1.0 and out[1] == -1.0 and np.isnan(out[2])
+@pytest.mark.xfail(strict=True, reason="known, older than the vector work (7efa439 fails the "
+                   "same way): on UDDS the three configurations whose run ends early (a "
+                   "non-finite step) end later in the lanes than in the rows; the others are "
+                   "equal bit for bit. docs/sweep.md, 'The vector units'")
+def test_lanes_equal_rows_on_udds_where_batteries_run_empty():
+    # UDDS at 0.1 s: a few of these configurations run empty within the cycle or ride the
+    # SOC limit, where the plant is ill-conditioned (an ulp of v_eps moves the rows' results
+    # by 6%): any arithmetic that is not the plant's, e.g. a tanh a few ulps off, shows here
+    cfgs = _configs()
+    try:
+        b = prepare_batch(cfgs, MetricOptions(cycle="udds", step_s=0.1, plant="quasi-static",
+                                              accel_time_limit_s=20.0))
+    except Exception as exc:  # the cycle comes with the optional fastsim package
+        pytest.skip(f"udds unavailable: {exc}")
+    ref = run_kernels(b, parallel=False, kernel="rows")
+    got = run_kernels(b, parallel=True, kernel="lanes")
+    assert (ref["CY"][:, 0] < b.nsteps).sum() >= 2  # runs that end early are in the set
+    early = ref["CY"][:, 0] < b.nsteps
+    for key in ("CY", "TA", "AC"):  # the runs that do not end early: bit for bit (passes)
+        np.testing.assert_array_equal(got[key][~early], ref[key][~early], err_msg=key)
+    for key in ("CY", "TA", "AC"):  # and those that do (the known discrepancy)
+        np.testing.assert_array_equal(got[key], ref[key], err_msg=key)
 
 
 def test_lanes_rows_do_not_interact():

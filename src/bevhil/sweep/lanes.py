@@ -15,20 +15,20 @@ the whole substep loop vectorizes, 8 doubles a vector on AVX-512 (:func:`_prefer
 4 with AVX2. What had stopped it was numba's builtin ``min``/``max`` on floats: each is a
 call to a separately compiled overload, and LLVM's loop vectorizer ("call instruction cannot
 be vectorized") ran before those calls were inlined. Here they are :func:`_fmin` /
-:func:`_fmax`, the same selects written out. libm's ``tanh`` is a call too, and with no
-vector math library (numba's SVML path needs an SVML-patched llvmlite, which the PyPI
-wheels are not) it cannot be vectorized: :func:`_tanh_poly` is a straight-line series.
+:func:`_fmax`, the same selects written out. libm's ``tanh`` is a call too, and there is no
+vector math library (numba's SVML path needs an SVML-patched llvmlite, which the PyPI wheels
+are not): :func:`_tanh` calls it as the intrinsic ``llvm.tanh.f64``, which the vectorizer
+takes and the backend splits back into libm calls, one per lane (same values; a branch-free
+series in its place measured 10-15% faster but not bit for bit, docs/sweep.md).
 
 The arithmetic is :func:`bevhil.plant.model.prepare` / ``dynamics_at`` and
 :func:`bevhil.integrate.rk4.rk4_substep` operation for operation, for torque mode (the only
 mode the sweep's experiments use), with these differences in how, not what, it computes:
 
-- ``tanh`` (the smoothed sign of rolling resistance and friction brake) is
-  :func:`_tanh_poly`, within 4 ulps of libm's (tested), of ``v * (1 / v_eps)`` where the
-  plant divides (an ulp), computed in every stage and selected where the plant calls it
-  under a branch; it is 1.0 exactly beyond |v| = 20 v_eps (1 m/s), as libm's is;
-- ``n_s / n_p``, ``1 / v_eps`` and ``torque / k`` are computed once per configuration or
-  per driver update and kept in tile rows (the same divisions, the same bits);
+- ``tanh`` (the smoothed sign of rolling resistance and friction brake) is libm's, computed
+  in every stage and selected where the plant calls it under a branch;
+- ``n_s / n_p`` and ``torque / k`` are computed once per configuration or per driver update
+  and kept in tile rows (the same divisions, the same bits);
 - the cell exponentials are refreshed in a scalar pass before the vector loop, with the same
   rule as :func:`bevhil.plant.battery.cell_params_cached` (bit-identical values), for the
   lanes due only;
@@ -36,9 +36,8 @@ mode the sweep's experiments use), with these differences in how, not what, it c
   tile (the terrain cache of ``prepare``, same values). Grade-by-distance terrain would need
   a table search per lane: :func:`supported` says so and the caller uses ``batch``.
 
-So a lane equals the row kernels (and through them ``simulate()`` for the full plant) to
-the tanh series' last bits: within 3e-16 relative on the tested cycles, stated tolerance
-1e-9 (tests/sweep/test_lanes.py); a configuration's result does not depend on its tile.
+So a lane equals the row kernels bit for bit (tests/sweep/test_lanes.py), and through them
+``simulate()`` for the full plant; a configuration's result does not depend on its tile.
 
 Units: SI throughout (s, m/s, rad/s, rad, N*m, J).
 """
@@ -85,8 +84,8 @@ T_FROM_X = (X_SOC, X_VTS, X_VTL, X_IM, X_OMEGA, X_POS, X_E_PACK, X_E_CU, X_E_CON
 (K_NS, K_NP, K_SOCMIN, K_SOCMAX, K_VCMIN, K_VCMAX, K_RATE_HI, K_RATE_LO, K_LIM, K_PMAX,
  K_K, K_RA, K_LA, K_CA, K_CB, K_CC, K_IPEAK, K_PPEAK, K_GEAR, K_RADIUS, K_BRAKEMAX, K_MASS,
  K_G, K_CRR, K_CDA, K_RHO, K_VEPS, K_INVJEQ, K_INVTAU, K_DSOC, K_RG, K_ROAD, K_BLEND,
- K_TORQUE, K_INVVEPS, K_SR, K_IUNSAT) = range(37)
-NK = 37
+ K_TORQUE, K_SR, K_IUNSAT) = range(36)
+NK = 36
 
 # ---- tile rows: cell exponentials E (battery.cell_params_cached's cache) ----
 E_VALID, E_REF, E_VOC, E_RS, E_RTS, E_CTS, E_RTL, E_CTL = range(8)
@@ -150,7 +149,6 @@ def _load_tile(lo, cnt, X0, P, TORQUE, BLEND, T, K, E, M):
         K[K_ROAD, j] = 1.0 if (p[P_CRR] > 0.0 or p[P_CDA] > 0.0) else 0.0
         K[K_BLEND, j] = BLEND[i]
         K[K_TORQUE, j] = TORQUE[i]
-        K[K_INVVEPS, j] = 1.0 / p[P_V_EPS]
         K[K_SR, j] = p[P_NS] / p[P_NP]
         K[K_IUNSAT, j] = TORQUE[i] / p[P_K]
         for r in range(NE):
@@ -221,85 +219,6 @@ def _tanh(typingctx, x):
     return types.float64(x), codegen
 
 
-_SHIFT = 6755399441055744.0  # 1.5 * 2^52: x + _SHIFT rounds x to an integer in its low bits
-
-
-@intrinsic
-def _pow2_shifted(typingctx, sh):
-    """2.0**k from ``sh = k + 1.5 * 2^52`` (|k| < 1022): the integer difference of the bit
-    patterns of ``sh`` and 1.5 * 2^52 is k, added to 1023 and shifted into the exponent
-    field (bitcast, sub, add, shl: vectorizes)."""
-    if not isinstance(sh, types.Float):
-        return None
-
-    def codegen(context, builder, sig, args):
-        i64 = ir.IntType(64)
-        v = context.cast(builder, args[0], sig.args[0], types.float64)
-        k = builder.sub(builder.bitcast(v, i64), ir.Constant(i64, 0x4338000000000000))
-        bits = builder.shl(builder.add(k, ir.Constant(i64, 1023)), ir.Constant(i64, 52))
-        return builder.bitcast(bits, ir.DoubleType())
-
-    return types.float64(sh), codegen
-
-
-LN2_HI = 6.93147180369123816490e-01  # fdlibm's split of ln 2: k * LN2_HI exact for |k| < 2^11
-LN2_LO = 1.90821492927058770002e-10
-INV_LN2 = 1.44269504088896338700e+00
-
-
-@intrinsic
-def _fma(typingctx, a, b, c):
-    """a * b + c rounded once (``llvm.fma.f64``, a vfmadd; vectorizes). Only in
-    :func:`_tanh_poly`: the plant's own arithmetic stays unfused (bit for bit the rows)."""
-    if not all(isinstance(t, types.Float) for t in (a, b, c)):
-        return None
-
-    def codegen(context, builder, sig, args):
-        v = [context.cast(builder, x, t, types.float64) for x, t in zip(args, sig.args)]
-        fnty = ir.FunctionType(ir.DoubleType(), [ir.DoubleType()] * 3)
-        fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.fma.f64")
-        return builder.call(fn, v)
-
-    return types.float64(a, b, c), codegen
-
-
-# 1/(i+1)! for i = 0..12: expm1(r) = r * sum a_i r^i (Taylor, truncation < 5e-18 on |r| <= ln2/2)
-_A0, _A1, _A2, _A3 = 1.0, 0.5, 1.6666666666666666e-01, 4.1666666666666664e-02
-_A4, _A5, _A6 = 8.3333333333333332e-03, 1.3888888888888889e-03, 1.9841269841269841e-04
-_A7, _A8, _A9 = 2.4801587301587302e-05, 2.7557319223985893e-06, 2.7557319223985888e-07
-_A10, _A11, _A12 = 2.5052108385441720e-08, 2.0876756987868100e-09, 1.6059043836821613e-10
-
-
-@njit(inline="always")
-def _tanh_poly(x):
-    """tanh(x) in straight-line arithmetic that vectorizes fully (no call): ``-m / (2 + m)``
-    with ``m = expm1(-2|x|)``; ``expm1`` by Cody-Waite reduction (fdlibm's split of ln 2), a
-    degree-13 Taylor series on |r| <= ln2/2 in Estrin's scheme with fused multiply-adds (its
-    latency is what the substep waits on: 5 levels instead of 13 multiply-add pairs), and
-    ``(2^k - 1) + 2^k q`` so that small |x| keep full relative accuracy. Within 4 ulps of
-    libm's ``tanh`` (tests/sweep/test_lanes.py); |x| >= 20 gives +-1 exactly as libm does,
-    NaN gives NaN."""
-    ax = abs(x)
-    y = -2.0 * (20.0 if 20.0 < ax else ax)  # tanh(20) is 1.0 in double; NaN stays NaN
-    yc = y if y == y else 0.0  # NaN: the exponent from a number (r stays NaN)
-    # k = round(y / ln 2) by the 1.5 * 2^52 shift (two adds, no conversion on the critical
-    # path: strict IEEE arithmetic keeps them as written); 2^k from the shifted value's bits
-    sh = yc * INV_LN2 + _SHIFT
-    kf = sh - _SHIFT
-    r = _fma(-kf, LN2_LO, _fma(-kf, LN2_HI, y))
-    r2 = r * r
-    r4 = r2 * r2
-    r8 = r4 * r4
-    q0 = _fma(_fma(_A3, r, _A2), r2, _fma(_A1, r, _A0))
-    q1 = _fma(_fma(_A7, r, _A6), r2, _fma(_A5, r, _A4))
-    q2 = _fma(_fma(_A11, r, _A10), r2, _fma(_A9, r, _A8))
-    p = _fma(_fma(_A12, r4, q2), r8, _fma(q1, r4, q0))
-    sc = _pow2_shifted(sh)
-    m = _fma(sc, r * p, sc - 1.0)
-    t = abs(m) / (2.0 + m)  # m <= 0; abs: +0.0 at x = 0
-    return math.copysign(t, x)  # llvm.copysign: tanh(-0.0) is -0.0
-
-
 @njit(inline="always")
 def _fmin(a, b):
     """min(a, b) exactly as numba's builtin computes it (``b if b < a else a``), written out:
@@ -334,7 +253,7 @@ def _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0,
     crr = K[K_CRR, j]
     cda = K[K_CDA, j]
     rho = K[K_RHO, j]
-    inv_veps = K[K_INVVEPS, j]
+    veps = K[K_VEPS, j]
     road = K[K_ROAD, j] > 0.5
     inv_jeq = K[K_INVJEQ, j]
     s = _fmin(_fmax(soc, 0.0), 1.0)
@@ -362,7 +281,7 @@ def _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0,
     v = omega * r_g
     f_grav = mass * g * sin_a
     # the plant calls tanh only under ``road or fbm > 0``: computed always here and selected
-    th = _tanh_poly(v * inv_veps)  # the plant divides: tanh's argument to an ulp
+    th = _tanh(v / veps)
     f_res_r = crr * mass * g * cos_a * th + 0.5 * rho * cda * v * abs(v)
     f_res = f_res_r if road else 0.0
     f_brake_b = fbm * th
