@@ -40,14 +40,11 @@ def test_lanes_equal_rows(plant, cycle):
     assert np.isfinite(got["TA"][:, 0]).mean() > 0.9  # most reached 50 km/h: times compared
 
 
-@pytest.mark.xfail(strict=True, reason="known, older than the vector work (7efa439 fails the "
-                   "same way): on UDDS the three configurations whose run ends early (a "
-                   "non-finite step) end later in the lanes than in the rows; the others are "
-                   "equal bit for bit. docs/sweep.md, 'The vector units'")
 def test_lanes_equal_rows_on_udds_where_batteries_run_empty():
     # UDDS at 0.1 s: a few of these configurations run empty within the cycle or ride the
     # SOC limit, where the plant is ill-conditioned (an ulp of v_eps moves the rows' results
-    # by 6%): any arithmetic that is not the plant's, e.g. a tanh a few ulps off, shows here
+    # by 6%): any arithmetic that is not the plant's, e.g. a tanh a few ulps off, shows here;
+    # and the three runs that end early end where the plant's E_CVAR account overflows
     cfgs = _configs()
     try:
         b = prepare_batch(cfgs, MetricOptions(cycle="udds", step_s=0.1, plant="quasi-static",
@@ -57,10 +54,7 @@ def test_lanes_equal_rows_on_udds_where_batteries_run_empty():
     ref = run_kernels(b, parallel=False, kernel="rows")
     got = run_kernels(b, parallel=True, kernel="lanes")
     assert (ref["CY"][:, 0] < b.nsteps).sum() >= 2  # runs that end early are in the set
-    early = ref["CY"][:, 0] < b.nsteps
-    for key in ("CY", "TA", "AC"):  # the runs that do not end early: bit for bit (passes)
-        np.testing.assert_array_equal(got[key][~early], ref[key][~early], err_msg=key)
-    for key in ("CY", "TA", "AC"):  # and those that do (the known discrepancy)
+    for key in ("CY", "TA", "AC"):
         np.testing.assert_array_equal(got[key], ref[key], err_msg=key)
 
 

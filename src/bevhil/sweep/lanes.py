@@ -84,8 +84,8 @@ T_FROM_X = (X_SOC, X_VTS, X_VTL, X_IM, X_OMEGA, X_POS, X_E_PACK, X_E_CU, X_E_CON
 (K_NS, K_NP, K_SOCMIN, K_SOCMAX, K_VCMIN, K_VCMAX, K_RATE_HI, K_RATE_LO, K_LIM, K_PMAX,
  K_K, K_RA, K_LA, K_CA, K_CB, K_CC, K_IPEAK, K_PPEAK, K_GEAR, K_RADIUS, K_BRAKEMAX, K_MASS,
  K_G, K_CRR, K_CDA, K_RHO, K_VEPS, K_INVJEQ, K_INVTAU, K_DSOC, K_RG, K_ROAD, K_BLEND,
- K_TORQUE, K_SR, K_IUNSAT) = range(36)
-NK = 36
+ K_TORQUE, K_SR, K_IUNSAT, K_INVSR) = range(37)
+NK = 37
 
 # ---- tile rows: cell exponentials E (battery.cell_params_cached's cache) ----
 E_VALID, E_REF, E_VOC, E_RS, E_RTS, E_CTS, E_RTL, E_CTL = range(8)
@@ -150,6 +150,7 @@ def _load_tile(lo, cnt, X0, P, TORQUE, BLEND, T, K, E, M):
         K[K_BLEND, j] = BLEND[i]
         K[K_TORQUE, j] = TORQUE[i]
         K[K_SR, j] = p[P_NS] / p[P_NP]
+        K[K_INVSR, j] = p[P_NP] / p[P_NS]
         K[K_IUNSAT, j] = TORQUE[i] / p[P_K]
         for r in range(NE):
             E[r, j] = 0.0
@@ -235,7 +236,7 @@ def _fmax(a, b):
 
 @njit(inline="always")
 def _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0, dbts, atl0,
-           datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j, sin_a, cos_a):
+           datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j, sin_a, cos_a, gts, gtl, cvts, cvtl):
     """model.dynamics_at for one lane (torque mode): the derivatives of the 12 tile states.
     (At most 30 arguments: beyond that CPython passes them as a tuple, which numba's inliner
     does not take.)"""
@@ -290,8 +291,12 @@ def _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0,
     dvts = a_ts * ip - b_ts * vts
     dvtl = a_tl * ip - b_tl * vtl
     domega = (k * im - tau_load) * inv_jeq
+    # the plant's E_BATT and E_CVAR rates: not carried, but the plant stops a step whose
+    # increment of either is not finite (an RC voltage blowing up next to an empty battery)
+    e_batt = r_s * ip * ip + vts * vts * gts + vtl * vtl * gtl
+    e_cvar = dsoc * (cvts * vts * vts + cvtl * vtl * vtl)
     return (dsoc, dvts, dvtl, di, domega, v, v_t * ip, ra * im * im, p_conv, f_brake * v,
-            f_res * v, voc * ip)
+            f_res * v, voc * ip, e_batt, e_cvar)
 
 
 @njit(inline="always")
@@ -350,6 +355,12 @@ def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4)
     b = g_tl * e_tl
     c_btl = b
     c_dbtl = -(drtl * ctl + rtl * dctl) * (b * b)
+    # prepare: the loss and capacitance-variation accounts' coefficients
+    inv_sr = K[K_INVSR, j]
+    q_gts = inv_sr * g_ts
+    q_gtl = inv_sr * g_tl
+    q_cvts = 0.5 * dcts * inv_sr
+    q_cvtl = 0.5 * dctl * inv_sr
     # 1. pack current window
     inv_rs = 1.0 / c_rs
     e_th = c_voc - vts - vtl
@@ -423,21 +434,26 @@ def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4)
     im = i_ref if qs else im_x
     q0 = T[T_POS, j]
     hh = 0.5 * hs
-    a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, a11, a12 = _stage(
+    (a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, a11, a12, a13,
+     a14) = _stage(
         soc, vts, vtl, im, omega, s, c_voc, c_dvoc, c_rs, c_drs, c_ats, c_dats, c_bts,
-        c_dbts, c_atl, c_datl, c_btl, c_dbtl, i_ref, i_lo, i_hi, fbm, K, j, sa1, ca1)
-    b1, b2, b3, b4, b5, b6, b7, b8, b9, b10, b11, b12 = _stage(
+        c_dbts, c_atl, c_datl, c_btl, c_dbtl, i_ref, i_lo, i_hi, fbm, K, j, sa1, ca1, q_gts,
+        q_gtl, q_cvts, q_cvtl)
+    (b1, b2, b3, b4, b5, b6, b7, b8, b9, b10, b11, b12, b13,
+     b14) = _stage(
         soc + hh * a1, vts + hh * a2, vtl + hh * a3, im + hh * a4, omega + hh * a5, s, c_voc,
         c_dvoc, c_rs, c_drs, c_ats, c_dats, c_bts, c_dbts, c_atl, c_datl, c_btl, c_dbtl,
-        i_ref, i_lo, i_hi, fbm, K, j, sa2, ca2)
-    c1, c2, c3, c4, c5, c6, c7, c8, c9, c10, c11, c12 = _stage(
+        i_ref, i_lo, i_hi, fbm, K, j, sa2, ca2, q_gts, q_gtl, q_cvts, q_cvtl)
+    (c1, c2, c3, c4, c5, c6, c7, c8, c9, c10, c11, c12, c13,
+     c14) = _stage(
         soc + hh * b1, vts + hh * b2, vtl + hh * b3, im + hh * b4, omega + hh * b5, s, c_voc,
         c_dvoc, c_rs, c_drs, c_ats, c_dats, c_bts, c_dbts, c_atl, c_datl, c_btl, c_dbtl,
-        i_ref, i_lo, i_hi, fbm, K, j, sa2, ca2)
-    d1, d2, d3, d4, d5, d6, d7, d8, d9, d10, d11, d12 = _stage(
+        i_ref, i_lo, i_hi, fbm, K, j, sa2, ca2, q_gts, q_gtl, q_cvts, q_cvtl)
+    (d1, d2, d3, d4, d5, d6, d7, d8, d9, d10, d11, d12, d13,
+     d14) = _stage(
         soc + hs * c1, vts + hs * c2, vtl + hs * c3, im + hs * c4, omega + hs * c5, s, c_voc,
         c_dvoc, c_rs, c_drs, c_ats, c_dats, c_bts, c_dbts, c_atl, c_datl, c_btl, c_dbtl,
-        i_ref, i_lo, i_hi, fbm, K, j, sa4, ca4)
+        i_ref, i_lo, i_hi, fbm, K, j, sa4, ca4, q_gts, q_gtl, q_cvts, q_cvtl)
     n1 = a1 + 2.0 * b1 + 2.0 * c1 + d1
     n2 = a2 + 2.0 * b2 + 2.0 * c2 + d2
     n3 = a3 + 2.0 * b3 + 2.0 * c3 + d3
@@ -450,10 +466,13 @@ def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4)
     n10 = a10 + 2.0 * b10 + 2.0 * c10 + d10
     n11 = a11 + 2.0 * b11 + 2.0 * c11 + d11
     n12 = a12 + 2.0 * b12 + 2.0 * c12 + d12
+    n13 = a13 + 2.0 * b13 + 2.0 * c13 + d13
+    n14 = a14 + 2.0 * b14 + 2.0 * c14 + d14
     # x * 0 is 0 for finite x, NaN otherwise (math.isfinite becomes llvm.is.fpclass,
     # which does not vectorize)
     z = (n1 * 0.0 + n2 * 0.0 + n3 * 0.0 + n4 * 0.0 + n5 * 0.0 + n6 * 0.0 + n7 * 0.0
-         + n8 * 0.0 + n9 * 0.0 + n10 * 0.0 + n11 * 0.0 + n12 * 0.0)
+         + n8 * 0.0 + n9 * 0.0 + n10 * 0.0 + n11 * 0.0 + n12 * 0.0 + n13 * 0.0
+         + n14 * 0.0)
     finite = z == 0.0
     alive = M[M_ALIVE, j] > 0.5
     go = finite & alive
