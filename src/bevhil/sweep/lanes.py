@@ -35,6 +35,9 @@ mode the sweep's experiments use), with these differences in how, not what, it c
 - the grade is a function of time only, so it is looked up once per stage for the whole
   tile (the terrain cache of ``prepare``, same values). Grade-by-distance terrain would need
   a table search per lane: :func:`supported` says so and the caller uses ``batch``.
+- the plant's E_BATT and E_CVAR accounts are not carried, but their rates are computed in
+  each stage as the plant computes them, so that a step whose increment of either is not
+  finite stops the lane as it stops the plant (it happens next to an empty battery).
 
 So a lane equals the row kernels bit for bit (tests/sweep/test_lanes.py), and through them
 ``simulate()`` for the full plant; a configuration's result does not depend on its tile.
