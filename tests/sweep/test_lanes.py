@@ -40,6 +40,24 @@ def test_lanes_equal_rows(plant, cycle):
     assert np.isfinite(got["TA"][:, 0]).mean() > 0.9  # most reached 50 km/h: times compared
 
 
+def test_lanes_equal_rows_on_udds_where_batteries_run_empty():
+    # UDDS at 0.1 s: a few of these configurations run empty within the cycle or ride the
+    # SOC limit, where the plant is ill-conditioned (an ulp of v_eps moves the rows' results
+    # by 6%): any arithmetic that is not the plant's, e.g. a tanh a few ulps off, shows here;
+    # and the three runs that end early end where the plant's E_CVAR account overflows
+    cfgs = _configs()
+    try:
+        b = prepare_batch(cfgs, MetricOptions(cycle="udds", step_s=0.1, plant="quasi-static",
+                                              accel_time_limit_s=20.0))
+    except Exception as exc:  # the cycle comes with the optional fastsim package
+        pytest.skip(f"udds unavailable: {exc}")
+    ref = run_kernels(b, parallel=False, kernel="rows")
+    got = run_kernels(b, parallel=True, kernel="lanes")
+    assert (ref["CY"][:, 0] < b.nsteps).sum() >= 2  # runs that end early are in the set
+    for key in ("CY", "TA", "AC"):
+        np.testing.assert_array_equal(got[key], ref[key], err_msg=key)
+
+
 def test_lanes_rows_do_not_interact():
     cfgs = _configs()[:5]
     b = prepare_batch(cfgs, MetricOptions(cycle="hard", accel_time_limit_s=20.0))

@@ -10,29 +10,37 @@ condition, no ``math.isinf``/``isfinite`` (they become ``llvm.is.fpclass``), no 
 each row pair needs a run-time alias check and LLVM gives up; on a tile of constant shape
 every row offset is a compile-time constant.
 
-What the compiler makes of it (numba 0.68.1, its LLVM; docs/sweep.md): each piece of the
-substep (a dynamics stage, the current window, the limits, the cell functions) vectorizes
-on its own in a lane loop (4 doubles a vector), but the whole substep loop does not: LLVM's
-loop vectorizer reports "call instruction cannot be vectorized" for it, and we have not
-found which call. The tiles are still faster than the row kernels (docs/performance.md):
-the grade and the cycle are looked up once per tile, and no per-configuration scratch.
+What the compiler makes of it (numba 0.68.1, LLVM 22; docs/sweep.md, "The vector units"):
+the whole substep loop vectorizes, 8 doubles a vector on AVX-512 (:func:`_prefer_512_bit`),
+4 with AVX2. What had stopped it was numba's builtin ``min``/``max`` on floats: each is a
+call to a separately compiled overload, and LLVM's loop vectorizer ("call instruction cannot
+be vectorized") ran before those calls were inlined. Here they are :func:`_fmin` /
+:func:`_fmax`, the same selects written out. libm's ``tanh`` is a call too, and there is no
+vector math library (numba's SVML path needs an SVML-patched llvmlite, which the PyPI wheels
+are not): :func:`_tanh` calls it as the intrinsic ``llvm.tanh.f64``, which the vectorizer
+takes and the backend splits back into libm calls, one per lane (same values; a branch-free
+series in its place measured 10-15% faster but not bit for bit, docs/sweep.md).
 
 The arithmetic is :func:`bevhil.plant.model.prepare` / ``dynamics_at`` and
 :func:`bevhil.integrate.rk4.rk4_substep` operation for operation, for torque mode (the only
 mode the sweep's experiments use), with these differences in how, not what, it computes:
 
-- ``tanh`` (the smoothed sign of rolling resistance and friction brake) is libm's under a
-  branch, only where the plant calls it (a branch-free polynomial version was used while
-  trying for the vector units; since the fused loop does not vectorize, skipping the work
-  as the plant does is the better trade);
+- ``tanh`` (the smoothed sign of rolling resistance and friction brake) is libm's, computed
+  in every stage and selected where the plant calls it under a branch;
+- ``n_s / n_p`` and ``torque / k`` are computed once per configuration or per driver update
+  and kept in tile rows (the same divisions, the same bits);
 - the cell exponentials are refreshed in a scalar pass before the vector loop, with the same
-  rule as :func:`bevhil.plant.battery.cell_params_cached` (bit-identical values);
+  rule as :func:`bevhil.plant.battery.cell_params_cached` (bit-identical values), for the
+  lanes due only;
 - the grade is a function of time only, so it is looked up once per stage for the whole
   tile (the terrain cache of ``prepare``, same values). Grade-by-distance terrain would need
   a table search per lane: :func:`supported` says so and the caller uses ``batch``.
+- the plant's E_BATT and E_CVAR accounts are not carried, but their rates are computed in
+  each stage as the plant computes them, so that a step whose increment of either is not
+  finite stops the lane as it stops the plant (it happens next to an empty battery).
 
 So a lane equals the row kernels bit for bit (tests/sweep/test_lanes.py), and through them
-``simulate()`` for the full plant.
+``simulate()`` for the full plant; a configuration's result does not depend on its tile.
 
 Units: SI throughout (s, m/s, rad/s, rad, N*m, J).
 """
@@ -42,7 +50,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from llvmlite import ir
 from numba import prange
+from numba.core import cgutils, types
+from numba.extending import intrinsic
 
 from bevhil._jit import njit
 from bevhil.plant.battery import EXP_CACHE_REACH, _cell_exps, _exp_small
@@ -125,8 +136,8 @@ T_FROM_X = (X_SOC, X_VTS, X_VTL, X_IM, X_OMEGA, X_POS, X_E_PACK, X_E_CU, X_E_CON
 (K_NS, K_NP, K_SOCMIN, K_SOCMAX, K_VCMIN, K_VCMAX, K_RATE_HI, K_RATE_LO, K_LIM, K_PMAX,
  K_K, K_RA, K_LA, K_CA, K_CB, K_CC, K_IPEAK, K_PPEAK, K_GEAR, K_RADIUS, K_BRAKEMAX, K_MASS,
  K_G, K_CRR, K_CDA, K_RHO, K_VEPS, K_INVJEQ, K_INVTAU, K_DSOC, K_RG, K_ROAD, K_BLEND,
- K_TORQUE) = range(34)
-NK = 34
+ K_TORQUE, K_SR, K_IUNSAT, K_INVSR) = range(37)
+NK = 37
 
 # ---- tile rows: cell exponentials E (battery.cell_params_cached's cache) ----
 E_VALID, E_REF, E_VOC, E_RS, E_RTS, E_CTS, E_RTL, E_CTL = range(8)
@@ -190,6 +201,9 @@ def _load_tile(lo, cnt, X0, P, TORQUE, BLEND, T, K, E, M):
         K[K_ROAD, j] = 1.0 if (p[P_CRR] > 0.0 or p[P_CDA] > 0.0) else 0.0
         K[K_BLEND, j] = BLEND[i]
         K[K_TORQUE, j] = TORQUE[i]
+        K[K_SR, j] = p[P_NS] / p[P_NP]
+        K[K_INVSR, j] = p[P_NP] / p[P_NS]
+        K[K_IUNSAT, j] = TORQUE[i] / p[P_K]
         for r in range(NE):
             E[r, j] = 0.0
         for r in range(NM):
@@ -197,14 +211,22 @@ def _load_tile(lo, cnt, X0, P, TORQUE, BLEND, T, K, E, M):
         M[M_ALIVE, j] = 1.0
 
 
-@njit
-def _refresh_exps(T, E):
+@njit(inline="always")
+def _refresh_exps(T, E, R):
     """Re-evaluate the six cell exponentials of lanes whose SOC left the cache's reach
-    (battery.cell_params_cached's rule), in its own loop: exp is a libm call here."""
+    (battery.cell_params_cached's rule). In two passes: the lanes due (a few every few dozen
+    steps) are gathered into ``R`` first, then only those call exp. In one loop LLVM
+    vectorizes the lane loop, speculates the six exps for every lane (scalarized libm
+    calls, 192 a substep) and masks the stores: a quarter of the kernel's time."""
+    n = 0
     for j in range(W):
-        s = min(max(T[T_SOC, j], 0.0), 1.0)
-        if E[E_VALID, j] == 1.0 and abs(s - E[E_REF, j]) <= EXP_CACHE_REACH:
-            continue
+        s = _fmin(_fmax(T[T_SOC, j], 0.0), 1.0)
+        keep = (E[E_VALID, j] == 1.0) & (abs(s - E[E_REF, j]) <= EXP_CACHE_REACH)
+        R[n] = j
+        n += 0 if keep else 1
+    for q in range(n):
+        j = R[q]
+        s = _fmin(_fmax(T[T_SOC, j], 0.0), 1.0)
         e_voc, e_rs, e_rts, e_cts, e_rtl, e_ctl = _cell_exps(s)
         E[E_VALID, j] = 1.0 if s == s else 0.0
         E[E_REF, j] = s
@@ -216,9 +238,57 @@ def _refresh_exps(T, E):
         E[E_CTL, j] = e_ctl
 
 
+@intrinsic
+def _prefer_512_bit(typingctx):
+    """Give the function being compiled LLVM's ``"prefer-vector-width"="512"``: where the
+    CPU has AVX-512, the lane loops then use 8 doubles a vector instead of the 4 that LLVM's
+    tuning for recent Intel cores prefers (their 512-bit units clock down on long stretches
+    of heavy code; here the substep is latency-bound and 8 lanes per chain measured 1.2x,
+    docs/sweep.md). Elsewhere a no-op. llvmlite's attribute set accepts only keywords, so
+    the string attribute goes in through ``set.add``."""
+    def codegen(context, builder, sig, args):
+        set.add(builder.function.attributes, '"prefer-vector-width"="512"')
+        return context.get_dummy_value()
+
+    return types.none(), codegen
+
+
+@intrinsic
+def _tanh(typingctx, x):
+    """libm's ``tanh`` (what numba's ``math.tanh`` calls) as the LLVM intrinsic
+    ``llvm.tanh.f64``: the loop vectorizer takes an intrinsic (and the backend splits the
+    vector call back into libm calls, so the values are the plant's bit for bit), while a
+    plain call to ``tanh`` stops it (no vector library: numba's SVML needs an SVML-patched
+    llvmlite, docs/sweep.md)."""
+    if not isinstance(x, types.Float):
+        return None
+
+    def codegen(context, builder, sig, args):
+        v = context.cast(builder, args[0], sig.args[0], types.float64)
+        fnty = ir.FunctionType(ir.DoubleType(), [ir.DoubleType()])
+        fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.tanh.f64")
+        return builder.call(fn, [v])
+
+    return types.float64(x), codegen
+
+
+@njit(inline="always")
+def _fmin(a, b):
+    """min(a, b) exactly as numba's builtin computes it (``b if b < a else a``), written out:
+    the builtin is a call to a separately compiled overload, and those calls are what stopped
+    the loop vectorizer on the substep loop ("call instruction cannot be vectorized")."""
+    return b if b < a else a
+
+
+@njit(inline="always")
+def _fmax(a, b):
+    """max(a, b) as numba's builtin: ``b if b > a else a`` (see :func:`_fmin`)."""
+    return b if b > a else a
+
+
 @njit(inline="always")
 def _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0, dbts, atl0,
-           datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j, sin_a, cos_a):
+           datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j, sin_a, cos_a, gts, gtl, cvts, cvtl):
     """model.dynamics_at for one lane (torque mode): the derivatives of the 12 tile states.
     (At most 30 arguments: beyond that CPython passes them as a tuple, which numba's inliner
     does not take.)"""
@@ -239,7 +309,7 @@ def _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0,
     veps = K[K_VEPS, j]
     road = K[K_ROAD, j] > 0.5
     inv_jeq = K[K_INVJEQ, j]
-    s = min(max(soc, 0.0), 1.0)
+    s = _fmin(_fmax(soc, 0.0), 1.0)
     ds = s - s0
     voc = voc0 + dvoc * ds
     r_s = rs0 + drs * ds
@@ -263,22 +333,22 @@ def _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0,
     dsoc = ip * dsoc_k
     v = omega * r_g
     f_grav = mass * g * sin_a
-    f_res = 0.0
-    f_brake = 0.0
-    # a branch, as in the plant: the fused loop does not vectorize (module docstring), and
-    # libm's tanh where the plant calls it is both exact and cheaper than computing always
-    if road or fbm > 0.0:
-        th = math.tanh(v / veps)
-        if road:
-            f_res = crr * mass * g * cos_a * th + 0.5 * rho * cda * v * abs(v)
-        if fbm > 0.0:
-            f_brake = fbm * th
+    # the plant calls tanh only under ``road or fbm > 0``: computed always here and selected
+    th = _tanh(v / veps)
+    f_res_r = crr * mass * g * cos_a * th + 0.5 * rho * cda * v * abs(v)
+    f_res = f_res_r if road else 0.0
+    f_brake_b = fbm * th
+    f_brake = f_brake_b if fbm > 0.0 else 0.0
     tau_load = (f_grav + f_res + f_brake) * r_g
     dvts = a_ts * ip - b_ts * vts
     dvtl = a_tl * ip - b_tl * vtl
     domega = (k * im - tau_load) * inv_jeq
+    # the plant's E_BATT and E_CVAR rates: not carried, but the plant stops a step whose
+    # increment of either is not finite (an RC voltage blowing up next to an empty battery)
+    e_batt = r_s * ip * ip + vts * vts * gts + vtl * vtl * gtl
+    e_cvar = dsoc * (cvts * vts * vts + cvtl * vtl * vtl)
     return (dsoc, dvts, dvtl, di, domega, v, v_t * ip, ra * im * im, p_conv, f_brake * v,
-            f_res * v, voc * ip)
+            f_res * v, voc * ip, e_batt, e_cvar)
 
 
 @njit(inline="always")
@@ -292,7 +362,7 @@ def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4)
     vts = T[T_VTS, j]
     vtl = T[T_VTL, j]
     omega = T[T_OMEGA, j]
-    s = min(max(soc, 0.0), 1.0)
+    s = _fmin(_fmax(soc, 0.0), 1.0)
     # battery.cell_params_cached (the refresh pass made d = 0 where it re-evaluated)
     d = s - E[E_REF, j]
     e_voc = E[E_VOC, j] * _exp_small(-35.0 * d)
@@ -318,7 +388,7 @@ def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4)
     ctl = -6056.0 * e_ctl + 4475.0
     dctl = 27.12 * 6056.0 * e_ctl
     # model._pack_coeffs
-    sr = ns / npar
+    sr = K[K_SR, j]  # ns / npar, as _pack_coeffs computes it
     g_ts = 1.0 / rts
     g_tl = 1.0 / rtl
     e_ts = 1.0 / cts
@@ -337,6 +407,12 @@ def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4)
     b = g_tl * e_tl
     c_btl = b
     c_dbtl = -(drtl * ctl + rtl * dctl) * (b * b)
+    # prepare: the loss and capacitance-variation accounts' coefficients
+    inv_sr = K[K_INVSR, j]
+    q_gts = inv_sr * g_ts
+    q_gtl = inv_sr * g_tl
+    q_cvts = 0.5 * dcts * inv_sr
+    q_cvtl = 0.5 * dctl * inv_sr
     # 1. pack current window
     inv_rs = 1.0 / c_rs
     e_th = c_voc - vts - vtl
@@ -354,18 +430,18 @@ def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4)
     v_i_lo = (e_th - ns * K[K_VCMAX, j]) * inv_rs
     # both arms of every select are computed first: an expression in an arm would be
     # computed under a branch, which the vectorizer does not take
-    i_hi_l = min(min(i_hi, v_i_hi), rate_hi)
-    i_lo_l = max(max(i_lo, v_i_lo), rate_lo)
+    i_hi_l = _fmin(_fmin(i_hi, v_i_hi), rate_hi)
+    i_lo_l = _fmax(_fmax(i_lo, v_i_lo), rate_lo)
     i_hi = i_hi_l if limits else i_hi
     i_lo = i_lo_l if limits else i_lo
-    i_hi = max(i_hi, 0.0)
-    i_lo = min(i_lo, 0.0)
+    i_hi = _fmax(i_hi, 0.0)
+    i_lo = _fmin(i_lo, 0.0)
     p_hi = (e_th - c_rs * i_hi) * i_hi
     p_lo = (e_th - c_rs * i_lo) * i_lo
     p_lo = -INF if i_lo < -BIG else p_lo
     pmax = K[K_PMAX, j]
-    p_hi_l = min(p_hi, pmax)
-    p_lo_l = max(p_lo, -pmax)
+    p_hi_l = _fmin(p_hi, pmax)
+    p_lo_l = _fmax(p_lo, -pmax)
     p_hi = p_hi_l if limits else p_hi
     p_lo = p_lo_l if limits else p_lo
     # 2. converter.motor_current_window as selects
@@ -391,40 +467,45 @@ def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4)
     im_lo = -INF if ((B <= 0.0) | (dd < 0.0)) else im_lo
     im_lo = -INF if p_lo < -BIG else im_lo
     # 3. current reference (torque mode)
-    i_unsat = torque / k
+    i_unsat = K[K_IUNSAT, j]  # torque / k, computed where the torque is set
     ipk = K[K_IPEAK, j]
     ppk = K[K_PPEAK, j]
-    ipk_w = min(ipk, ppk / (k * abs(omega)))
+    ipk_w = _fmin(ipk, ppk / (k * abs(omega)))
     ipk = ipk_w if omega != 0.0 else ipk
-    m_hi_l = min(im_hi, ipk)
-    m_lo_l = max(im_lo, -ipk)
+    m_hi_l = _fmin(im_hi, ipk)
+    m_lo_l = _fmax(im_lo, -ipk)
     m_hi = m_hi_l if limits else im_hi
     m_lo = m_lo_l if limits else im_lo
     i_ref = m_hi if i_unsat > m_hi else (m_lo if i_unsat < m_lo else i_unsat)
     # 4. friction brake
     short_nm = torque - k * i_ref
-    fbm = min(-short_nm * K[K_GEAR, j] / K[K_RADIUS, j], K[K_BRAKEMAX, j])
+    fbm = _fmin(-short_nm * K[K_GEAR, j] / K[K_RADIUS, j], K[K_BRAKEMAX, j])
     fbm = fbm if ((blend > 0.5) & (short_nm < 0.0)) else 0.0
 
     im_x = T[T_IM, j]
     im = i_ref if qs else im_x
     q0 = T[T_POS, j]
     hh = 0.5 * hs
-    a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, a11, a12 = _stage(
+    (a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, a11, a12, a13,
+     a14) = _stage(
         soc, vts, vtl, im, omega, s, c_voc, c_dvoc, c_rs, c_drs, c_ats, c_dats, c_bts,
-        c_dbts, c_atl, c_datl, c_btl, c_dbtl, i_ref, i_lo, i_hi, fbm, K, j, sa1, ca1)
-    b1, b2, b3, b4, b5, b6, b7, b8, b9, b10, b11, b12 = _stage(
+        c_dbts, c_atl, c_datl, c_btl, c_dbtl, i_ref, i_lo, i_hi, fbm, K, j, sa1, ca1, q_gts,
+        q_gtl, q_cvts, q_cvtl)
+    (b1, b2, b3, b4, b5, b6, b7, b8, b9, b10, b11, b12, b13,
+     b14) = _stage(
         soc + hh * a1, vts + hh * a2, vtl + hh * a3, im + hh * a4, omega + hh * a5, s, c_voc,
         c_dvoc, c_rs, c_drs, c_ats, c_dats, c_bts, c_dbts, c_atl, c_datl, c_btl, c_dbtl,
-        i_ref, i_lo, i_hi, fbm, K, j, sa2, ca2)
-    c1, c2, c3, c4, c5, c6, c7, c8, c9, c10, c11, c12 = _stage(
+        i_ref, i_lo, i_hi, fbm, K, j, sa2, ca2, q_gts, q_gtl, q_cvts, q_cvtl)
+    (c1, c2, c3, c4, c5, c6, c7, c8, c9, c10, c11, c12, c13,
+     c14) = _stage(
         soc + hh * b1, vts + hh * b2, vtl + hh * b3, im + hh * b4, omega + hh * b5, s, c_voc,
         c_dvoc, c_rs, c_drs, c_ats, c_dats, c_bts, c_dbts, c_atl, c_datl, c_btl, c_dbtl,
-        i_ref, i_lo, i_hi, fbm, K, j, sa2, ca2)
-    d1, d2, d3, d4, d5, d6, d7, d8, d9, d10, d11, d12 = _stage(
+        i_ref, i_lo, i_hi, fbm, K, j, sa2, ca2, q_gts, q_gtl, q_cvts, q_cvtl)
+    (d1, d2, d3, d4, d5, d6, d7, d8, d9, d10, d11, d12, d13,
+     d14) = _stage(
         soc + hs * c1, vts + hs * c2, vtl + hs * c3, im + hs * c4, omega + hs * c5, s, c_voc,
         c_dvoc, c_rs, c_drs, c_ats, c_dats, c_bts, c_dbts, c_atl, c_datl, c_btl, c_dbtl,
-        i_ref, i_lo, i_hi, fbm, K, j, sa4, ca4)
+        i_ref, i_lo, i_hi, fbm, K, j, sa4, ca4, q_gts, q_gtl, q_cvts, q_cvtl)
     n1 = a1 + 2.0 * b1 + 2.0 * c1 + d1
     n2 = a2 + 2.0 * b2 + 2.0 * c2 + d2
     n3 = a3 + 2.0 * b3 + 2.0 * c3 + d3
@@ -437,10 +518,13 @@ def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4)
     n10 = a10 + 2.0 * b10 + 2.0 * c10 + d10
     n11 = a11 + 2.0 * b11 + 2.0 * c11 + d11
     n12 = a12 + 2.0 * b12 + 2.0 * c12 + d12
+    n13 = a13 + 2.0 * b13 + 2.0 * c13 + d13
+    n14 = a14 + 2.0 * b14 + 2.0 * c14 + d14
     # x * 0 is 0 for finite x, NaN otherwise (math.isfinite becomes llvm.is.fpclass,
     # which does not vectorize)
     z = (n1 * 0.0 + n2 * 0.0 + n3 * 0.0 + n4 * 0.0 + n5 * 0.0 + n6 * 0.0 + n7 * 0.0
-         + n8 * 0.0 + n9 * 0.0 + n10 * 0.0 + n11 * 0.0 + n12 * 0.0)
+         + n8 * 0.0 + n9 * 0.0 + n10 * 0.0 + n11 * 0.0 + n12 * 0.0 + n13 * 0.0
+         + n14 * 0.0)
     finite = z == 0.0
     alive = M[M_ALIVE, j] > 0.5
     go = finite & alive
@@ -494,7 +578,21 @@ def _shared_grade(ts, hs, gx, gy, cg, const_grade):
 
 
 @njit(inline="always")
-def _step(T, K, E, M, B, step, t, h, nsub, qs, gx, gy, cg, const_grade):
+def _lane_substep(T, K, E, M, j, step, hs, qs, sa1, ca1, sa2, ca2, sa4, ca4):
+    """:func:`_substep` of lane ``j`` and its bookkeeping (a lane whose increment was not
+    finite dies at ``step``). (Calling it for lanes ``j`` and ``j + W/2`` in one iteration,
+    two dependency chains per vector iteration, measured no better than 8-wide vectors.)"""
+    ok = _substep(T, K, E, M, j, hs, K[K_TORQUE, j], K[K_BLEND, j], qs, sa1, ca1,
+                  sa2, ca2, sa4, ca4)
+    alive = M[M_ALIVE, j]
+    done = M[M_DONE, j]
+    dead = (not ok) & (alive > 0.5)
+    M[M_DONE, j] = step if dead else done
+    M[M_ALIVE, j] = 0.0 if dead else alive
+
+
+@njit(inline="always")
+def _step(T, K, E, M, B, R, step, t, h, nsub, qs, gx, gy, cg, const_grade):
     """One plant step of every lane: ``nsub`` RK4 substeps, roll-back of lanes whose
     increment was not finite (``M_DONE`` = ``step``, lane dead), SOC clamp."""
     if nsub > 1:
@@ -505,15 +603,9 @@ def _step(T, K, E, M, B, step, t, h, nsub, qs, gx, gy, cg, const_grade):
     for sub in range(nsub):
         ts = t + sub * hs
         sa1, ca1, sa2, ca2, sa4, ca4 = _shared_grade(ts, hs, gx, gy, cg, const_grade)
-        _refresh_exps(T, E)
+        _refresh_exps(T, E, R)
         for j in range(W):
-            ok = _substep(T, K, E, M, j, hs, K[K_TORQUE, j], K[K_BLEND, j], qs, sa1, ca1,
-                          sa2, ca2, sa4, ca4)
-            alive = M[M_ALIVE, j]
-            done = M[M_DONE, j]
-            dead = (not ok) & (alive > 0.5)
-            M[M_DONE, j] = step if dead else done
-            M[M_ALIVE, j] = 0.0 if dead else alive
+            _lane_substep(T, K, E, M, j, step, hs, qs, sa1, ca1, sa2, ca2, sa4, ca4)
     any_dead_now = False
     for j in range(W):
         any_dead_now |= M[M_DONE, j] == step and M[M_ALIVE, j] < 0.5
@@ -530,11 +622,13 @@ def _step(T, K, E, M, B, step, t, h, nsub, qs, gx, gy, cg, const_grade):
 def _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs,
                 CY):
     """batch.cycle_one for configurations lo..lo+cnt-1 advanced together."""
+    _prefer_512_bit()
     T = np.empty((NT, W))
     K = np.empty((NK, W))
     E = np.empty((NE, W))
     M = np.empty((NM, W))
     B = np.empty((NT, W))
+    R = np.empty(W, np.int64)
     cg = np.zeros(NC)
     _load_tile(lo, cnt, X0, P, np.zeros(X0.shape[0]), BLEND, T, K, E, M)
     for j in range(W):
@@ -568,10 +662,11 @@ def _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_e
                 M[M_HAVE_PREV, j] = 1.0
                 u_unsat = M[M_KP, j] * e + M[M_INT, j] + M[M_KD, j] * deriv
                 tmax = M[M_TMAX, j]
-                u = min(max(u_unsat, -tmax), tmax)
+                u = _fmin(_fmax(u_unsat, -tmax), tmax)
                 M[M_INT, j] += dt * (M[M_KI, j] * e + M[M_KAW, j] * (u - u_unsat))
                 K[K_TORQUE, j] = u
-        _step(T, K, E, M, B, step, t, h, nsub, qs, gx, gy, cg, np.nan)
+                K[K_IUNSAT, j] = u / K[K_K, j]
+        _step(T, K, E, M, B, R, step, t, h, nsub, qs, gx, gy, cg, np.nan)
         if step % 64 == 63:
             n_alive = 0.0
             for j in range(W):
@@ -597,11 +692,13 @@ def _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_e
 def _accel_tile(lo, cnt, X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC):
     """batch.accel_one for configurations lo..lo+cnt-1 advanced together (flat, torque mode
     at ``TORQUE``, no brake blending); a lane stops once it reached the last target."""
+    _prefer_512_bit()
     T = np.empty((NT, W))
     K = np.empty((NK, W))
     E = np.empty((NE, W))
     M = np.empty((NM, W))
     B = np.empty((NT, W))
+    R = np.empty(W, np.int64)
     cg = np.zeros(NC)
     flat = np.zeros(1)  # no terrain table: the grade is 0 (const_grade)
     _load_tile(lo, cnt, X0, P, TORQUE, np.zeros(X0.shape[0]), T, K, E, M)
@@ -611,7 +708,7 @@ def _accel_tile(lo, cnt, X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC)
         M[M_DONE, j] = max_steps
         M[M_VPREV, j] = T[T_OMEGA, j] * K[K_RG, j]
     for step in range(max_steps):
-        _step(T, K, E, M, B, step, step * h, h, nsub, qs, flat, flat, cg, 0.0)
+        _step(T, K, E, M, B, R, step, step * h, h, nsub, qs, flat, flat, cg, 0.0)
         for k in range(m):
             tk = targets[k]
             for j in range(W):
