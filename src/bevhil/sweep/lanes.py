@@ -356,7 +356,6 @@ def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4)
     """One RK4 substep of lane ``j`` (rk4_substep with prepare), in place when the lane is
     alive and the increment finite; returns whether it was finite."""
     ns = K[K_NS, j]
-    npar = K[K_NP, j]
     limits = K[K_LIM, j] > 0.5
     soc = T[T_SOC, j]
     vts = T[T_VTS, j]
