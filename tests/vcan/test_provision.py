@@ -143,7 +143,9 @@ def test_provision_checks_the_chain_and_patches_the_kernel(tmp_path, packages):
     provision._point_current(prefix, kernel)
     assert provision.provisioned_kernel(prefix) == prefix / "current" / "usr/bin/linux.uml"
     # A second run reuses it: the mirror is gone, nothing is downloaded but the index.
-    assert [p.name for p in prefix.iterdir() if not p.name.startswith(".")] == sorted(["current", version_dir.name])
+    # (iterdir's order is the file system's: compare sorted)
+    assert sorted(p.name for p in prefix.iterdir() if not p.name.startswith(".")) == sorted(
+        ["current", version_dir.name])
 
 
 def test_a_corrupt_package_is_one_line_and_leaves_nothing(tmp_path, packages):
