@@ -97,7 +97,10 @@ def test_start_returns_only_after_ready_which_follows_every_start_up_step(bench)
 
 def test_status_line_shows_state_soc_and_lateness(bench):
     r = bench.results
-    texts = [(t, text) for t, text in r["status_texts"] if text and text != "warming up"]
+    # "warming up" while starting, "running" with READY=1 (until the loop's first status
+    # line, about a second later: a poll catches it now and then), then the loop's lines
+    texts = [(t, text) for t, text in r["status_texts"]
+             if text and text not in ("warming up", "running")]
     assert texts and all(STATUS.match(text) for _, text in texts), texts
     # the plant waits in SafeState for an ECU, and runs while cansend feeds it
     before = {text.split(":")[0] for t, text in texts if t < r["cansend_t0"]}
