@@ -228,21 +228,12 @@ class FaultEngine:
             return False
         r = int(free[0])
         f = rec.fault
-        row = self.table[r]
-        row[:] = 0.0
-        row[fk.FT_KIND] = f.code
-        row[fk.FT_MSG] = f.msg
-        row[fk.FT_BIND] = f.bind
-        row[fk.FT_A] = f.a
-        row[fk.FT_B] = f.b
-        row[fk.FT_ID] = rec.id
         dur = math.inf if math.isinf(f.duration_s) else max(1.0, round(f.duration_s / self.period_s))
-        row[fk.FT_DUR] = dur
-        row[fk.FT_K0] = rec.k0
-        row[fk.FT_K1] = rec.k0 + dur if rec.k0 >= 0 else math.inf
         rec.row = r
         self._by_row[r] = rec
-        row[fk.FT_STATE] = fk.ST_PENDING  # last: the cycle takes the row from here
+        fk.arm_row(self.table[r], kind=f.code, msg=f.msg, bind=f.bind, a=f.a, b=f.b,
+                   fault_id=rec.id, k0=rec.k0, k1=rec.k0 + dur if rec.k0 >= 0 else math.inf,
+                   dur=dur)
         return True
 
     def _fill(self) -> None:

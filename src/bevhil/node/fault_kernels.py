@@ -196,21 +196,29 @@ def faults_tick(f, buf, k):
 
 
 @njit(inline="always")
-def rx_ignored(f, m):
-    """1 when an active row hides received message *m*."""
+def active_on(f, kind, m):
+    """True when a row of *kind* is active on message *m* (RX_IGNORE: received message *m*
+    is hidden; MSG_STOP: tx message *m* is not encoded, its counter halts)."""
     for r in range(f.shape[0]):
-        if f[r, FT_STATE] == ST_ACTIVE and f[r, FT_KIND] == RX_IGNORE and f[r, FT_MSG] == m:
+        if f[r, FT_STATE] == ST_ACTIVE and f[r, FT_KIND] == kind and f[r, FT_MSG] == m:
             return True
     return False
 
 
-@njit(inline="always")
-def tx_stopped(f, m):
-    """1 when an active row stops tx message *m* (nothing encoded, the counter halts)."""
-    for r in range(f.shape[0]):
-        if f[r, FT_STATE] == ST_ACTIVE and f[r, FT_KIND] == MSG_STOP and f[r, FT_MSG] == m:
-            return True
-    return False
+def arm_row(row, *, kind, msg, bind, a, b, fault_id, k0, k1, dur) -> None:
+    """Fill a free fault-table *row* and arm it: ``FT_STATE`` is written last (the cycle
+    takes the row from there; see the module's ownership rules)."""
+    row[:] = 0.0
+    row[FT_KIND] = kind
+    row[FT_MSG] = msg
+    row[FT_BIND] = bind
+    row[FT_A] = a
+    row[FT_B] = b
+    row[FT_ID] = fault_id
+    row[FT_DUR] = dur
+    row[FT_K0] = k0
+    row[FT_K1] = k1
+    row[FT_STATE] = ST_PENDING
 
 
 @njit(inline="always")

@@ -194,9 +194,7 @@ def _decode(bind, bindf, enum, b, data):
     tol = 1e-9 * max(1.0, abs(bindf[b, F_MAX]) + abs(bindf[b, F_MIN]))
     if phys < bindf[b, F_MIN] - tol or phys > bindf[b, F_MAX] + tol:
         return math.nan
-    if bind[b, B_CONV] == q.CONV_TAN_PCT:
-        return math.atan(phys / 100.0)
-    return (phys - bindf[b, F_ADD]) / bindf[b, F_FACTOR]
+    return _from_phys(bind, bindf, b, phys)
 
 
 @njit(inline="always")
@@ -212,12 +210,7 @@ def _encode(bind, bindf, enum, b, data, si):
                 raw_i = enum[e0 + j, 1]
                 break
     else:
-        if bind[b, B_KIND] == K_CONST:
-            phys = bindf[b, F_CONST]
-        elif bind[b, B_CONV] == q.CONV_TAN_PCT:
-            phys = 100.0 * math.tan(si)
-        else:
-            phys = si * bindf[b, F_FACTOR] + bindf[b, F_ADD]
+        phys = bindf[b, F_CONST] if bind[b, B_KIND] == K_CONST else _to_phys(bind, bindf, b, si)
         if not math.isfinite(phys):
             if bind[b, B_HASSNA] != 0:
                 sna = bind[b, B_SNA]
@@ -605,7 +598,7 @@ def node_rx(msg, bind, bindf, enum, muxv, reserved, e2e_rows, par, s, n, ms, rin
             n[N_OTHER] += 1
             continue
         rx_meta[i, R_MSG] = m
-        if nact > 0 and fk.rx_ignored(flt, m):
+        if nact > 0 and fk.active_on(flt, fk.RX_IGNORE, m):
             rx_meta[i, R_REASON] = IGNORED
             n[N_FX_RX_IGNORED] += 1
             continue
@@ -675,7 +668,7 @@ def node_tx(msg, bind, bindf, enum, muxv, reserved, e2e_rows, par, s, n, ms, rin
         ph = msg[m, M_PHASE]
         if (k - ph) // every == (k - skipped - 1 - ph) // every:
             continue
-        if faults and fk.tx_stopped(flt, m):  # the sender is silent: no frame, no counter
+        if faults and fk.active_on(flt, fk.MSG_STOP, m):  # the sender is silent: no frame, no counter
             continue
         if ntx >= cap:
             n[N_FX_TX_FULL] += 1

@@ -77,16 +77,6 @@ def load_recorded_faults(node, tables, mapping, period_s: float, faults: list[di
             raise ReplayError(f"{where}: fault {fid} ({on.get('kind')} {on.get('target')}): "
                               f"expected a definition this node accepts, but got: {exc}") from None
         k1 = float(off["cycle"]) if off is not None else math.inf
-        row = node.flt[r]
-        row[:] = 0.0
-        row[fk.FT_KIND] = d.code
-        row[fk.FT_MSG] = d.msg
-        row[fk.FT_BIND] = d.bind
-        row[fk.FT_A] = d.a
-        row[fk.FT_B] = d.b
-        row[fk.FT_ID] = float(fid)
-        row[fk.FT_K0] = float(k_on)
-        row[fk.FT_K1] = k1
-        row[fk.FT_DUR] = k1 - float(k_on)
-        row[fk.FT_STATE] = fk.ST_PENDING
+        fk.arm_row(node.flt[r], kind=d.code, msg=d.msg, bind=d.bind, a=d.a, b=d.b,
+                   fault_id=float(fid), k0=float(k_on), k1=k1, dur=k1 - float(k_on))
     return len(started)
