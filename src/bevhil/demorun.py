@@ -22,13 +22,14 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
 from bevhil.canio.bus import open_bus, resolve_bus_settings
 from bevhil.config import as_config, with_overrides
-from bevhil.ecu.node import EcuNode
+from bevhil.ecu.node import EcuNode, EcuSummary
 from bevhil.errors import ConfigError
 from bevhil.node.mapping import mapping_for
 from bevhil.reports.paper_figures import plot_traces
@@ -45,7 +46,7 @@ class DemoResult:
     run_dir: Path
     html: Path
     figure: Path
-    ecu_summary: object
+    ecu_summary: EcuSummary | None
     final_soc_hil: float
     final_soc_offline: float
     speed_rms_diff_m_s: float
@@ -104,7 +105,7 @@ def _demo_scheduling(cfg):
 def run_demo(config: str | None = None, scenario: str = "hill-up", *,
              out: str | Path | None = None, duration_s: float | None = None,
              interface: str = "pair", channel: str | None = None,
-             bitrate: int | None = None, status: callable = None) -> DemoResult:
+             bitrate: int | None = None, status: Callable[[dict], object] | None = None) -> DemoResult:
     """Run the demo; ``status(snapshot)`` is called ~5 times a second while it runs.
     ``bitrate`` (bit/s) is for an interface other than ``pair`` and ``virtual``; None: the config's."""
 
@@ -126,6 +127,7 @@ def run_demo(config: str | None = None, scenario: str = "hill-up", *,
     plant_proc = None
     harness = None
     if two_process:
+        assert channel is not None  # checked above
         cmd = [sys.executable, "-m", "bevhil", "run", "--interface", interface, "--channel",
                channel, "--scenario", scenario, "--record", str(run_dir),
                "--duration", f"{sc.duration_s + 15.0:g}"]
@@ -152,7 +154,7 @@ def run_demo(config: str | None = None, scenario: str = "hill-up", *,
     # guest): give it 5 s of silence before the ECU calls it lost, 1 s in one process
     node = EcuNode(cfg, sc, ecu_bus, record_dir=run_dir / "ecu", start_timeout_s=start_timeout,
                    lost_timeout_s=5.0 if two_process else 1.0)
-    box = {}
+    box: dict[str, EcuSummary] = {}
     th = threading.Thread(target=lambda: box.setdefault("summary", node.run()),
                           name="bevhil-ecu", daemon=True)
     th.start()
@@ -166,6 +168,7 @@ def run_demo(config: str | None = None, scenario: str = "hill-up", *,
         if harness is not None:
             harness.stop()
         else:
+            assert plant_proc is not None  # two processes: started above
             plant_proc.terminate()
             plant_proc.wait(60)
     summary = box.get("summary")

@@ -16,7 +16,7 @@ from __future__ import annotations
 import argparse
 
 
-def add_parser(sub) -> argparse.ArgumentParser:
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argparse.ArgumentParser:
     p = sub.add_parser("check-config", help="validate a configuration and its DBC",
                        description=__doc__)
     p.add_argument("file", metavar="CONFIG",

@@ -22,7 +22,7 @@ _DIRS = {"--record", "--record-in", "--prefix", "--venv"}
 _POSITIONAL_FILES = {"capture", "dbc"}
 
 
-def add_parser(sub) -> argparse.ArgumentParser:
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argparse.ArgumentParser:
     p = sub.add_parser("completion", help="print a shell tab-completion script",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("shell", choices=SHELLS, metavar="SHELL",
@@ -60,11 +60,12 @@ def _annotate(parser: argparse.ArgumentParser) -> None:
                    "name": "_shtab_bevhil_shipped"}.get(
             "--config" if "--config" in opts else (action.dest if not opts else ""))
         if shipped:
-            action.complete = {**shtab.FILE, "bash": shipped}
+            # shtab reads this attribute it adds to argparse's actions (untyped by design)
+            action.complete = {**shtab.FILE, "bash": shipped}  # type: ignore[attr-defined]
         elif opts & _DIRS or action.dest == "run_dir":
-            action.complete = shtab.DIRECTORY
+            action.complete = shtab.DIRECTORY  # type: ignore[attr-defined]
         elif opts & _FILES or (not opts and action.dest in _POSITIONAL_FILES):
-            action.complete = shtab.FILE
+            action.complete = shtab.FILE  # type: ignore[attr-defined]
 
 
 def script(shell: str) -> str:
@@ -76,7 +77,8 @@ def script(shell: str) -> str:
 
     parser = build_parser()
     _annotate(parser)
-    return shtab.complete(parser, shell=shell, preamble=_preamble())
+    # the shell's entry, as shtab.complete picks it from a dict (its annotation says str only)
+    return shtab.complete(parser, shell=shell, preamble=_preamble().get(shell, ""))
 
 
 def run(args) -> int:

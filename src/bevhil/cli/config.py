@@ -13,7 +13,7 @@ import argparse
 import sys
 
 
-def add_parser(sub) -> argparse.ArgumentParser:
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argparse.ArgumentParser:
     from bevhil.config.shipped import CONFIG_NAMES, SPEC_NAMES
 
     p = sub.add_parser("config", help="list or print the configurations shipped with bevhil",

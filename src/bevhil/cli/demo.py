@@ -23,7 +23,7 @@ from bevhil.cli.options import (
 from bevhil.sim.scenarios import SCENARIO_NAMES
 
 
-def add_parser(sub) -> argparse.ArgumentParser:
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="plant + reference ECU live on a bus, then the reports",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_config_argument(p)
@@ -81,6 +81,7 @@ def check_args(args) -> str | None:
         raise ConfigError(f"--channel: expected a channel for --interface {args.interface} "
                           f"({example}or $CAN_CHANNEL), but got none")
     if args.interface == "socketcan":
+        assert channel is not None  # required above for every interface but pair and virtual
         check_socketcan(channel)
     if args.out is not None and os.path.exists(args.out) and not os.path.isdir(args.out):
         raise ConfigError(f"--out {args.out}: expected a run directory, but got a file")

@@ -30,7 +30,7 @@ from bevhil.sim.scenarios import SCENARIO_NAMES
 _SPEED_SCENARIOS = tuple(n for n in SCENARIO_NAMES if n != "pulse-discharge")
 
 
-def add_parser(sub) -> argparse.ArgumentParser:
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argparse.ArgumentParser:
     p = sub.add_parser("ecu", help="run the reference ECU (drive-cycle tracking) on a CAN bus",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_config_argument(p, "built-in, the paper's car; its [driver] gains, [vehicle] gear "

@@ -7,7 +7,7 @@ import argparse
 from bevhil.fmi import TERRAINS
 
 
-def add_parser(subparsers) -> argparse.ArgumentParser:
+def add_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "fmu",
         help="export the plant as an FMI 2.0 co-simulation FMU",

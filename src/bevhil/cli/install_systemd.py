@@ -220,6 +220,7 @@ def apply(action: Action) -> None:
             if action.dest.is_dir() and not action.dest.is_symlink():
                 raise ConfigError(f"{action.dest}: expected a file or symlink, but got a directory")
             action.dest.unlink()
+        assert action.link_target is not None  # every symlink action names its target
         os.symlink(action.link_target, action.dest)
     else:
         _write_atomic(action.dest, action.content)
@@ -234,7 +235,7 @@ def _default_venv() -> Path:
     return Path(sys.prefix)
 
 
-def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+def add_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "install-systemd",
         help="install the bevhil@.service unit, networkd files and a config",

@@ -13,7 +13,7 @@ from bevhil.errors import ConfigError
 log = logging.getLogger(__name__)
 
 
-def add_parser(subparsers) -> argparse.ArgumentParser:
+def add_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "jitter",
         help="per-message period, gap and lateness statistics of a CAN capture",

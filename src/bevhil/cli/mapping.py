@@ -11,7 +11,7 @@ import argparse
 import sys
 
 
-def add_parser(sub) -> argparse.ArgumentParser:
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argparse.ArgumentParser:
     p = sub.add_parser("mapping", help="print a starter mapping for a DBC", description=__doc__)
     p.add_argument("dbc", help="the ECU's DBC file")
     p.add_argument("--command", metavar="MESSAGE", help="the message that commands the plant "

@@ -24,6 +24,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from bevhil.cli.options import (
     add_bus_arguments,
@@ -34,8 +35,11 @@ from bevhil.cli.options import (
 )
 from bevhil.rt.sdnotify import Notifier
 
+if TYPE_CHECKING:  # annotations only: the plant modules are imported on use
+    from bevhil.sim.plant import Plant
 
-def add_parser(sub) -> argparse.ArgumentParser:
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="run the HIL plant on a CAN bus in real time",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_config_argument(p, "built-in defaults, the paper's car")
@@ -238,7 +242,7 @@ def run(args) -> int:
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT,
                                                     signal.SIGHUP)}
     bus = None
-    plant = None
+    plant: Plant | None = None
     extra: dict = {}
     try:
         # Build everything (mapping, DBC, tables) before opening the bus: errors come early.
@@ -253,6 +257,7 @@ def run(args) -> int:
         if notifier.enabled:
             _startup(f"DBC checked against the mapping: {dbc_path}")
         plant = None
+        fmu_path = None
         fmu = cfg.plant.fmu is not None  # an FMU plant steps from Python: python-can path
         if fmu:
             from bevhil.fmi.plant import open_fmu_plant
@@ -260,7 +265,8 @@ def run(args) -> int:
 
             road = (get_scenario(args.scenario, args.grade_index or cfg.terrain.grade_index)
                     if args.scenario else None)
-            plant = open_fmu_plant(cfg, 1.0 / rate, road)
+            fmu_plant = open_fmu_plant(cfg, 1.0 / rate, road)
+            plant, fmu_path = fmu_plant, str(fmu_plant.path)
         elif args.scenario:
             from bevhil.sim.plant import Plant
             from bevhil.sim.scenarios import get_scenario
@@ -295,7 +301,7 @@ def run(args) -> int:
                        notifier=notifier, realtime=req, rate_hz=rate, duration_s=args.duration,
                        meta={"bus_settings": settings.to_dict(), "dbc": str(dbc_path),
                              "argv": sys.argv,
-                             "plant": {"fmu": str(plant.path) if fmu else None,
+                             "plant": {"fmu": fmu_path,
                                        "stepped_from_python": loop_external(plant)}})
         loop_box.append(loop)
         if stop_evt.is_set():

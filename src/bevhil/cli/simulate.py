@@ -12,7 +12,7 @@ from bevhil.sim.scenarios import KIND_PACK_CURRENT, SCENARIO_NAMES
 DEFAULT_OUT = "trace.csv"
 
 
-def add_parser(sub) -> argparse.ArgumentParser:
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argparse.ArgumentParser:
     p = sub.add_parser("simulate", help="run a scenario offline, faster than real time",
                        description=__doc__)
     add_config_argument(p, "the paper's car, as paper-2010")

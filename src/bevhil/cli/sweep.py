@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 
-def add_parser(sub) -> argparse.ArgumentParser:
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argparse.ArgumentParser:
     p = sub.add_parser("sweep", help="powertrain matching: metrics over many configurations",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("spec", metavar="SPEC", help="sweep spec TOML, or sweep-example (the shipped "

@@ -12,7 +12,7 @@ import sys
 from bevhil.vcan import runner
 
 
-def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+def add_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> argparse.ArgumentParser:
     parser = subparsers.add_parser(
         "vcan-run",
         help="run a command with vcan interfaces up (natively or in user-mode Linux)",
