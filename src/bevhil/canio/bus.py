@@ -34,6 +34,7 @@ import socket
 import weakref
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import can
 
@@ -88,7 +89,7 @@ def resolve_bus_settings(cli: Mapping[str, object] | None = None, cfg_bus=None,
         except Exception as exc:  # a broken can.conf should not hide the other layers
             log.warning("python-can config files: %s; ignored", exc)
             file_config = {}
-    layers = [
+    layers: list[tuple[str, dict[str, Any]]] = [
         ("cli", {k: v for k, v in (cli or {}).items() if v not in (None, "")}),
         ("env", {k: env[e] for k, e in ENV_KEYS.items() if env.get(e)}),
         ("config", {k: getattr(cfg_bus, k) for k in ENV_KEYS

@@ -101,8 +101,8 @@ class _Sig:
         self.length = sig.length
         self.mask = (1 << sig.length) - 1
         self.signed = bool(sig.is_signed)
-        self.scale = sig.scale
-        self.offset = sig.offset
+        self.scale: float = sig.scale
+        self.offset: float = sig.offset
         if self.signed:
             self.raw_lo, self.raw_hi = -(1 << (sig.length - 1)), (1 << (sig.length - 1)) - 1
         else:

@@ -153,6 +153,7 @@ class CommandValidator:
         if reason:
             self._counts[reason] += 1
             return reason, None
+        assert values is not None  # Reason.OK comes with the values
         torque, speed, mode, enable, counter = values
         ref = self.ref_counter
         self.ref_counter = counter
@@ -279,6 +280,7 @@ class CommandMonitor:
             self._latched |= _FAULT_OF[reason]
             self._streak = 0
             return reason
+        assert cmd is not None  # Reason.OK comes with the command
         self.command = cmd
         self._arm(now)
         if self.state == MonitorState.SAFE_STATE:

@@ -150,7 +150,7 @@ SIGNAL_MAP: dict[str, MessageSpec] = {
 }
 
 
-def _one_line(text: str) -> str:
+def _one_line(text: object) -> str:
     """``text`` on one line, control characters escaped: cantools quotes the offending DBC
     text, and raw bytes such as NUL or ESC from a corrupted file must not reach a terminal."""
     return "".join(ch if ch.isprintable() else ascii(ch)[1:-1]

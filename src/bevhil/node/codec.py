@@ -62,7 +62,7 @@ class TableCodec:
     def length(self, name: str) -> int:
         return int(self.tables.msg[self.index(name), M_LEN])
 
-    def _vector(self, names: dict, values: MappingABC[str, object]) -> np.ndarray:
+    def _vector(self, names: dict, values: MappingABC[str, float | str]) -> np.ndarray:
         v = self._vals
         v[:] = math.nan
         for key, value in values.items():
@@ -74,7 +74,7 @@ class TableCodec:
             v[list(names).index(key)] = float(value)
         return v
 
-    def encode(self, name: str, values: MappingABC[str, object], counter: int | None = None) -> bytes:
+    def encode(self, name: str, values: MappingABC[str, float | str], counter: int | None = None) -> bytes:
         """The frame of message *name* carrying *values* (SI, by quantity name).
 
         For a message the plant receives the names are inputs (torque_request, mode, ...),

@@ -33,6 +33,7 @@ parameters, Data IDs, the 16-entry nibble table at ``COL_TABLE``); ``COL_LAST`` 
 
 from __future__ import annotations
 
+import builtins
 from typing import Any
 
 import numpy as np
@@ -301,7 +302,8 @@ class _Spec:
             raise self.err(key, "true or false", v)
         return v
 
-    def choice(self, key: str, choices: tuple[str, ...], default: Any = _REQUIRED) -> int:
+    # builtins.int: the method int above shadows the type in this class body
+    def choice(self, key: str, choices: tuple[str, ...], default: Any = _REQUIRED) -> builtins.int:
         what = "one of " + ", ".join(f'"{c}"' for c in choices)
         v = self.get(key, what, default)
         if not isinstance(v, str) or v.lower() not in choices:
@@ -439,7 +441,8 @@ def build(spec: dict, *, length: int, frame_id: int, is_extended: bool = False, 
             if set(bit_positions(*fa)) & set(bit_positions(*fb)):
                 raise ConfigError(f"{where} {nb}: expected bits apart from the {na} ({_show_field(fa)}), "
                                   f"but got {_show_field(fb)}")
-    if sid != NONE and cnt is not None and cover == COVER_SKIP and set(field_bytes(*cnt)) & set(field_bytes(*ck)):
+    if (sid != NONE and ck is not None and cnt is not None and cover == COVER_SKIP
+            and set(field_bytes(*cnt)) & set(field_bytes(*ck))):
         raise ConfigError(f"{where} counter field: expected it outside the checksum's bytes {field_bytes(*ck)} "
                           f'(or cover = "zero"), but got {_show_field(cnt)}')
     need = max((field_bytes(*f)[-1] for _, f in fields), default=-1) + 1
@@ -448,6 +451,7 @@ def build(spec: dict, *, length: int, frame_id: int, is_extended: bool = False, 
     row[COL_ID_MODE], row[COL_ID_NBYTES] = id_mode, 4 if is_extended else 2
     row[COL_FRAME_ID], row[COL_EXTENDED], row[COL_LENGTH] = frame_id, bool(is_extended), length
     if sid != NONE:
+        assert ck is not None  # the profiles fix it; the other schemes raised above without one
         row[COL_CK_START], row[COL_CK_LEN], row[COL_CK_BE] = ck
         row[COL_CK_B0], row[COL_CK_B1] = field_bytes(*ck)[0], field_bytes(*ck)[-1]
         row[COL_WIDTH], row[COL_POLY], row[COL_INIT], row[COL_XOROUT] = w, _i64(poly), _i64(init), _i64(xorout)

@@ -229,6 +229,7 @@ def _binding(ctx: _Ctx, msg, sig, spec: Any, role: str, where: str, name_is_sign
     if qty not in table:
         raise ctx.err(f"{where}.output", f"one of {', '.join(table)}", qty)
     family = table[qty][0]
+    enum: tuple[tuple[int, int], ...]
     conv, factor, add, enum, sna = q.CONV_LINEAR, 1.0, 0.0, (), None
     if family.startswith("enum:"):
         members = q.ENUMS[family[5:]]
@@ -449,6 +450,7 @@ def _message(ctx: _Ctx, db, spec: Any, role: str, where: str, buses: dict) -> Me
             reserved[bit // 8] |= 1 << (bit % 8)
     e2e_row = None
     if e2e is not None:
+        assert checksum is not None  # set with e2e: a [checksum] table
 
         e2e_row = e2e_mod.build(
             dict(e2e), length=int(msg.length), frame_id=int(msg.frame_id),
@@ -479,7 +481,7 @@ def mapping_from_dict(data: MappingABC[str, Any], source: str, base_dir: str | o
         dbc_path = Path(base_dir) / dbc_path
 
     db = load_dbc(dbc_path)
-    buses = {DEFAULT_BUS: {}}
+    buses: dict[str, dict[str, Any]] = {DEFAULT_BUS: {}}
     if "buses" in data:
         for bname, bspec in _table(ctx, data["buses"], "buses").items():
             bspec = _table(ctx, bspec, f"buses.{bname}")

@@ -86,7 +86,7 @@ class PlantNode:
     # ---- the cycle ----
     def cycle(self, nrx: int, now: float, k: int, skipped: int, late: float, overran: bool) -> int:
         """Run one cycle over the first *nrx* received frames; returns the frames to send."""
-        ntx = kn.node_cycle(*self._args, self.rx_meta, self.rx_data, nrx, now, k, skipped,
+        ntx: int = kn.node_cycle(*self._args, self.rx_meta, self.rx_data, nrx, now, k, skipped,
                             late, overran, self.tx_meta, self.tx_data)
         self.plant.t = self.s[kn.S_T]
         return ntx
@@ -166,8 +166,8 @@ class PlantNode:
 
     @property
     def paused(self) -> bool:
-        return self.s[kn.S_PAUSED] != 0.0
+        return bool(self.s[kn.S_PAUSED] != 0.0)
 
     @property
     def fault(self) -> bool:
-        return self.s[kn.S_FAULT] != 0.0
+        return bool(self.s[kn.S_FAULT] != 0.0)

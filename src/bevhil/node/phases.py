@@ -101,7 +101,8 @@ class ExternalPlantCycle:
                     s[S_STATE] = FAULT
                     break
         plant.t = s[S_T]
-        return node_tx(*args, k, skipped, late, stepped, pos0, node.tx_meta, node.tx_data)
+        ntx: int = node_tx(*args, k, skipped, late, stepped, pos0, node.tx_meta, node.tx_data)
+        return ntx
 
     def warm_up(self) -> None:
         """Compile (or load) both phases without changing any state."""

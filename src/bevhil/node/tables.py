@@ -195,8 +195,8 @@ def build_tables(mapping: Mapping, period_s: float) -> NodeTables:
         else:
             row[M_E2E] = -1
     e2e = np.zeros((max(1, len(e2e_rows)), e2e_mod.E2E_NP), dtype=np.int64)
-    for i, r in enumerate(e2e_rows):
-        e2e[i] = r
+    for i, e2e_row in enumerate(e2e_rows):
+        e2e[i] = e2e_row
     return NodeTables(
         mapping=mapping,
         period_s=float(period_s),
