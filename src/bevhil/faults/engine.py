@@ -20,7 +20,7 @@ import threading
 import time
 from collections.abc import Iterable
 from collections.abc import Mapping as AbcMapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -29,6 +29,9 @@ from bevhil.faults.spec import FaultDef, FaultSpecError, resolve
 from bevhil.node import fault_kernels as fk
 from bevhil.node.mapping import Mapping
 from bevhil.node.tables import NodeTables
+
+if TYPE_CHECKING:  # annotations only
+    from cantools.database.can import Database
 
 log = logging.getLogger("bevhil.faults")
 
@@ -136,7 +139,7 @@ class FaultEngine:
         self._by_row: dict[int, FaultRecord] = {}
         self._queue: list[tuple[float, int]] = []  # (k0, id) of faults not loaded yet
         self._choices_cache: dict[tuple[str, str], dict[str, int]] = {}
-        self._db = None
+        self._db: Database | None = None
         #: how many faults began and ended (the run's meta and report)
         self.applied = 0
         self.ended = 0
@@ -253,8 +256,8 @@ class FaultEngine:
         wall = time.time() if now_wall is None else now_wall
         n = 0
         with self._lock:
-            for r in np.flatnonzero((t[:, fk.FT_EV_ON] != 0.0) | (t[:, fk.FT_EV_OFF] != 0.0)):
-                r = int(r)
+            for row in np.flatnonzero((t[:, fk.FT_EV_ON] != 0.0) | (t[:, fk.FT_EV_OFF] != 0.0)):
+                r = int(row)
                 rec = self._by_row.get(r)
                 if rec is None:  # pragma: no cover - a row the engine did not load
                     t[r, fk.FT_EV_ON] = t[r, fk.FT_EV_OFF] = 0.0

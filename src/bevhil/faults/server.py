@@ -122,7 +122,10 @@ class FaultServer:
         op = req.get("op")
         eng = self.engine
         if op == "apply":
-            h = eng.apply(req.get("fault"))
+            fault = req.get("fault")
+            if not isinstance(fault, dict):
+                raise ValueError(f"apply: fault: expected a fault table (JSON object), but got {fault!r}")
+            h = eng.apply(fault)
             return {"ok": True, "id": h.id}
         if op == "clear":
             fid = req.get("id")
@@ -172,7 +175,7 @@ def request(path: str | os.PathLike, req: dict, timeout_s: float = 5.0) -> dict:
     finally:
         s.close()
     try:
-        reply = json.loads(buf)
+        reply: dict = json.loads(buf)  # the server replies with objects only
     except ValueError:
         raise FaultClientError(f"fault control socket {path}: expected a JSON reply, but got "
                                f"{buf[:200]!r}") from None

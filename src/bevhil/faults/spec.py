@@ -214,6 +214,7 @@ def resolve(spec: AbcMapping, tables: NodeTables, mapping: Mapping, period_s: fl
     if kind.target in ("signal", "message", "rx"):
         mname = spec.get("message")
         msg_i = _message(where, mname, tables, kind.target)
+        assert isinstance(mname, str)  # _message checked it
         mm = _message_map(mapping, mname)
         target = mname
         if kind.target == "signal":
