@@ -185,6 +185,8 @@ def load_dbc_timing(dbc_path: str | os.PathLike) -> DbcTiming:
         db = cantools.database.load_file(str(path), database_format="dbc", strict=False)
     except Exception as exc:  # cantools raises many kinds; all mean "not a usable DBC"
         raise DbcError(f"{path}: expected a valid DBC file, but got {_one_line(exc)}") from exc
+    if not isinstance(db, cantools.database.can.Database):  # a DBC always loads as one
+        raise DbcError(f"{path}: expected a CAN database, but got {type(db).__name__}")
     timing = DbcTiming(path=str(path))
     for msg in db.messages:
         key = (int(msg.frame_id), bool(msg.is_extended_frame))
@@ -393,6 +395,7 @@ def _candump_chunks(path: Path, state: _ReadState, chunk: int) -> Iterator[_Fram
                     if sec0 is None:
                         sec0, nsec0 = int(sec[0]), int(nsec[0])
                         state.start_timestamp = sec0 + nsec0 * 1e-9
+                    assert nsec0 is not None  # set with sec0
                     fl = flags[:m]
                     rel = ((sec[:m] - sec0) * 1_000_000_000 + (nsec[:m] - nsec0)) / 1e9
                     state.frames += m
@@ -439,13 +442,17 @@ def _logreader_chunks(path: Path, state: _ReadState, chunk: int) -> Iterator[_Fr
     t0: float | None = None
 
     def flush() -> _Frames:
+        assert t0 is not None  # set with the first frame
         out = _Frames(
             np.array(ids, dtype=np.int64),
             np.array(ts, dtype=np.float64) - t0,
             np.array(ext, dtype=bool),
             ~np.array(rx, dtype=bool),
         )
-        ids.clear(), ts.clear(), ext.clear(), rx.clear()
+        ids.clear()
+        ts.clear()
+        ext.clear()
+        rx.clear()
         return out
 
     try:

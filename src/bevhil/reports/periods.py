@@ -57,6 +57,7 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
@@ -357,7 +358,8 @@ class PeriodAnalyzer:
 
     def __init__(
         self,
-        nominal_periods: Mapping[int | tuple[int, bool], float | None] | None = None,
+        nominal_periods: (Mapping[int, float | None] | Mapping[tuple[int, bool], float | None]
+                         | None) = None,
         origin: float | None = None,
         drift_window: int = DRIFT_WINDOW,
         missed_runs: int = MISSED_RUNS,
@@ -565,7 +567,7 @@ class PeriodAnalyzer:
         nlat = int(i[I_LAT_N])
         if nlat:
             lo, hi = float(f[F_LAT_MIN]) * 1e6, float(f[F_LAT_MAX]) * 1e6
-            lat = {
+            lat: dict[str, Any] = {
                 "count": nlat,
                 "min": lo,
                 "avg": float(f[F_LAT_SUM]) / nlat * 1e6,

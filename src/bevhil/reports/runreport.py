@@ -34,7 +34,7 @@ from bevhil.reports.capture import CaptureError, ChunkAnalysis
 from bevhil.reports.html import render_html
 from bevhil.reports.runfigures import plot_report
 from bevhil.rt.timing import TC
-from bevhil.rundir import RunDirError, fsync_dir, open_run, write_atomic
+from bevhil.rundir import Run, RunDirError, fsync_dir, open_run, write_atomic
 from bevhil.rundir import records as rc
 from bevhil.rundir.atomic import tmp_name
 
@@ -105,7 +105,7 @@ def load_run(run_dir: Path) -> tuple[dict, dict, np.ndarray, Path | None]:
     return run.meta, header, rows, run.can_log_path()
 
 
-def _open(run_dir: Path):
+def _open(run_dir: Path) -> Run:
     try:
         run = open_run(run_dir)
     except RunDirError as exc:
@@ -115,7 +115,7 @@ def _open(run_dir: Path):
     return run
 
 
-def _timing(run) -> tuple[dict, np.ndarray]:
+def _timing(run: Run) -> tuple[dict, np.ndarray]:
     try:
         return run.timing()
     except RunDirError as exc:
