@@ -98,6 +98,7 @@ def write_start(loop) -> None:
               "enum": t.enum, "muxv": t.muxv, "reserved": t.reserved, "e2e": t.e2e}
     terrain = getattr(plant, "terrain", None)
     if not external:
+        assert terrain is not None  # a plant stepped by the kernels has its terrain
         arrays["buf"] = plant.buf
         arrays["grade_x"] = np.asarray(terrain.grade_x, dtype=np.float64)
         arrays["grade_rad"] = np.asarray(terrain.grade_rad, dtype=np.float64)

@@ -174,14 +174,20 @@ def _signal_diff(rp, fid: int, a: bytes, b: bytes):
     try:
 
         db = cantools.database.load_file(str(rp.record.file("dbc")))
+        assert isinstance(db, cantools.database.can.Database)  # a DBC loads as one
         m = db.get_message_by_frame_id(fid)
         da = m.decode(a, decode_choices=False, scaling=True)
         dbv = m.decode(b, decode_choices=False, scaling=True)
+        assert isinstance(da, dict) and isinstance(dbv, dict)  # not decoding containers
     except Exception:
         return None, a, b
     for s in m.signals:
-        if da.get(s.name) != dbv.get(s.name):
-            return s.name, float(da.get(s.name)), float(dbv.get(s.name))
+        va, vb = da.get(s.name), dbv.get(s.name)
+        if va != vb:
+            # numbers (decode_choices=False); cantools lists a multiplexer before the signals
+            # it selects, so it differs first where the two frames carry different signals
+            assert isinstance(va, (int, float)) and isinstance(vb, (int, float))
+            return s.name, float(va), float(vb)
     return None, a, b
 
 

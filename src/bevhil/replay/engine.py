@@ -26,6 +26,7 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -84,8 +85,8 @@ class CycleState:
     rx: list
     tx: list
     events: list
-    node: object
-    plant: object
+    node: PlantNode
+    plant: Plant
 
     @property
     def soc(self) -> float:
@@ -261,7 +262,7 @@ class Replay:
                 "dq_meta": node.dq_meta, "dq_data": node.dq_data, "msg": t.msg, "bind": t.bind,
                 "bindf": t.bindf, "enum": t.enum, "muxv": t.muxv, "reserved": t.reserved,
                 "e2e": t.e2e}
-        diffs = []
+        diffs: list[tuple[str, tuple[int, ...] | None, Any, Any]] = []
         for name, a in mine.items():
             if name not in ini or name in skip:
                 continue
@@ -284,7 +285,7 @@ class Replay:
         n = rec.cycles
         self._fail_start = np.zeros(n, dtype=np.int64)
         self._fail_count = np.zeros(n, dtype=np.int64)
-        ms = []
+        ms: list[int] = []
         fl = rec.failed
         if fl.shape[0]:
             t = self.tables.msg
@@ -305,7 +306,7 @@ class Replay:
         self._fail_m = np.array(ms, dtype=np.int64)
 
     # ---- stepping from Python ----
-    def __iter__(self):
+    def __iter__(self) -> Replay:
         return self
 
     def __len__(self) -> int:
@@ -360,7 +361,8 @@ class Replay:
         row = np.zeros((1, NCOL))
         fill_trace_row(row, 0, self.node.s[kn.S_T], self.plant.x, self.plant.u,
                        self.node.desired_speed, self.plant.y)
-        return row[0]
+        out: np.ndarray = row[0]
+        return out
 
     # ---- to the end, compiled ----
     def run(self, chunk: int = 20000) -> ReplayResult:

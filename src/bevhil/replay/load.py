@@ -63,7 +63,8 @@ class ReplayRecord:
 
     def file(self, key: str) -> Path:
         """A copied file of the record (``config``, ``mapping``, ``dbc``)."""
-        return self.path / rr.REPLAY_DIR / self.record["files"][key]["file"]
+        name: str = self.record["files"][key]["file"]
+        return self.path / rr.REPLAY_DIR / name
 
 
 def _need(run: Path, name: str) -> Path:
