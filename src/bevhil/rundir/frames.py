@@ -42,7 +42,8 @@ class FrameChunk:
         return int(self.ts.shape[0])
 
     def flag(self, bit: int) -> np.ndarray:
-        return (self.flags & bit) != 0
+        set_: np.ndarray = (self.flags & bit) != 0
+        return set_
 
     @property
     def extended(self) -> np.ndarray:

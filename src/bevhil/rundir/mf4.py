@@ -22,9 +22,10 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from can.io.mf4 import ERR_DTYPE, RTR_DTYPE, STD_DTYPE
@@ -323,7 +324,9 @@ def read_mf4_trace(path: str | os.PathLike) -> dict[str, np.ndarray] | None:
 
     mdf = MDF(str(path))
     try:
-        for i, g in enumerate(mdf.groups):
+        # MDF 3 or MDF 4 groups (a union of two lists, which mypy joins to object)
+        groups: Sequence[Any] = mdf.groups
+        for i, g in enumerate(groups):
             if g.channel_group.acq_name == TRACE_GROUP:
                 out = {}
                 for c in g.channels[1:]:

@@ -20,6 +20,10 @@ from __future__ import annotations
 
 import json
 import struct
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # annotations only: the record format itself needs no numpy
+    import numpy as np
 
 HEAD = struct.Struct("<BI")
 FRAME = 1
@@ -73,7 +77,7 @@ def rows_head(table: int, rows: int, cols: int) -> bytes:
     return HEAD.pack(ROWS, ROWS_HEAD.size + 8 * rows * cols) + ROWS_HEAD.pack(table, rows, cols)
 
 
-def pack_rows(table: int, arr) -> bytes:
+def pack_rows(table: int, arr: np.ndarray) -> bytes:
     """A ``ROWS`` record for a (rows x cols) float64 array."""
     rows, cols = arr.shape
     return rows_head(table, rows, cols) + arr.astype("<f8", copy=False).tobytes()

@@ -256,7 +256,7 @@ class _CanLogSink(_Sink):
             # keep what made it: a BLF still gets its final header (start time, counts)
             if hasattr(lg, "_buffer"):
                 lg._buffer = []
-                lg._buffer_size = 0
+                lg._buffer_size = 0  # type: ignore[attr-defined]  # BLFWriter's, as _buffer
             try:
                 lg.stop()
             except Exception:
@@ -281,7 +281,7 @@ class _Mf4Sink(_Sink):
         self.spooled = 0
         self.trace_rows = 0
         self.trace_written = 0
-        self.seconds_to_write = None
+        self.seconds_to_write: float | None = None
 
     def add_record(self, raw, frames: int) -> None:
         self.received += frames
@@ -366,6 +366,7 @@ class RunFiles:
         self.replay_frame_rows = 0
         self.can_logs: list = []
         self.mf4: list[_Mf4Sink] = []
+        sink: _Sink
         for name in can_logs:
             if name.lower().endswith(".mf4"):
                 sink = _Mf4Sink(self.dir, name, self.trace_columns, self._file_failed)
@@ -393,8 +394,8 @@ class RunFiles:
                 s.add_record(raw, 1)
             if self._py_logs:
                 msg = self._message(body)
-                for s in self._py_logs:
-                    s.add(msg)
+                for log_sink in self._py_logs:
+                    log_sink.add(msg)
         elif kind == rc.ROWS:
             table, rows, cols = rc.ROWS_HEAD.unpack_from(body)
             data = body[rc.ROWS_HEAD.size:rc.ROWS_HEAD.size + 8 * rows * cols]
@@ -462,6 +463,7 @@ class RunFiles:
 
     def _file_failed(self, sink: _Sink) -> None:
         err = sink.error
+        assert err is not None  # called once the sink has failed
         self.errors.append(err)
         unit = {"frames": "frames", "trace": "rows", "timing": "rows"}.get(sink.stream,
                                                                              "lines")
