@@ -133,7 +133,7 @@ class _ByteQueue:
 class _Stream:
     __slots__ = ("offered", "dropped", "first_drop_logged")
 
-    def __init__(self):
+    def __init__(self) -> None:
         self.offered = 0
         self.dropped = 0
         self.first_drop_logged = False
@@ -298,6 +298,7 @@ class Recorder:
         self._proc = subprocess.Popen(cmd, pass_fds=(rfd,), stdin=subprocess.DEVNULL,
                                       stdout=subprocess.PIPE, bufsize=0,
                                       start_new_session=False)
+        assert self._proc.stdout is not None  # stdout=PIPE
         os.close(rfd)
         self._sfd = self._proc.stdout.fileno()
         line = self._read_first_line(self.start_timeout_s)
@@ -341,6 +342,7 @@ class Recorder:
         meta.json."""
         if not self._started or self._stopped:
             return
+        assert self._proc is not None  # started
         self._stopped = True
         t0 = time.monotonic()
         limit = self.stop_timeout_s if timeout_s is None else float(timeout_s)
@@ -679,6 +681,7 @@ class Recorder:
 
     # ---- the writer's status lines ----
     def _read_first_line(self, timeout_s: float) -> str:
+        assert self._proc is not None  # read right after the writer started
         deadline = time.monotonic() + timeout_s
         fd = self._sfd
         buf = b""
@@ -740,13 +743,15 @@ class Recorder:
         if self._status_line is None:
             return None
         try:
-            return json.loads(self._status_line)
+            status: dict = json.loads(self._status_line)  # the writer's status lines are objects
         except ValueError:
             return None
+        return status
 
     def _wait_writer(self, deadline: float) -> bool:
         """Read status until the writer ends or the deadline; True if it ended by itself."""
         proc = self._proc
+        assert proc is not None and proc.stdout is not None  # started, stdout=PIPE
         fd = self._sfd
         open_ = True
         while open_:

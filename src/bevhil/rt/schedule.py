@@ -100,7 +100,7 @@ class Scheduler:
         k = self._next
         period = self.period
         due = self.t0 + k * period
-        now = clock.now()
+        now: float = clock.now()
         if now > due and k > 0:
             self.overran = True
             self.overruns += 1

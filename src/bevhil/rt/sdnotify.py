@@ -193,6 +193,7 @@ class Notifier:
         sock = self._sock
         if sock is None:
             return False
+        assert self._address is not None  # a socket is opened for an address only
         try:
             sock.sendto(payload, self._address)
         except OSError as exc:
@@ -297,6 +298,7 @@ class WatchdogPinger:
         """Ping if due at ``now`` (seconds, monotonic); True if a ping was sent."""
         if now < self._due:
             return False
+        assert self._interval is not None  # due only with an interval
         due = self._due + self._interval
         self._due = due if due > now else now + self._interval
         self.pings += 1
