@@ -289,7 +289,8 @@ class HilLoop:
         self._status: LoopStatus | None = None
         self.rt: RealtimeResult | None = None
         self._end_k = math.inf
-        self._rx_view = memoryview(self.node.rx_data.reshape(-1))
+        # numpy's stubs give ndarray __buffer__ on Python 3.12+ only; it has the buffer protocol
+        self._rx_view = memoryview(self.node.rx_data.reshape(-1))  # type: ignore[arg-type]
         self._tx_sent = 0
         #: set to a list to collect each cycle's thread CPU time (s, CLOCK_THREAD_CPUTIME_ID,
         #: from the wake-up to the end of the cycle's work; benchmarks)
@@ -383,7 +384,7 @@ class HilLoop:
         self.notifier.extend_timeout(300.0)
         self.plant.warm_up()
         self.node.warm_up()
-        if self.external:
+        if isinstance(self._node_cycle, ExternalPlantCycle):  # self.external
             self._node_cycle.warm_up()
         if self.raw:
             self._raw_warm_up()
@@ -507,7 +508,7 @@ class HilLoop:
             ("tx_delay_line_full", kn.N_FX_DELAY_FULL), ("tx_duplicated", kn.N_FX_DUPLICATED),
             ("rx_ignored", kn.N_FX_RX_IGNORED), ("tx_slots_full", kn.N_FX_TX_FULL))}
         if self._own_plant and self.external:
-            self.plant.close()  # the FMU instance this loop opened
+            self.plant.close()  # type: ignore[attr-defined]  # the FMU instance this loop opened
         if self.recorder is not None:
             self.recorder.stop({"loop": res.to_dict()})
 
@@ -601,6 +602,7 @@ class HilLoop:
                 every = self.trace_every
                 self._trace_k = (k // every + 1) * every
             rec.tick(now)
+        assert self._pinger is not None and self._status is not None  # made by run()
         self._pinger.tick(now)
         st = self._status
         if st.due(now):
@@ -639,12 +641,13 @@ class HilLoop:
         node = self.node
         frames, fdata, fts, timing, trace = self._rings
         plant = self.plant
-        return rawio.raw_run(
+        ran: int = rawio.raw_run(
             node._args, self._fds, len(self.bus_list), self._hdrs, self._rxbuf, self._ctlbuf,
             self._txbuf, t0, self.period, self.sched.spin_s, self.max_rx, ncycles, self._ctl,
             self._hand, frames, fdata, fts, timing, trace, node.rx_meta, node.rx_data,
             node.tx_meta, node.tx_data, self._ts, plant.x, plant.u, plant.y,
             time.time() - time.monotonic(), self._scratch)
+        return ran
 
     def _raw_warm_up(self) -> None:
         """Compile the raw loop (or load it) without touching any state: zero cycles."""
@@ -673,7 +676,7 @@ class HilLoop:
             for i, name in enumerate(self._channel_names):
                 self._chan_index[i] = rec.channel_index(name)
         self._drain_si, self._drain_seq = 0, 1
-        self._rt_exc = None
+        self._rt_exc: BaseException | None = None
         self._rt_done = False
         self._rt_wake = threading.Event()
         thread = threading.Thread(target=self._raw_loop_body, name="bevhil-loop", daemon=True)
@@ -836,6 +839,7 @@ class HilLoop:
             if ntr:
                 rec.trace.extend(trace[:ntr])
             rec.tick(now)
+        assert self._pinger is not None and self._status is not None  # made by run()
         self._pinger.tick(now)
         st = self._status
         if st.due(now):
@@ -900,7 +904,8 @@ class HilLoop:
     @property
     def _wheel(self) -> float:
         p = self.plant.p
-        return p[ix.P_RADIUS] / p[ix.P_GEAR]
+        wheel: float = p[ix.P_RADIUS] / p[ix.P_GEAR]
+        return wheel
 
     def _send_all(self, ntx: int) -> None:
         node = self.node

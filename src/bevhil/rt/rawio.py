@@ -69,14 +69,14 @@ def _extern(name: str, restype, *argtypes):
     if nargs == 0:
         def impl(typingctx):
             return restype(), codegen
-    elif nargs == 3:
-        def impl(typingctx, a0, a1, a2):
+    elif nargs == 3:  # one arity per variant: numba's intrinsic reads it from the signature
+        def impl(typingctx, a0, a1, a2):  # type: ignore[misc]
             return restype(a0, a1, a2), codegen
     elif nargs == 2:
-        def impl(typingctx, a0, a1):
+        def impl(typingctx, a0, a1):  # type: ignore[misc]
             return restype(a0, a1), codegen
     elif nargs == 4:
-        def impl(typingctx, a0, a1, a2, a3):
+        def impl(typingctx, a0, a1, a2, a3):  # type: ignore[misc]
             return restype(a0, a1, a2, a3), codegen
     else:  # pragma: no cover
         raise ValueError(nargs)
