@@ -133,10 +133,10 @@ class PlantHarness:
         self._counts: dict[str, int] = {}
         self._lock = threading.Lock()
         self._counter = 0
-        self.loop = None
+        self.loop: HilLoop | None = None
         self.result = None
         self.bus: can.BusABC | None = None  # the test's (ECU's) bus
-        self._plant_bus = None
+        self._plant_bus: can.BusABC | None = None
         self._thread: threading.Thread | None = None
         self._notifier: can.Notifier | None = None
         self._bridge: list[can.Notifier] = []
@@ -247,6 +247,7 @@ class PlantHarness:
         except Exception as exc:  # pragma: no cover - the plant only sends valid frames
             log.warning("harness: %s frame %s not decoded: %s", name, data.hex(), exc)
             return
+        assert isinstance(values, dict)  # not decoding containers: a signal dict
         values = {k: (str(v) if not isinstance(v, (int, float)) else v) for k, v in values.items()}
         values["timestamp"] = msg.timestamp
         outputs = self.codec.decode(msg.arbitration_id, data, extended=bool(msg.is_extended_id))
@@ -310,6 +311,8 @@ class PlantHarness:
         m = next((m for m in self.mapping.messages if m.frame_id == frame_id), None)
         ext = (m.extended if m is not None else False) if extended is None else extended
         is_fd = (m.fd if m is not None else False) if fd is None else fd
+        if self.bus is None:
+            raise HarnessError("send: expected a started plant (start() first)")
         self.bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=ext,
                                   is_fd=is_fd, bitrate_switch=bool(is_fd and m is not None and m.brs),
                                   dlc=len(data) if dlc is None else dlc, check=False))
