@@ -43,6 +43,8 @@ def load_config(path: str | os.PathLike) -> Config:
     exists."""
     path = resolve_config_path(path)
     source = str(path)
+    stamp: tuple[int, int, int] | None
+    key: tuple[str, str] | None
     try:
         st = os.stat(path)
         stamp = (st.st_ino, st.st_size, st.st_mtime_ns)
@@ -61,6 +63,7 @@ def load_config(path: str | os.PathLike) -> Config:
                           f"{'an empty file' if blank else 'no section (only comments)'}")
     cfg = config_from_dict(data, source)
     if key is not None:
+        assert stamp is not None  # set with key
         if len(_LOADED) > 64:
             _LOADED.clear()
         _LOADED[key] = (stamp, cfg)
