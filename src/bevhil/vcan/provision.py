@@ -45,6 +45,7 @@ import urllib.error
 import urllib.request
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 from bevhil.errors import BevhilError
 
@@ -139,7 +140,8 @@ def _fetch(url: str) -> bytes:
     for attempt in range(1, _FETCH_TRIES + 1):
         try:
             with urllib.request.urlopen(url, timeout=_FETCH_TIMEOUT_S) as response:
-                return response.read()
+                data: bytes = response.read()
+                return data
         except (urllib.error.URLError, OSError) as exc:
             last = exc
             log.info("%s: attempt %d of %d failed: %s", url, attempt, _FETCH_TRIES, exc)
@@ -204,7 +206,7 @@ def parse_packages(text: str, wanted: Sequence[str] = PACKAGES) -> dict[str, dic
                 key, _, value = line.partition(":")
                 fields[key] = value.strip()
         name = fields.get("Package")
-        if name in wanted and fields.get("Architecture") in ("amd64", "all"):
+        if name is not None and name in wanted and fields.get("Architecture") in ("amd64", "all"):
             if name in found:
                 log.debug("%s: more than one stanza in the index; keeping the last", name)
             found[name] = fields
@@ -270,7 +272,7 @@ def provision(
     prefix.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=".staging-", dir=prefix))
     try:
-        manifest = {"suite": suite, "mirror": mirror, "packages": {}}
+        manifest: dict[str, Any] = {"suite": suite, "mirror": mirror, "packages": {}}
         for name in PACKAGES:
             fields = stanzas[name]
             url = f"{mirror}/{fields['Filename']}"
@@ -358,15 +360,15 @@ def ensure(
         )
     started = time.monotonic()
     with _lock(prefix):
-        kernel = provision(prefix, mirror, suite)
-        result = probe(str(kernel))
+        new_kernel = provision(prefix, mirror, suite)
+        result = probe(str(new_kernel))
         if not result.ok:
-            raise ProvisionError(f"{kernel} (provisioned from Debian {suite}): expected it to boot here, "
+            raise ProvisionError(f"{new_kernel} (provisioned from Debian {suite}): expected it to boot here, "
                                  f"but {result.reason}")
-        _point_current(prefix, kernel)
+        _point_current(prefix, new_kernel)
     log.warning(
         "provisioned %s from Debian %s in %.1f s (boot probe %.1f s)",
-        kernel, suite, time.monotonic() - started, result.seconds,
+        new_kernel, suite, time.monotonic() - started, result.seconds,
     )
     return str(prefix / "current" / KERNEL_REL), "provisioned"
 

@@ -45,8 +45,10 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
+from types import FrameType
+from typing import Any
 
 from bevhil.errors import BevhilError
 from bevhil.vcan import provision
@@ -479,7 +481,8 @@ class _SignalGuard:
 
     def __init__(self) -> None:
         self.cleaning = False
-        self._previous: dict[int, object] = {}
+        # what signal.signal returns (and takes back)
+        self._previous: dict[int, Callable[[int, FrameType | None], Any] | int | None] = {}
 
     def _handler(self, signum: int, frame: object) -> None:
         if not self.cleaning:
@@ -790,6 +793,7 @@ def run_native(options: HarnessOptions) -> int:
         raise VcanHarnessError(f"{options.command[0]}: expected a command to run, but got {exc}") from exc
     with _SignalGuard() as guard:
         try:
+            first: int
             if _wait_exit(proc.pid, options.timeout):
                 return proc.wait()
             outcome, first = EXIT_TIMEOUT, signal.SIGTERM

@@ -138,7 +138,7 @@ def _run(argv: Sequence[str], what: str, env: Mapping[str, str] | None = None,
     except OSError as exc:
         raise SystemdRootError(f"{what}: expected {argv[0]} to run, but got {exc}") from exc
     finally:
-        if log_file:
+        if not isinstance(out, int):  # the log file opened above
             out.close()
     if proc.returncode != 0:
         tail = proc.stderr.decode(errors="replace").strip().splitlines()[-3:]
