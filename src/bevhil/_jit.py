@@ -42,7 +42,7 @@ def cache_dir() -> Path:
 
 
 CACHE_DIR = cache_dir()
-numba.config.CACHE_DIR = str(CACHE_DIR)
+numba.config.CACHE_DIR = str(CACHE_DIR)  # type: ignore[attr-defined]  # numba.config fills itself at import
 
 
 def njit(*args, **kwargs):

@@ -95,7 +95,8 @@ def grade_len(gx, c):  # pragma: no cover - replaced by the overload in compiled
     return len(gx)
 
 
-@overload(grade_len, jit_options=JIT_OPTIONS)
+# numba's stubs type jit_options as a TypedDict without cache, which overload passes on to jit
+@overload(grade_len, jit_options=JIT_OPTIONS)  # type: ignore[arg-type]
 def _grade_len(gx, c):
     if isinstance(gx, types.Array):
         return lambda gx, c: gx.shape[0]

@@ -77,7 +77,7 @@ def full_torque(cfg: Config, override: float | None = None) -> float:
 def voc_integral(lo: float, hi: float) -> float:
     """Integral of the cell's V_oc(SOC) dSOC from ``lo`` to ``hi``, V (closed form of the
     Chen & Rincon-Mora polynomial-exponential, model.md)."""
-    def f(s):
+    def f(s: float) -> float:
         return (1.031 / 35.0 * math.exp(-35.0 * s) + 3.685 * s + 0.2156 / 2 * s**2
                 - 0.1178 / 3 * s**3 + 0.3201 / 4 * s**4)
     return f(hi) - f(lo)
@@ -106,11 +106,11 @@ class BatchInputs:
     v_grade: float
     v_cap: float
     alpha_max: float
-    v_motor_cap: np.ndarray = field(default=None)
+    v_motor_cap: np.ndarray | None = field(default=None)
 
     @property
     def n(self) -> int:
-        return self.P.shape[0]
+        return int(self.P.shape[0])
 
     def rows(self, lo: int, hi: int) -> BatchInputs:
         """The same inputs for configurations lo..hi-1 (a chunk)."""
@@ -167,6 +167,7 @@ def prepare_batch(configs: list[Config], opt: MetricOptions = MetricOptions()) -
         if opt.max_motor_speed_rpm is not None:
             VMC[i] = opt.max_motor_speed_rpm * 2 * math.pi / 60 * (P[i, ix.P_RADIUS]
                                                                   / P[i, ix.P_GEAR])
+    assert drv_every is not None  # set by the first of the configurations (checked non-empty)
     return BatchInputs(
         X0, P, G, BLEND, NSUB, TORQUE, SOC_LO, SOC_HI, USABLE, cyc, h,
         int(round(cyc.duration_s / h)), drv_every, qs,
@@ -231,6 +232,7 @@ def derive(b: BatchInputs, raw: dict[str, np.ndarray],
     out["pack_cells"] = (b.P[:, ix.P_NS] * b.P[:, ix.P_NP]).astype(np.int64)
     out["motor_peak_power_kw"] = b.P[:, ix.P_PPEAK] / 1e3
     out["motor_peak_torque_nm"] = b.P[:, ix.P_K] * b.P[:, ix.P_IPEAK]
+    assert b.v_motor_cap is not None  # prepare_batch sets it
     top = np.minimum(ST[:, bk.ST_TOP], b.v_motor_cap)
     out["top_speed_kmh"] = top * 3.6
     alpha = ST[:, bk.ST_GRADE]

@@ -65,7 +65,8 @@ def _label_rows(front_idx: np.ndarray) -> np.ndarray:
     if front_idx.size <= MAX_LABELS:
         return front_idx
     pick = np.unique(np.round(np.linspace(0, front_idx.size - 1, MAX_LABELS)).astype(int))
-    return front_idx[pick]
+    rows: np.ndarray = front_idx[pick]
+    return rows
 
 
 def plot_pareto(res: Results, path: str | os.PathLike, title: str = "",

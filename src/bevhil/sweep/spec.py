@@ -79,6 +79,16 @@ class Parameter:
     def name(self) -> str:
         return f"{self.section}.{self.key}"
 
+    def listed(self) -> tuple:
+        """``values``, which every parameter of a grid has."""
+        assert self.values is not None, self.name
+        return self.values
+
+    def bounds(self) -> tuple[float, float]:
+        """``(lo, hi)`` of a random range (a parameter without values)."""
+        assert self.lo is not None and self.hi is not None, self.name
+        return self.lo, self.hi
+
 
 @dataclass(frozen=True)
 class Spec:
@@ -111,14 +121,14 @@ class Spec:
     def size(self) -> int:
         if self.sweep.sample == "random":
             return self.sweep.count
-        return math.prod(len(p.values) for p in self.parameters) if self.parameters else 1
+        return math.prod(len(p.listed()) for p in self.parameters) if self.parameters else 1
 
     def points(self) -> list[dict[str, Any]]:
         """The configurations as {"section.key": value} dicts, in a fixed order."""
         if self.sweep.sample == "grid":
             names = [p.name for p in self.parameters]
             return [dict(zip(names, combo))
-                    for combo in itertools.product(*(p.values for p in self.parameters))]
+                    for combo in itertools.product(*(p.listed() for p in self.parameters))]
         rng = np.random.default_rng(self.sweep.seed)
         cols = {}
         for p in self.parameters:
@@ -127,9 +137,11 @@ class Spec:
                 idx = rng.integers(0, len(p.values), size=n)
                 cols[p.name] = [p.values[i] for i in idx]
             elif p.check.kind == "integer":
-                cols[p.name] = [int(v) for v in rng.integers(int(p.lo), int(p.hi) + 1, size=n)]
+                lo, hi = p.bounds()
+                cols[p.name] = [int(v) for v in rng.integers(int(lo), int(hi) + 1, size=n)]
             else:
-                cols[p.name] = [float(v) for v in rng.uniform(p.lo, p.hi, size=n)]
+                lo, hi = p.bounds()
+                cols[p.name] = [float(v) for v in rng.uniform(lo, hi, size=n)]
         return [{k: cols[k][i] for k in cols} for i in range(self.sweep.count)]
 
     def configs(self, points: list[dict[str, Any]] | None = None,
@@ -191,11 +203,12 @@ def _parameter(name: str, value: Any, sample: str, source: str) -> Parameter:
         steps = value["steps"]
         if not (isinstance(steps, int) and not isinstance(steps, bool) and steps >= 1):
             raise ConfigError(f"{where}.steps: expected an integer >= 1, but got {show(steps)}")
-        vals = np.linspace(lo, hi, steps) if steps > 1 else np.array([lo])
+        grid = np.linspace(lo, hi, steps) if steps > 1 else np.array([lo])
+        vals: tuple
         if check.kind == "integer":
-            vals = tuple(dict.fromkeys(int(round(v)) for v in vals))
+            vals = tuple(dict.fromkeys(int(round(v)) for v in grid))
         else:
-            vals = tuple(float(v) for v in vals)
+            vals = tuple(float(v) for v in grid)
         return Parameter(sec, key, check, values=vals)
     what = ("a list of true/false" if check.kind == "bool" else
             "a list of values or a table {min, max" + (", steps}" if sample == "grid" else "}"))
