@@ -7,6 +7,7 @@ import os
 import re
 import tempfile
 from pathlib import Path
+from typing import Any
 
 from bevhil.config import Config, as_config, to_dict
 from bevhil.errors import ConfigError
@@ -52,12 +53,12 @@ def build_fmu(config: Config | str | os.PathLike | None, out: str | os.PathLike,
                           "'bevhil[fmi]'), but it is not") from None
     name = model_identifier(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(prefix="bevhil-fmu-") as tmp:
-        tmp = Path(tmp)
+    with tempfile.TemporaryDirectory(prefix="bevhil-fmu-") as tmp_name:
+        tmp = Path(tmp_name)
         script = tmp / f"{name}.py"
         script.write_text(_SCRIPT.format(name=name, source=cfg.source))
         res = tmp / CONFIG_RESOURCE
-        data = to_dict(cfg)
+        data: dict[str, Any] = to_dict(cfg)
         data["_terrain"] = terrain
         res.write_text(json.dumps(data, indent=1))
         FmuBuilder.build_FMU(script, dest=out, project_files=[res])

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from bevhil.config import Config
-from bevhil.errors import FmuError
+from bevhil.errors import ConfigError, FmuError
 from bevhil.fmi import variables as fv
 from bevhil.fmi.mapping import FmuMapping, load_fmu_mapping, resolve_near_config
 from bevhil.plant import indices as ix
@@ -39,6 +39,8 @@ def open_fmu_plant(cfg: Config, step_s: float, scenario: Scenario | None = None)
     """The FMU of ``cfg.plant.fmu`` (relative to the config's folder, then cwd) with its
     ``plant.fmu_mapping``. An FMU with a String parameter ``terrain`` (bevhil's own) and no
     mapped value for it gets ``scenario``'s name: its grade table."""
+    if cfg.plant.fmu is None:
+        raise ConfigError("plant.fmu: expected the path of an FMU, but got none")
     path = resolve_near_config(cfg.plant.fmu, cfg.source, "plant.fmu")
     mapping = load_fmu_mapping(cfg, path)
     extra = {}
@@ -110,7 +112,7 @@ class FmuPlant(Plant):
         vr_t = ctypes.POINTER(ctypes.c_uint)
         # (FMI function, value references, their pointer, values, their pointer, ...): the
         # arrays and ctypes pointers are made once; a step passes them as they are
-        self._getters = []
+        self._getters: list[tuple] = []
         for kind, fname, ct, dt in (("real", "fmi2GetReal", ctypes.c_double, np.float64),
                                     ("integer", "fmi2GetInteger", ctypes.c_int, np.int32)):
             rows = [(vr, off(fv.OUTPUT[name])) for name, (vr, k) in m.outputs.items()
@@ -122,18 +124,18 @@ class FmuPlant(Plant):
             self._getters.append((fname, vrs, vrs.ctypes.data_as(vr_t), len(rows), vals,
                                   vals.ctypes.data_as(ctypes.POINTER(ct)),
                                   np.array([r[1] for r in rows], dtype=np.intp)))
-        self._setters = []
+        self._setters: list[tuple] = []
         for kind, fname, ct, dt in (("real", "fmi2SetReal", ctypes.c_double, np.float64),
                                     ("integer", "fmi2SetInteger", ctypes.c_int, np.int32),
                                     ("boolean", "fmi2SetBoolean", ctypes.c_int, np.int32)):
-            rows = [(name, vr) for name, (vr, k) in m.inputs.items() if k == kind]
-            if not rows:
+            in_rows = [(name, vr) for name, (vr, k) in m.inputs.items() if k == kind]
+            if not in_rows:
                 continue
-            vrs = np.array([r[1] for r in rows], dtype=np.uint32)
-            vals = np.zeros(len(rows), dtype=dt)
-            self._setters.append((fname, vrs, vrs.ctypes.data_as(vr_t), len(rows), vals,
+            vrs = np.array([r[1] for r in in_rows], dtype=np.uint32)
+            vals = np.zeros(len(in_rows), dtype=dt)
+            self._setters.append((fname, vrs, vrs.ctypes.data_as(vr_t), len(in_rows), vals,
                                   vals.ctypes.data_as(ctypes.POINTER(ct)),
-                                  tuple(r[0] for r in rows)))
+                                  tuple(r[0] for r in in_rows)))
         self._engaged = False
 
     def start(self) -> None:
@@ -186,7 +188,8 @@ class FmuPlant(Plant):
             return 0.0 if math.isnan(g) else g
         if name == "terrain_clock":
             return 1.0 if self._engaged else 0.0
-        return u[fv.INPUT[name].index]
+        v: float = u[fv.INPUT[name].index]
+        return v
 
     def _read_outputs(self) -> None:
         buf = self.buf
@@ -270,7 +273,7 @@ def prepare_python_slave(unzipped: str | os.PathLike) -> None:
     ctypes.pythonapi.Py_IncRef(ctypes.py_object(module.__dict__))  # the one it will drop
 
 
-def _forget_python_slave(unzipped: str) -> None:
+def _forget_python_slave(unzipped: str | os.PathLike) -> None:
     """A pythonfmu FMU runs in this interpreter: drop its slave module and resources folder
     from ``sys.modules``/``sys.path`` so the next instance imports its own (a module left
     from a freed instance is unusable and fmi2Instantiate fails). No effect on other FMUs."""

@@ -20,6 +20,7 @@ from pythonfmu import Boolean, Fmi2Causality, Fmi2Initial, Fmi2Slave, Fmi2Variab
 from pythonfmu.default_experiment import DefaultExperiment
 
 from bevhil.config import config_from_dict
+from bevhil.errors import FmuError
 from bevhil.fmi import TERRAINS
 from bevhil.fmi import variables as fv
 from bevhil.fmi.export import CONFIG_RESOURCE
@@ -34,6 +35,14 @@ log = logging.getLogger(__name__)
 
 _KINDS = {"real": Real, "integer": Integer, "boolean": Boolean, "string": String}
 _FIXED = Fmi2Variability.fixed
+
+
+def _child(root: Element, tag: str) -> Element:
+    """The ``tag`` element of the model description (pythonfmu always writes it)."""
+    el = root.find(tag)
+    if el is None:
+        raise FmuError(f"modelDescription.xml: expected a {tag} element, but pythonfmu wrote none")
+    return el
 
 
 class PlantSlave(Fmi2Slave):
@@ -151,13 +160,13 @@ class PlantSlave(Fmi2Slave):
 
     # ---- model description: units and initial unknowns (pythonfmu writes neither) ----
     def to_xml(self, model_options=None) -> Element:
-        root = super().to_xml({} if model_options is None else model_options)
+        root: Element = super().to_xml({} if model_options is None else model_options)
         units = {p.name: p.unit for p in fv.parameters() if p.unit}
         units.update({s.name: s.unit for s in fv.OUTPUTS + fv.INPUTS
                       if s.unit != "1" and s.kind == "real"})
         used = []
-        for sv in root.find("ModelVariables"):
-            unit = units.get(sv.get("name"))
+        for sv in _child(root, "ModelVariables"):
+            unit = units.get(sv.get("name", ""))
             real = sv.find("Real")
             if unit and real is not None:
                 real.set("unit", unit)
@@ -166,10 +175,10 @@ class PlantSlave(Fmi2Slave):
         defs = Element("UnitDefinitions")
         for u in used:
             SubElement(defs, "Unit", name=u)
-        root.insert(list(root).index(root.find("CoSimulation")) + 1, defs)
-        structure = root.find("ModelStructure")
+        root.insert(list(root).index(_child(root, "CoSimulation")) + 1, defs)
+        structure = _child(root, "ModelStructure")
         init = SubElement(structure, "InitialUnknowns")
-        for i, sv in enumerate(root.find("ModelVariables")):
+        for i, sv in enumerate(_child(root, "ModelVariables")):
             if sv.get("causality") == "output":
                 SubElement(init, "Unknown", index=str(i + 1))
         return root
