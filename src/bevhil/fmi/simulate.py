@@ -23,7 +23,7 @@ from bevhil.sim.scenarios import KIND_PACK_CURRENT, Scenario
 from bevhil.sim.trace import NCOL, fill_trace_row
 
 
-def simulate_fmu(cfg: Config, sc: Scenario, h: float, rec_every: int, drv_every: int):
+def simulate_fmu(cfg: Config, sc: Scenario, h: float, rec_every: int, drv_every: int) -> Trace:
     """Run ``sc`` on the FMU of ``cfg.plant.fmu``; returns a :class:`bevhil.sim.offline.Trace`.
 
     The FMU owns its parameters and terrain: an FMU with a String parameter ``terrain``
@@ -41,7 +41,8 @@ def simulate_fmu(cfg: Config, sc: Scenario, h: float, rec_every: int, drv_every:
         plant.close()
 
 
-def _run(plant: FmuPlant, cfg: Config, sc: Scenario, h, rec_every, drv_every, Trace):
+def _run(plant: FmuPlant, cfg: Config, sc: Scenario, h: float, rec_every: int, drv_every: int,
+         Trace: type[Trace]) -> Trace:
     nsteps = int(round(sc.duration_s / h))
     g = driver_gains(cfg)
     g[5] = drv_every * h

@@ -13,6 +13,7 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -43,10 +44,11 @@ class Trace:
     fmu_steps: int = 0
 
     def __getitem__(self, name: str) -> np.ndarray:
-        return self.data[:, COL[name]]
+        col: np.ndarray = self.data[:, COL[name]]
+        return col
 
     def __len__(self) -> int:
-        return self.data.shape[0]
+        return int(self.data.shape[0])
 
     @property
     def duration_s(self) -> float:
@@ -114,7 +116,7 @@ def prepare(config: Config | str | os.PathLike | None, scenario: str | Scenario,
     cfg = as_config(config)
     gi = grade_index or cfg.terrain.grade_index
     sc = get_scenario(scenario, gi) if isinstance(scenario, str) else scenario
-    over = {}
+    over: dict[str, dict[str, Any]] = {}
     if sc.single_cell:
         over["battery"] = {"cells_series": 1, "cells_parallel": 1}
     if sc.force_limits:
@@ -173,7 +175,7 @@ def step_plan(cfg: Config, sc: Scenario, step_s: float | None = None,
         raise ConfigError(f"{label}: expected a step <= {shown('step_s', MAX_STEP_S)}, but got "
                           f"{shown('step_s', h)}{where}")
     def whole_steps(key: str, given: float | None, default: float, default_where: str,
-                    what: str) -> int | None:
+                    what: str) -> int:
         period = float(given) if given is not None else default
         n = _whole(period / h)
         if n is not None or (key == "driver_period_s" and sc.kind == KIND_PACK_CURRENT):
