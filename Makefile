@@ -22,7 +22,7 @@ demo: $(STAMP)
 sysdeps:
 	@bash scripts/install-sysdeps
 
-# Lint (ruff, pyproject.toml), host tests, then the vcan group in one guest (scripts/vcan-run, docs/vcan.md), then the
+# Lint (ruff) and type-check (mypy, src/bevhil), both configured in pyproject.toml, host tests, then the vcan group in one guest (scripts/vcan-run, docs/vcan.md), then the
 # systemd group: one boot of a guest with systemd as PID 1 (tests/systemd, docs/deployment.md).
 # pytest exits 5 when it collects nothing: only for the vcan group is that a pass.
 # Where vcan cannot be brought up at all (vcan-run exits 125 and says why), the vcan group
@@ -31,6 +31,7 @@ sysdeps:
 # guest root (debootstrap, cached) is built in the background while the vcan group runs.
 test: $(STAMP) sysdeps
 	$(PY) -m ruff check src tests bench examples
+	$(PY) -m mypy
 	$(PY) -m pytest -m "not vcan and not systemd"
 	@$(PY) -m bevhil.vcan.sdroot . > .systemd-root-prebuild.log 2>&1 & pre=$$!; \
 	rc=0; scripts/vcan-run -- $(PY) -m pytest -m vcan || rc=$$?; \
