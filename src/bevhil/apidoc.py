@@ -10,6 +10,7 @@ from __future__ import annotations
 import importlib
 import inspect
 import re
+from typing import Any
 
 #: the packages users import from, in the order of the data path (docs/api.md's sections)
 PACKAGES = ("bevhil", "bevhil.config", "bevhil.sim", "bevhil.rt", "bevhil.canio",
@@ -26,7 +27,7 @@ def _first_paragraph(doc: str | None) -> str:
     return _ROLE.sub(r"`\1`", " ".join(line.strip() for line in para.splitlines()))
 
 
-def _signature(obj) -> str:
+def _signature(obj: Any) -> str:
     try:
         sig = str(inspect.signature(obj))
     except (TypeError, ValueError):

@@ -14,6 +14,7 @@ import select
 import socket
 import struct
 import time
+from typing import Any
 
 import can
 
@@ -35,7 +36,7 @@ class SeqpacketBus(can.BusABC):
     another size than 16 or 72 bytes is an error naming both.
     """
 
-    def __init__(self, sock: socket.socket, channel: str = "seqpacket", **kwargs):
+    def __init__(self, sock: socket.socket, channel: str = "seqpacket", **kwargs: Any):
         self._sock = sock
         self.channel_info = f"AF_UNIX SOCK_SEQPACKET {channel}"
         self._closed = False
@@ -60,7 +61,7 @@ class SeqpacketBus(can.BusABC):
             raise can.CanOperationError(f"{self.channel_info}: send failed: {exc}",
                                         exc.errno) from exc
 
-    def _recv_internal(self, timeout: float | None):
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         try:
             r, _, _ = select.select([self._sock], [], [], timeout)
             if not r:

@@ -27,7 +27,7 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argp
     return p
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     from bevhil.cli import naming_config
     from bevhil.config import load_config
     from bevhil.node.mapping import mapping_for

@@ -81,7 +81,7 @@ def script(shell: str) -> str:
     return shtab.complete(parser, shell=shell, preamble=_preamble().get(shell, ""))
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     import sys
 
     sys.stdout.write(script(args.shell))

@@ -32,7 +32,7 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argp
     return p
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     from bevhil.config.shipped import CONFIG_NAMES, SPEC_NAMES, describe, shipped_path
     from bevhil.errors import ConfigError
 

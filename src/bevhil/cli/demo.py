@@ -66,7 +66,7 @@ def check_socketcan(channel: str) -> None:
                           f"ip link set up {channel}) or {advice}")
 
 
-def check_args(args) -> str | None:
+def check_args(args: argparse.Namespace) -> str | None:
     """Argument checks before anything starts; returns the channel to use."""
     import os
 
@@ -96,7 +96,7 @@ def check_args(args) -> str | None:
     return channel
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     from bevhil.cli import state_name
     from bevhil.demorun import run_demo
 

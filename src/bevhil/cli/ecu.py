@@ -51,7 +51,7 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argp
     return p
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     from bevhil.canio.bus import open_bus, resolve_bus_settings
     from bevhil.config import Config, load_config
     from bevhil.ecu.node import EcuError, EcuNode

@@ -35,7 +35,7 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argp
     return p
 
 
-def _value(text: str):
+def _value(text: str) -> int | float | str:
     """A KEY=VALUE value: a number when it reads as one (0x.. too), else the text."""
     try:
         return int(text, 0)
@@ -59,7 +59,7 @@ def _spec(kind: str, pairs: list[str]) -> dict:
     return spec
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     from bevhil.errors import ConfigError
     from bevhil.faults.server import request
     from bevhil.faults.spec import KINDS

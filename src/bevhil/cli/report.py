@@ -37,7 +37,7 @@ def loss_lines(rec: dict) -> list[str]:
     return out
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     import json
     import sys
 

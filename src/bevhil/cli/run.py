@@ -184,7 +184,7 @@ def _run_folder(args) -> tuple[Path, bool]:
     return new_run_dir(args.record_in or "runs", what="--record-in"), True
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     from bevhil.canio.bus import open_bus, resolve_bus_settings
     from bevhil.config import Config, load_config
     from bevhil.rt.loop import HilLoop

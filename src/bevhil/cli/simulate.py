@@ -57,7 +57,7 @@ FLAG_NAMES = {"step_s": ("--step-ms", 1e3, "ms"), "record_every_s": ("--record-m
               "driver_period_s": ("--driver-ms", 1e3, "ms")}
 
 
-def _warm_up(args, name: str) -> float | None:
+def _warm_up(args: argparse.Namespace, name: str) -> float | None:
     """Run a few steps first, so the real-time factor leaves out numba's compile (or cache
     load) of the kernel; returns the seconds that took, None if it was loaded already."""
     import dataclasses
@@ -81,7 +81,7 @@ def _ms(v: float | None) -> float | None:
     return None if v is None else v / 1e3
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     from bevhil.cli import check_output_path, check_positive
     from bevhil.errors import ConfigError
     from bevhil.sim.offline import prepare, simulate, step_plan

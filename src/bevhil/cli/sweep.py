@@ -31,7 +31,7 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argp
     return p
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     from bevhil.errors import ConfigError
     from bevhil.sweep.runner import Progress, run_local
     from bevhil.sweep.spec import load_spec

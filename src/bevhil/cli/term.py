@@ -8,10 +8,11 @@ bevhil writes no colour. The only control sequence it writes is erase-to-end-of-
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
 from typing import TextIO
 
 
-def plain_terminal(environ=os.environ) -> bool:
+def plain_terminal(environ: Mapping[str, str] = os.environ) -> bool:
     """No escape sequences: NO_COLOR set to anything non-empty, or TERM=dumb."""
     return bool(environ.get("NO_COLOR")) or environ.get("TERM") == "dumb"
 

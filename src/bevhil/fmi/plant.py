@@ -18,6 +18,7 @@ import os
 import shutil
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -163,7 +164,7 @@ class FmuPlant(Plant):
         self._read_outputs()
 
     # ---- the step ----
-    def _call_checked(self, name: str, *args) -> None:
+    def _call_checked(self, name: str, *args: Any) -> None:
         st = self._fn[name](*args)
         if st > _OK_STATUS:
             raise FmuError(f"{self.path}: {name}: expected status OK, but got "
@@ -180,7 +181,7 @@ class FmuPlant(Plant):
             if st > _OK_STATUS:
                 raise FmuError(f"{self.path}: {fname}: expected status OK, but got {st}")
 
-    def _input_value(self, name: str, u) -> float:
+    def _input_value(self, name: str, u: np.ndarray) -> float:
         if name == "grade_override":
             return 0.0 if math.isnan(u[ix.U_GRADE]) else 1.0
         if name == "grade_override_rad":

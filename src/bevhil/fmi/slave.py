@@ -159,7 +159,7 @@ class PlantSlave(Fmi2Slave):
         return True
 
     # ---- model description: units and initial unknowns (pythonfmu writes neither) ----
-    def to_xml(self, model_options=None) -> Element:
+    def to_xml(self, model_options: dict | None = None) -> Element:
         root: Element = super().to_xml({} if model_options is None else model_options)
         units = {p.name: p.unit for p in fv.parameters() if p.unit}
         units.update({s.name: s.unit for s in fv.OUTPUTS + fv.INPUTS

@@ -31,6 +31,7 @@ functions at the stage's own SOC instead (used by the solve_ivp reference and te
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 from numba import types
 from numba.extending import overload
@@ -47,6 +48,9 @@ from bevhil.plant.indices import *  # noqa: F401,F403  (named indices are the AP
 from bevhil.plant.motor import terminal_voltage
 from bevhil.plant.tables import interp_n, segment_n
 from bevhil.plant.vehicle import equivalent_inertia, road_forces
+
+if TYPE_CHECKING:  # annotations only
+    import numpy as np
 
 # ---- the per-step control sample c ----
 C_S0 = 0  # SOC the Taylor series is taken about
@@ -103,7 +107,7 @@ def _grade_len(gx, c):
     return lambda gx, c: int(c[C_G_N])
 
 
-def forget_terrain(c) -> None:
+def forget_terrain(c: np.ndarray) -> None:
     """Drop the terrain segment cached in ``c``: call after changing a table in place."""
     c[C_G_LO] = 0.0
     c[C_G_HI] = 0.0

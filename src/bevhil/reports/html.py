@@ -8,7 +8,7 @@ import json
 from pathlib import Path
 
 
-def _fmt(v) -> str:
+def _fmt(v: object) -> str:
     if v is None:
         return "–"
     if isinstance(v, float):

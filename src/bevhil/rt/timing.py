@@ -34,7 +34,7 @@ from __future__ import annotations
 import json
 import os
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 
 import numpy as np
 
@@ -117,7 +117,7 @@ class RowBuffer:
         self.pool.append(arr)
 
 
-def timing_header(period_s: float, columns=TIMING_COLUMNS) -> bytes:
+def timing_header(period_s: float, columns: Iterable[str] = TIMING_COLUMNS) -> bytes:
     """The 256-byte header of ``timing.bin``."""
     head = json.dumps({"format": FORMAT, "version": VERSION, "dtype": "<f8",
                        "columns": list(columns), "period_s": period_s,

@@ -65,6 +65,6 @@ def write_atomic(path: str | os.PathLike, data: bytes | str, *, fsync: bool = Tr
     return path
 
 
-def write_json_atomic(path: str | os.PathLike, obj, *, fsync: bool = True) -> Path:
+def write_json_atomic(path: str | os.PathLike, obj: object, *, fsync: bool = True) -> Path:
     return write_atomic(path, json.dumps(obj, indent=2, sort_keys=True, default=str) + "\n",
                         fsync=fsync)

@@ -23,6 +23,7 @@ import struct
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:  # annotations only: the record format itself needs no numpy
+    import can
     import numpy as np
 
 HEAD = struct.Struct("<BI")
@@ -51,7 +52,7 @@ F_ESI = 32
 F_RX = 64
 
 
-def pack_frame(msg, channel_index: int) -> bytes:
+def pack_frame(msg: can.Message, channel_index: int) -> bytes:
     """One ``FRAME`` record for a :class:`can.Message`."""
     flags = ((F_EXTENDED if msg.is_extended_id else 0) | (F_REMOTE if msg.is_remote_frame else 0)
              | (F_ERROR if msg.is_error_frame else 0) | (F_FD if msg.is_fd else 0)

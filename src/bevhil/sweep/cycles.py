@@ -68,7 +68,7 @@ class Cycle:
         return float(np.sum(0.5 * (self.v[1:] + self.v[:-1]) * np.diff(self.t)))
 
 
-def _flat(duration: float):
+def _flat(duration: float) -> tuple[np.ndarray, np.ndarray]:
     return np.array([0.0, duration]), np.zeros(2)
 
 

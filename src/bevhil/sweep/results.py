@@ -54,7 +54,7 @@ class Results:
         return path
 
 
-def _fmt(v) -> str:
+def _fmt(v: float) -> str:
     if isinstance(v, (bool, np.bool_)):
         return "true" if v else "false"
     if isinstance(v, (int, np.integer)):

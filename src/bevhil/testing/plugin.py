@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import pytest
 
 from bevhil.testing.harness import PlantHarness
@@ -21,7 +23,7 @@ def pytest_configure(config):
                    "rate_hz=None): settings of the bevhil_plant fixture")
 
 
-def _settings(request) -> dict:
+def _settings(request: pytest.FixtureRequest) -> dict:
     opt = request.config.getoption
     kw = {"config": opt("--bevhil-config"), "interface": opt("--bevhil-interface"),
           "channel": opt("--bevhil-channel")}
@@ -35,7 +37,7 @@ def _settings(request) -> dict:
 def bevhil_harness_factory(request, tmp_path):
     made: list[PlantHarness] = []
 
-    def make(**kw) -> PlantHarness:
+    def make(**kw: Any) -> PlantHarness:
         settings = _settings(request)
         settings.update(kw)
         settings.setdefault("record_dir", tmp_path / f"run{len(made)}")
