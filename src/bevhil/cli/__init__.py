@@ -17,7 +17,12 @@ import os
 import re
 import signal
 import sys
+from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # annotations only: the CLI imports its work on use
+    from bevhil.config import Config
 
 # Subcommand name -> module under bevhil.cli. Imported only when used. In the order of the
 # help page: the first command, the plant offline and live, its checks, the reports, tools.
@@ -107,7 +112,7 @@ def state_name(name: str) -> str:
 
 
 @contextlib.contextmanager
-def naming_config(cfg, key: str | None = None):
+def naming_config(cfg: Config, key: str | None = None) -> Iterator[None]:
     """Re-raise a DBC or config error met while using ``cfg`` (its DBC, its mapping) with
     the config file named at the end: ``<the error> (bus.dbc of <config>)``, or ``(in
     <config>)`` when the error names its key already. At the end, so the line still starts

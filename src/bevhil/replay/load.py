@@ -9,6 +9,7 @@ and ``frames.bin`` must agree cycle by cycle (same ``k``, as many frames as ``rx
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -76,7 +77,7 @@ def _need(run: Path, name: str) -> Path:
     return p
 
 
-def load_record(run_dir) -> ReplayRecord:
+def load_record(run_dir: str | os.PathLike) -> ReplayRecord:
     """Read and check the replay record of *run_dir* (a ``latest`` link is followed)."""
     run = Path(run_dir)
     if not run.is_dir():

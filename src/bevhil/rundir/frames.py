@@ -103,7 +103,7 @@ class SpoolContent:
     consumed: int
 
 
-def parse_records(buf, channels: dict[int, str] | None = None) -> SpoolContent:
+def parse_records(buf: bytes | bytearray | memoryview, channels: dict[int, str] | None = None) -> SpoolContent:
     """Parse whole records of ``buf`` (bytes-like): FRAME, CHANNEL, trace ROWS, CLOCK."""
     mv = memoryview(buf)
     size = len(mv)

@@ -7,9 +7,14 @@ on set-point steps).
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from bevhil._jit import njit
+
+if TYPE_CHECKING:  # annotations only
+    from bevhil.config import Config
 
 # gains array g
 D_KP = 0  # N*m per m/s
@@ -27,7 +32,7 @@ S_HAVE_PREV = 2
 NS = 3
 
 
-def driver_gains(cfg) -> np.ndarray:
+def driver_gains(cfg: Config) -> np.ndarray:
     d = cfg.driver
     g = np.zeros(ND)
     g[D_KP] = d.kp_nm_per_m_s

@@ -10,7 +10,7 @@ from __future__ import annotations
 import sys
 import time
 from collections.abc import Callable, Iterable
-from typing import Any
+from typing import Any, TextIO
 
 import numpy as np
 
@@ -48,7 +48,7 @@ class Progress:
     """Progress on ``stream``: a bar redrawn in place on a TTY, else a plain line at most
     every ``every_s`` seconds (and at the end)."""
 
-    def __init__(self, total: int, stream=None, tty: bool | None = None, every_s: float = 5.0,
+    def __init__(self, total: int, stream: TextIO | None = None, tty: bool | None = None, every_s: float = 5.0,
                  clock: Callable[[], float] = time.monotonic, label: str = "sweep"):
         self.total = total
         self.stream = stream if stream is not None else sys.stderr

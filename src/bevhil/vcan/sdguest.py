@@ -28,7 +28,7 @@ import shutil
 import subprocess
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from bevhil.errors import BevhilError
@@ -139,7 +139,7 @@ def uml_command(kernel: str, merged: Path, base: Path, mem: str, console_fd: int
 def boot(root: Path, command: Sequence[str], *, mounts: Sequence[Path] = (),
          tmpfs: Sequence[str] = (),
          kernel: str | None = None, mem: str = "2G", timeout: float = 600.0,
-         base: Path | None = None, prepare=None) -> GuestResult:
+         base: Path | None = None, prepare: Callable[[Path], object] | None = None) -> GuestResult:
     """Boot *root* under an overlay, run *command* as the job, wait for the power-off.
 
     *prepare*, if given, is called with the job folder (on the host) before the boot, to
