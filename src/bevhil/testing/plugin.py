@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -34,7 +36,8 @@ def _settings(request: pytest.FixtureRequest) -> dict:
 
 
 @pytest.fixture
-def bevhil_harness_factory(request, tmp_path):
+def bevhil_harness_factory(request: pytest.FixtureRequest,
+                           tmp_path: Path) -> Iterator[Callable[..., PlantHarness]]:
     made: list[PlantHarness] = []
 
     def make(**kw: Any) -> PlantHarness:
@@ -46,7 +49,7 @@ def bevhil_harness_factory(request, tmp_path):
         return h
 
     yield make
-    errors = []
+    errors: list[Exception] = []
     for h in made:
         try:
             h.stop()
@@ -57,7 +60,7 @@ def bevhil_harness_factory(request, tmp_path):
 
 
 @pytest.fixture
-def bevhil_plant(bevhil_harness_factory):
+def bevhil_plant(bevhil_harness_factory: Callable[..., PlantHarness]) -> PlantHarness:
     """A started plant on a bus; stopped (and its run directory flushed) after the test."""
     h = bevhil_harness_factory()
     h.start()
