@@ -11,9 +11,13 @@ marked ``# guess``: review them, and the checksum scheme, before a bench run.
 from __future__ import annotations
 
 import re
+from typing import TYPE_CHECKING
 
 from bevhil.errors import ConfigError
 from bevhil.node import quantities as q
+
+if TYPE_CHECKING:  # annotations only
+    from cantools.database.can import Database, Message, Signal
 
 __all__ = ["starter_mapping"]
 
@@ -54,17 +58,17 @@ def _key(s: str) -> str:
     return s if re.fullmatch(r"[A-Za-z0-9_-]+", s) else _toml_str(s)
 
 
-def _unit_fits(family: str, unit: str) -> bool:
+def _unit_fits(family: str, unit: str | None) -> bool:
     return family.startswith("enum:") or family in ("flag", "count") or q.conversion(family, unit or "") is not None
 
 
-def _range(sig) -> str:
+def _range(sig: Signal) -> str:
     lo = sig.minimum if sig.minimum is not None else "-"
     hi = sig.maximum if sig.maximum is not None else "-"
     return f"[{lo}|{hi}] {sig.unit or ''}".rstrip()
 
 
-def _const(sig) -> str:
+def _const(sig: Signal) -> str:
     lo = sig.minimum if sig.minimum is not None else None
     hi = sig.maximum if sig.maximum is not None else None
     v = 0.0
@@ -73,7 +77,7 @@ def _const(sig) -> str:
     return f"{v:g}"
 
 
-def _e2e_lines(prefix: str, msg, used: set[str]) -> list[str]:
+def _e2e_lines(prefix: str, msg: Message, used: set[str]) -> list[str]:
     out = []
     ctr = next((s for s in msg.signals if _COUNTER.search(s.name) and not s.is_signed and s.length <= 16), None)
     chk = next((s for s in msg.signals if _CHECKSUM.search(s.name) and s.length in (4, 8, 16, 32)), None)
@@ -93,7 +97,7 @@ def _e2e_lines(prefix: str, msg, used: set[str]) -> list[str]:
     return out
 
 
-def starter_mapping(db, dbc_path: str, command: str | None = None, control: str | None = None,
+def starter_mapping(db: Database, dbc_path: str, command: str | None = None, control: str | None = None,
                     tx: list[str] | None = None) -> str:
     """TOML text of a mapping for *db* (loaded from *dbc_path*, written as given)."""
     messages = {m.name: m for m in db.messages}

@@ -20,8 +20,12 @@ from __future__ import annotations
 import importlib.util
 from collections.abc import Iterable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from bevhil.errors import ConfigError
+
+if TYPE_CHECKING:  # annotations only
+    from bevhil.config import Config
 
 __all__ = ["META_FILE", "TRACE_FILE", "TIMING_FILE", "EVENTS_FILE", "LATEST", "PART_SUFFIX",
            "CAN_FORMATS", "RESERVED", "RunDirError", "check_can_log", "can_log_names",
@@ -54,7 +58,7 @@ def _suffixes() -> str:
     return ", ".join(s[:-1]) + " or " + s[-1]
 
 
-def check_can_log(name, what: str = "recording.can_log") -> str:
+def check_can_log(name: object, what: str = "recording.can_log") -> str:
     """``name`` if it is a usable CAN log file name, else a one-line ConfigError."""
     if not isinstance(name, str):
         raise ConfigError(f"{what}: expected a file name, but got {name!r}")
@@ -78,7 +82,7 @@ def check_can_log(name, what: str = "recording.can_log") -> str:
     return name
 
 
-def can_log_names(value, what: str = "recording.can_log") -> tuple[str, ...]:
+def can_log_names(value: str | Iterable[object], what: str = "recording.can_log") -> tuple[str, ...]:
     """One or several CAN log names (a str or an iterable of str), checked, in order,
     without repeats."""
     names = [value] if isinstance(value, str) else list(value)
@@ -86,9 +90,9 @@ def can_log_names(value, what: str = "recording.can_log") -> tuple[str, ...]:
         raise ConfigError(f"{what}: expected at least one CAN log file name, but got none")
     out: list[str] = []
     for n in names:
-        check_can_log(n, what)
-        if n not in out:
-            out.append(n)
+        name = check_can_log(n, what)  # n itself, checked
+        if name not in out:
+            out.append(name)
     return tuple(out)
 
 
@@ -104,7 +108,7 @@ def with_format(name: str, fmt: str | None) -> str:
     return str(Path(name).with_suffix(suffix.lower()))
 
 
-def check_recording(cfg, can_logs: Iterable[str] | str | None = None) -> tuple[str, ...]:
+def check_recording(cfg: Config, can_logs: Iterable[str] | str | None = None) -> tuple[str, ...]:
     """The CAN log names of a run of ``cfg`` (``can_logs`` from the command line, else
     ``recording.can_log`` and, if the schema has it, ``recording.format``), checked; errors
     name the config file and key."""
