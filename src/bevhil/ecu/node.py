@@ -49,8 +49,10 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import os
 import threading
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import can
 import numpy as np
@@ -64,9 +66,12 @@ from bevhil.node import quantities as q
 from bevhil.node.codec import TableCodec
 from bevhil.node.mapping import DEFAULT_BUS, Mapping, mapping_for
 from bevhil.node.tables import B_LEN, FL_BRS, M_CTRB, M_E2E, M_FLAGS
-from bevhil.rt.clock import MonotonicClock
+from bevhil.rt.clock import Clock, MonotonicClock
 from bevhil.sim.driver import D_KAW, D_PERIOD, NS, S_INT, driver_gains, driver_update
 from bevhil.sim.scenarios import KIND_SPEED, Scenario, get_scenario
+
+if TYPE_CHECKING:  # annotations only
+    from bevhil.canio.codec import Codec
 
 __all__ = ["EcuError", "EcuNode", "EcuSummary", "derate_factor", "FAULT_FLAGS", "STATE_NAMES"]
 
@@ -314,8 +319,9 @@ class EcuNode:
     :class:`EcuError`).
     """
 
-    def __init__(self, cfg: Config, scenario: Scenario | str, bus, *, clock=None,
-                 mapping: Mapping | None = None, codec=None, record_dir=None,
+    def __init__(self, cfg: Config, scenario: Scenario | str, bus: can.BusABC | None, *,
+                 clock: Clock | None = None, mapping: Mapping | None = None,
+                 codec: object = None, record_dir: str | os.PathLike | None = None,
                  start_timeout_s: float = 5.0, engage_timeout_s: float = 1.0,
                  lost_timeout_s: float = 1.0, period_s: float | None = None,
                  disable_frames: int = 5):
@@ -397,7 +403,7 @@ class EcuNode:
         codec.check(self.cmd_id, data, extended=plan.extended, fd=plan.fd)
 
     @staticmethod
-    def status_ids(source) -> tuple[int, ...]:
+    def status_ids(source: Mapping | TableCodec | Codec) -> tuple[int, ...]:
         """Frame ids the node reads: the tx messages on the main bus of a :class:`Mapping`
         or :class:`TableCodec` (bevhil's five status ids for a ``bevhil.canio`` Codec)."""
         if isinstance(source, TableCodec):
@@ -407,7 +413,7 @@ class EcuNode:
         return tuple(source.decoder(n).frame_id for n in _STATUS_MESSAGES)
 
     @staticmethod
-    def rx_filters(source) -> list[dict]:
+    def rx_filters(source: Mapping | TableCodec) -> list[dict]:
         """python-can ``can_filters`` (exact id, 11 or 29 bits) for what the node reads."""
         if isinstance(source, TableCodec):
             source = source.tables.mapping
@@ -415,7 +421,7 @@ class EcuNode:
                  "extended": m.extended} for m in source.tx if m.bus == DEFAULT_BUS]
 
     @staticmethod
-    def bus_fd(source) -> bool:
+    def bus_fd(source: Mapping | TableCodec) -> bool:
         """Whether the main bus must be opened for CAN FD (a mapped FD message on it, or
         ``[buses.main] fd = true``)."""
         if isinstance(source, TableCodec):
@@ -426,7 +432,7 @@ class EcuNode:
         return any(m.fd for m in source.messages if m.bus == DEFAULT_BUS)
 
     # ---- frames ----------------------------------------------------------------------
-    def _on_frame(self, msg) -> None:
+    def _on_frame(self, msg: can.Message) -> None:
         s = self.summary
         s.frames_received += 1
         if msg.is_error_frame or msg.is_remote_frame:
@@ -527,6 +533,7 @@ class EcuNode:
 
     def _wait_until(self, due: float) -> None:
         """Receive and handle frames until ``due`` (absolute clock time)."""
+        assert self.bus is not None  # given, or set before run() (bevhil ecu)
         clock, recv, on_frame = self.clock, self.bus.recv, self._on_frame
         while True:
             left = due - clock.now()
@@ -539,6 +546,7 @@ class EcuNode:
                 on_frame(msg)
 
     def _drain(self) -> None:
+        assert self.bus is not None  # given, or set before run() (bevhil ecu)
         recv = self.bus.recv
         while (msg := recv(0.0)) is not None:
             self._on_frame(msg)
@@ -553,6 +561,7 @@ class EcuNode:
         data = self.codec.encode(p.command, cmd, counter=counter)
         msg = can.Message(arbitration_id=self.cmd_id, data=data, is_extended_id=p.extended,
                           is_fd=p.fd, bitrate_switch=self.brs, dlc=len(data))
+        assert self.bus is not None  # given, or set before run() (bevhil ecu)
         try:
             self.bus.send(msg, 0.005)
         except Exception as exc:  # can.CanError and backend errors: count, keep the cycle
@@ -591,7 +600,7 @@ class EcuNode:
         log.info("%s", message)  # the caller reports it (the CLI as its one error line)
         return message
 
-    def _wait_for_plant(self, stop_event) -> str | None:
+    def _wait_for_plant(self, stop_event: threading.Event | None) -> str | None:
         clock = self.clock
         v = self.view
         p = self.plan
@@ -616,7 +625,7 @@ class EcuNode:
                                   f"{self.start_timeout_s:g} s, but got {got}")
             self._wait_until(min(deadline, now + 0.05))
 
-    def _run_cycles(self, stop_event, rec) -> str | None:
+    def _run_cycles(self, stop_event: threading.Event | None, rec: EcuRunLog | None) -> str | None:
         clock = self.clock
         v = self.view
         s = self.summary
@@ -727,7 +736,7 @@ class EcuNode:
         s.final_soc_pct = v.soc
         return None
 
-    def _fill_view(self, row, late: float) -> None:
+    def _fill_view(self, row: np.ndarray, late: float) -> None:
         v, C = self.view, ECU_COL
         row[C["pack_voltage_v"]] = v.pack_v
         row[C["pack_current_a"]] = v.pack_i
@@ -741,7 +750,7 @@ class EcuNode:
         row[C["echo_latency_cycles"]] = self._last_lat
         row[C["late_s"]] = late
 
-    def _disable(self, rec) -> None:
+    def _disable(self, rec: EcuRunLog | None) -> None:
         """``disable_frames`` commands with enable 0 and zero torque, on the same grid."""
         clock = self.clock
         due = clock.now()
@@ -766,7 +775,7 @@ class EcuNode:
         if not math.isfinite(self.summary.final_soc_pct):
             self.summary.final_soc_pct = self.view.soc
 
-    def _finish(self, rec) -> None:
+    def _finish(self, rec: EcuRunLog | None) -> None:
         s = self.summary
         if s.echoes:
             s.echo_latency_mean_cycles = self._echo_lat_sum / s.echoes

@@ -92,7 +92,7 @@ class TableCodec:
                               data)
             return data[: t.msg[m, M_LEN]].tobytes()
 
-    def check(self, frame_id: int, data: bytes, *, extended: bool = False, fd: bool = False,
+    def check(self, frame_id: int, data: bytes | bytearray, *, extended: bool = False, fd: bool = False,
               rtr: bool = False) -> tuple[str, str, dict[str, float]]:
         """(message name, reason name, decoded SI values) of a received frame, as the node
         checks it (counter not checked: no reference). Unknown frames give ("", "WRONG_ID", {})."""

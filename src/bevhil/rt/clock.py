@@ -10,8 +10,19 @@ wall clock in production and deterministically under :class:`ManualClock` in tes
 from __future__ import annotations
 
 import time
+from typing import Protocol
 
-__all__ = ["MonotonicClock", "ManualClock"]
+__all__ = ["Clock", "MonotonicClock", "ManualClock"]
+
+
+class Clock(Protocol):
+    """What the scheduler and the ECU use of a clock (seconds, monotonic)."""
+
+    def now(self) -> float: ...
+
+    def sleep_until(self, t: float) -> None: ...
+
+    def spin_until(self, t: float) -> float: ...
 
 
 class MonotonicClock:

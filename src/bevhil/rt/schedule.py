@@ -28,6 +28,7 @@ from __future__ import annotations
 import math
 
 from bevhil.errors import DeadlineError
+from bevhil.rt.clock import Clock
 
 __all__ = ["Scheduler", "POLICIES"]
 
@@ -55,7 +56,7 @@ class Scheduler:
     def next_index(self, k: int) -> None:
         self._next = int(k)
 
-    def __init__(self, clock, period_s: float, spin_s: float = 0.0, policy: str = "skip"):
+    def __init__(self, clock: Clock, period_s: float, spin_s: float = 0.0, policy: str = "skip"):
         if not (period_s > 0 and math.isfinite(period_s)):
             raise DeadlineError(f"loop period: expected a positive number of seconds, "
                                 f"but got {period_s}")
