@@ -36,6 +36,8 @@ from bevhil.cli.options import (
 from bevhil.rt.sdnotify import Notifier
 
 if TYPE_CHECKING:  # annotations only: the plant modules are imported on use
+    from bevhil.config import Config
+    from bevhil.rt.loop import HilLoop
     from bevhil.sim.plant import Plant
 
 
@@ -107,7 +109,7 @@ def _status_line(snap: dict) -> str:
             f"late max {snap['late_max_s'] * 1e6:7.1f} us  overruns {snap['overruns']}")
 
 
-def _check_args(args) -> None:
+def _check_args(args: argparse.Namespace) -> None:
     """--duration, --rate-hz and the record flags, before anything starts."""
     import math
 
@@ -135,7 +137,7 @@ def _check_args(args) -> None:
                           f"--record-in and --no-record, but got {len(given)}")
 
 
-def _spin_set_by_user(cfg) -> bool:
+def _spin_set_by_user(cfg: Config) -> bool:
     """Whether the config file sets ``loop.spin_s`` itself (not the schema's default)."""
     from bevhil.config.load import read_toml
 
@@ -145,7 +147,7 @@ def _spin_set_by_user(cfg) -> bool:
     return "spin_s" in (read_toml(src).get("loop") or {})
 
 
-def _fit_spin_to_rate(cfg, rate_hz: float | None):
+def _fit_spin_to_rate(cfg: Config, rate_hz: float | None) -> Config:
     """``--rate-hz`` and the busy-wait before each deadline (``loop.spin_s``, which must be
     shorter than the period). The default spin was chosen for 1 kHz: for another rate it
     becomes at most half the period, with an INFO line. A value the user set is kept;
@@ -175,7 +177,7 @@ def _fit_spin_to_rate(cfg, rate_hz: float | None):
     return with_overrides(cfg, loop={"spin_s": 0.5 * period})
 
 
-def _run_folder(args) -> tuple[Path, bool]:
+def _run_folder(args: argparse.Namespace) -> tuple[Path, bool]:
     """(the run folder, whether ``latest`` points at it): made or checked now."""
     from bevhil.rundir import claim_run_dir, new_run_dir
 
@@ -351,7 +353,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def loop_external(plant) -> bool:
+def loop_external(plant: object) -> bool:
     """True for a plant the loop steps from Python (an FMU plant, bevhil.node.phases)."""
     return bool(getattr(plant, "external", False))
 
@@ -364,7 +366,7 @@ def _say(line: str) -> None:
         pass
 
 
-def _display(loop, stop_evt: threading.Event) -> None:
+def _display(loop: HilLoop, stop_evt: threading.Event) -> None:
     from bevhil.cli.term import StatusLine
 
     line = StatusLine(sys.stdout)

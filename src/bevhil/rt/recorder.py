@@ -37,7 +37,9 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterable
 from pathlib import Path
+from typing import Any
 
 import can
 import numpy as np
@@ -95,7 +97,7 @@ class _ByteQueue:
             self.head, self.tail = 0, live
         return True
 
-    def put(self, data, reserve: int = _RESERVE) -> bool:
+    def put(self, data: bytes | bytearray | memoryview, reserve: int = _RESERVE) -> bool:
         n = len(data)
         if not self._room(n, self.cap - reserve):
             return False
@@ -105,7 +107,7 @@ class _ByteQueue:
             self.peak = self.tail - self.head
         return True
 
-    def put2(self, a, b) -> bool:
+    def put2(self, a: bytes | bytearray | memoryview, b: bytes | bytearray | memoryview) -> bool:
         """Both or neither."""
         na, nb = len(a), len(b)
         if not self._room(na + nb, self.cap - _RESERVE):
@@ -168,7 +170,7 @@ class Recorder:
     ``link_latest``: point ``<parent>/latest`` at this run once it records.
     """
 
-    def __init__(self, run_dir: str | os.PathLike, *, can_log="can.blf",
+    def __init__(self, run_dir: str | os.PathLike, *, can_log: str | Iterable[str] = "can.blf",
                  period_s: float = 0.001, flush_interval_s: float = 0.5,
                  queue_size: int = 100_000, timing_chunk: int = 1000,
                  trace_chunk: int = 100, n_chunks: int = 16,
@@ -479,7 +481,7 @@ class Recorder:
         else:
             self._drop(st, 1, "frames")
 
-    def frame_records(self, records: bytes | memoryview, count: int, channels) -> None:
+    def frame_records(self, records: bytes | memoryview, count: int, channels: Iterable[str | None]) -> None:
         """Queue *count* frames already packed as the writer's FRAME records (the raw
         path packs them in compiled code, :func:`bevhil.rt.rawio.pack_frames`); their
         channel indexes are those of *channels* (names, in bus order), registered here."""
@@ -505,19 +507,19 @@ class Recorder:
                         "writer gone" if self._dead else
                         f"buffer {len(self._q)} of {self.max_buffer_bytes} bytes")
 
-    def channel_index(self, ch) -> int:
+    def channel_index(self, ch: object) -> int:
         """The writer's index of channel *ch* (registered on first use)."""
         idx = self._channels.get(ch)
         return self._channel_index(ch) if idx is None else idx
 
-    def _channel_index(self, ch) -> int:
+    def _channel_index(self, ch: object) -> int:  # python-can's msg.channel: a name, a number, None
         idx = 255 if ch is None or len(self._channels) >= 254 else len(self._channels)
         if idx != 255:
             self._q.put(lw.pack_channel(idx, str(ch)), reserve=_RESERVE // 2)
         self._channels[ch] = idx
         return idx
 
-    def _submit(self, item) -> bool:
+    def _submit(self, item: tuple[RowBuffer, np.ndarray, int]) -> bool:
         buf, arr, n = item
         if self._dead:
             return False
@@ -525,7 +527,8 @@ class Recorder:
         rows = arr[:n]
         if not _LITTLE:  # pragma: no cover - big-endian hosts
             rows = rows.astype("<f8")
-        ok = self._q.put2(lw.rows_head(table, n, rows.shape[1]), memoryview(rows).cast("B"))
+        # numpy's stubs give ndarray __buffer__ on Python 3.12+ only; it has the buffer protocol
+        ok = self._q.put2(lw.rows_head(table, n, rows.shape[1]), memoryview(rows).cast("B"))  # type: ignore[arg-type]
         if ok:
             buf.give_back(arr)
         elif table not in self._rows_logged:
@@ -549,7 +552,7 @@ class Recorder:
         cb.cur[cb.n, 1] = t0
         cb.commit()
 
-    def replay_cycle(self, k: int, now: float, rx_meta, rx_data, nrx: int) -> None:
+    def replay_cycle(self, k: int, now: float, rx_meta: np.ndarray, rx_data: np.ndarray, nrx: int) -> None:
         """One executed cycle of the python-can path: ``(k, now)`` and the *nrx* receive
         records the node consumed (one compiled call packs them)."""
         cb = self.cycles
@@ -574,7 +577,8 @@ class Recorder:
         o[14] = flags
         self.replay_frames.extend(self._fr_words[:1])
 
-    def replay_ring(self, timing, nt: int, frames, fdata, nf: int, now_col: int) -> None:
+    def replay_ring(self, timing: np.ndarray, nt: int, frames: np.ndarray, fdata: np.ndarray, nf: int,
+                    now_col: int) -> None:
         """A drained ring set of the raw path: ``(k, now)`` of its *nt* timing rows and its
         frames (received, and sends that failed) as frame rows."""
         if nt:
@@ -598,7 +602,7 @@ class Recorder:
         self._events.append(e)
 
     def event(self, message: str, *, level: str = "INFO", source: str = "bevhil",
-              t: float | None = None, **fields) -> None:
+              t: float | None = None, **fields: Any) -> None:
         """A structured event for events.jsonl (any thread): *fields* (JSON values) go
         beside t/level/source/message, e.g. ``fault={...}`` (docs/faults.md). Log the same
         line with ``extra={"bevhil_recorded": True}`` so it is not recorded twice."""
