@@ -24,8 +24,9 @@ import os
 import struct
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
+from typing import Any, TextIO
 
 import can
 
@@ -88,7 +89,7 @@ class _FdSink(_Sink):
     """A file written with os.write from a byte buffer. ``unit`` > 0: fixed-size records
     after the header; 0: newline-terminated lines after the header's lines."""
 
-    def __init__(self, path: Path, name: str, header: bytes, unit: int, on_error):
+    def __init__(self, path: Path, name: str, header: bytes, unit: int, on_error: Callable):
         super().__init__(name, on_error)
         self.path = path
         self.fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
@@ -98,7 +99,7 @@ class _FdSink(_Sink):
         self._done = 0  # bytes written
         self._partial = 0  # bytes of a unit written in part (fixed-size units)
 
-    def add(self, data, units: int) -> None:
+    def add(self, data: bytes | bytearray | memoryview, units: int) -> None:
         self.received += units
         if self.error is not None:
             self.lost += units
@@ -151,7 +152,7 @@ class _FdSink(_Sink):
 class _TimingSink(_FdSink):
     stream = "timing"
 
-    def __init__(self, run_dir: Path, period_s: float, columns, on_error):
+    def __init__(self, run_dir: Path, period_s: float, columns: Sequence[str], on_error: Callable):
         self.header_size = HEADER_SIZE
         self.ncols = len(columns)
         super().__init__(run_dir / TIMING_FILE, TIMING_FILE, timing_header(period_s, columns),
@@ -162,7 +163,7 @@ class _BinSink(_FdSink):
     """A replay-record binary file (bevhil.replay.record): header, then fixed rows."""
 
     def __init__(self, run_dir: Path, name: str, stream: str, header: bytes, unit: int,
-                 on_error):
+                 on_error: Callable):
         self.stream = stream
         self.header_size = rr.HEADER_SIZE
         (run_dir / name).parent.mkdir(exist_ok=True)
@@ -172,7 +173,7 @@ class _BinSink(_FdSink):
 class _TraceSink(_FdSink):
     stream = "trace"
 
-    def __init__(self, run_dir: Path, columns, on_error):
+    def __init__(self, run_dir: Path, columns: Iterable[str], on_error: Callable):
         super().__init__(run_dir / TRACE_FILE, TRACE_FILE,
                          (",".join(columns) + "\n").encode("ascii"), 0, on_error)
 
@@ -189,7 +190,7 @@ class _TraceSink(_FdSink):
 class _EventsSink(_FdSink):
     stream = "events"
 
-    def __init__(self, run_dir: Path, on_error):
+    def __init__(self, run_dir: Path, on_error: Callable):
         super().__init__(run_dir / EVENTS_FILE, EVENTS_FILE, b"", 0, on_error)
 
     def add_event(self, event: dict) -> None:
@@ -202,7 +203,7 @@ class _CanLogSink(_Sink):
 
     stream = "frames"
 
-    def __init__(self, run_dir: Path, name: str, on_error):
+    def __init__(self, run_dir: Path, name: str, on_error: Callable):
         super().__init__(name, on_error)
         self.can = can
         self.path = run_dir / name
@@ -210,7 +211,7 @@ class _CanLogSink(_Sink):
         self.logger = can.Logger(str(self.path))
         self._flushing = 0  # frames given to python-can since the last successful flush
 
-    def add(self, msg) -> None:
+    def add(self, msg: can.Message) -> None:
         self.received += 1
         if self.error is not None:
             self.lost += 1
@@ -270,7 +271,7 @@ class _Mf4Sink(_Sink):
 
     stream = "frames"
 
-    def __init__(self, run_dir: Path, name: str, trace_columns, on_error):
+    def __init__(self, run_dir: Path, name: str, trace_columns: Iterable[str], on_error: Callable):
         super().__init__(name, on_error)
         self.path = run_dir / name
         self.part = run_dir / part_name(name)
@@ -283,7 +284,7 @@ class _Mf4Sink(_Sink):
         self.trace_written = 0
         self.seconds_to_write: float | None = None
 
-    def add_record(self, raw, frames: int) -> None:
+    def add_record(self, raw: bytes | bytearray | memoryview, frames: int) -> None:
         self.received += frames
         if self.error is not None:
             self.lost += frames
@@ -342,8 +343,9 @@ class _Mf4Sink(_Sink):
 class RunFiles:
     """Every file of one run, fed with records; see the module docstring."""
 
-    def __init__(self, run_dir: str | os.PathLike, can_logs, *, period_s: float,
-                 trace_columns, timing_columns, say_error: Callable[[str], None] | None = None):
+    def __init__(self, run_dir: str | os.PathLike, can_logs: Iterable[str], *, period_s: float,
+                 trace_columns: Iterable[str], timing_columns: Iterable[str],
+                 say_error: Callable[[str], None] | None = None):
         self.can = can
         self.dir = Path(run_dir)
         self.trace_columns = list(trace_columns)
@@ -385,7 +387,7 @@ class RunFiles:
         self.flush()
 
     # ---- records ----
-    def record(self, kind: int, body, raw) -> bool:
+    def record(self, kind: int, body: bytes | bytearray | memoryview, raw: bytes | bytearray | memoryview) -> bool:
         """Handle one record (``body`` its payload, ``raw`` header + payload); False on
         STOP."""
         if kind == rc.FRAME:
@@ -454,7 +456,7 @@ class RunFiles:
             channel=self.channels.get(ch), check=False)
 
     # ---- events and errors ----
-    def event(self, level: str, message: str, **extra) -> None:
+    def event(self, level: str, message: str, **extra: Any) -> None:
         """An event of the writer's own (counted apart from the loop's)."""
         ev = {"t": time.time(), "level": level, "source": "writer", "message": message}
         ev.update(extra)
@@ -598,12 +600,13 @@ def recording_section(start: dict, loop: dict | None, writer: dict | None, *, st
     return out
 
 
-def _known(stream: dict):
+def _known(stream: dict) -> int:
     """Rows offered by the loop, or (its counts unknown) received by the writer."""
-    return stream["offered"] if stream["offered"] is not None else stream["received"]
+    n: int = stream["offered"] if stream["offered"] is not None else stream["received"]
+    return n
 
 
-def say(line: str, stream=None) -> None:  # pragma: no cover - helper for the process
+def say(line: str, stream: TextIO | None = None) -> None:  # pragma: no cover - helper for the process
     stream = stream or sys.stderr
     try:
         stream.write(line + "\n")
