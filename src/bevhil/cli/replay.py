@@ -56,9 +56,11 @@ def run(args: argparse.Namespace) -> int:
     rows, frames = cmp.trace_rows[1], cmp.frames[1]
     if cmp.identical:
         print(f"identical: {rows} trace rows and {frames} frames sent, bit for bit")
-    elif rp.what_if:
-        print(f"what-if: differs from the recorded run from here on: {cmp.divergence.text()}")
     else:
-        print(f"DIVERGED: {cmp.divergence.text()}")
+        assert cmp.divergence is not None  # not identical: there is a first difference
+        if rp.what_if:
+            print(f"what-if: differs from the recorded run from here on: {cmp.divergence.text()}")
+        else:
+            print(f"DIVERGED: {cmp.divergence.text()}")
     print(f"out: {out}")
     return 0 if cmp.identical or rp.what_if else 1

@@ -15,6 +15,7 @@ import math
 import shutil
 from importlib.metadata import version
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -23,6 +24,10 @@ from bevhil.node import kernel as kn
 from bevhil.replay import record as rr
 from bevhil.rundir.atomic import write_atomic, write_json_atomic
 from bevhil.sim.trace import TRACE_COLUMNS
+
+if TYPE_CHECKING:  # annotations only: the loop imports this module
+    from bevhil.config import Config
+    from bevhil.rt.loop import HilLoop
 
 __all__ = ["write_start", "config_toml", "bevhil_version"]
 
@@ -35,7 +40,7 @@ def bevhil_version() -> str:
         return "unknown"
 
 
-def _toml_value(v) -> str:
+def _toml_value(v: object) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, int):
@@ -55,7 +60,7 @@ def _toml_value(v) -> str:
     raise TypeError(f"config value: expected a TOML scalar, list or table, but got {type(v).__name__}")
 
 
-def config_toml(cfg) -> str:
+def config_toml(cfg: Config) -> str:
     """Every key of *cfg* as TOML that loads back to the same Config (floats exact)."""
 
     lines = [f"# the effective configuration of this run (from {cfg.source}), written by bevhil"]
@@ -66,7 +71,7 @@ def config_toml(cfg) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_start(loop) -> None:
+def write_start(loop: HilLoop) -> None:
     """The copies, ``initial.npz`` and ``record.json`` of *loop*'s run (see the module)."""
     rec = loop.recorder
     d = Path(rec.dir) / rr.REPLAY_DIR
@@ -92,7 +97,8 @@ def write_start(loop) -> None:
                     "sha256": rr.sha256_file(d / "dbc" / dbc.name)}
     node, plant, t = loop.node, loop.plant, loop.tables
     external = bool(loop.external)
-    arrays = {"s": node.s, "n": node.n, "ms": node.ms, "ring": node.ring, "par": node.par,
+    # Any: mypy would match **arrays against savez's allow_pickle: bool as well
+    arrays: dict[str, Any] = {"s": node.s, "n": node.n, "ms": node.ms, "ring": node.ring, "par": node.par,
               "init": node.init, "flt": node.flt, "dq_meta": node.dq_meta,
               "dq_data": node.dq_data, "msg": t.msg, "bind": t.bind, "bindf": t.bindf,
               "enum": t.enum, "muxv": t.muxv, "reserved": t.reserved, "e2e": t.e2e}

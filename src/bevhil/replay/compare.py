@@ -9,18 +9,24 @@ A divergence names the time, the cycle, the signal and both values.
 
 from __future__ import annotations
 
+import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import cantools
 import numpy as np
 
 from bevhil.node.kernel import M_FLAGS, M_ID, M_ROLE
-from bevhil.node.tables import FL_EXT, ROLE_TX
+from bevhil.node.tables import FL_EXT, ROLE_TX, NodeTables
 from bevhil.replay.capture import bevhil_version
 from bevhil.rt.loop import machine_facts
 from bevhil.rundir import records as rc
 from bevhil.rundir.reader import Run
 from bevhil.sim.trace import TRACE_COLUMNS
+
+if TYPE_CHECKING:  # annotations only: the engine imports this module
+    from bevhil.replay.engine import Replay, ReplayResult
 
 __all__ = ["Comparison", "Divergence", "compare_run", "first_trace_divergence",
            "first_frame_divergence"]
@@ -54,7 +60,7 @@ class Divergence:
                 "recorded": _jsonable(self.recorded), "replayed": _jsonable(self.replayed)}
 
 
-def _fmt(v) -> str:
+def _fmt(v: object) -> str:
     if isinstance(v, float):
         return repr(v)
     if isinstance(v, (bytes, bytearray)):
@@ -97,7 +103,7 @@ class Comparison:
                 "initial_divergence": d(self.initial_divergence), "notes": self.notes}
 
 
-def first_trace_divergence(rec: np.ndarray, rec_cols, rep: np.ndarray, rep_cols,
+def first_trace_divergence(rec: np.ndarray, rec_cols: Sequence[str], rep: np.ndarray, rep_cols: Sequence[str],
                            rep_k: np.ndarray | None = None) -> Divergence | None:
     """The first row and column (in row order) where two traces differ in any bit, over
     the columns both have; a shorter trace diverges where it ends."""
@@ -121,7 +127,7 @@ def first_trace_divergence(rec: np.ndarray, rec_cols, rep: np.ndarray, rep_cols,
     return None
 
 
-def _recorded_sent(run_dir, tables) -> list:
+def _recorded_sent(run_dir: str | os.PathLike, tables: NodeTables) -> list:
     """(id, data) of every frame the plant sent, in the recorded CAN log's order: frames
     not marked received whose id (and 11/29-bit format) is one of the mapping's tx
     messages."""
@@ -143,7 +149,7 @@ def _recorded_sent(run_dir, tables) -> list:
     return [(fid, data) for fid, data, _ in out]
 
 
-def first_frame_divergence(recorded: list, rp, res) -> tuple[Divergence | None, int]:
+def first_frame_divergence(recorded: list, rp: Replay, res: ReplayResult) -> tuple[Divergence | None, int]:
     """The first sent frame (in order) whose id or data differ; the signal is named with
     the DBC (the first signal whose decoded value differs). Returns (divergence, frames
     replayed that the bench sent)."""
@@ -170,7 +176,7 @@ def first_frame_divergence(recorded: list, rp, res) -> tuple[Divergence | None, 
     return None, len(sent)
 
 
-def _signal_diff(rp, fid: int, a: bytes, b: bytes):
+def _signal_diff(rp: Replay, fid: int, a: bytes, b: bytes) -> tuple[str | None, float | bytes, float | bytes]:
     try:
 
         db = cantools.database.load_file(str(rp.record.file("dbc")))
@@ -191,7 +197,7 @@ def _signal_diff(rp, fid: int, a: bytes, b: bytes):
     return None, a, b
 
 
-def compare_run(rp, res) -> Comparison:
+def compare_run(rp: Replay, res: ReplayResult) -> Comparison:
     """The replay *res* of :class:`bevhil.replay.engine.Replay` *rp* against its record."""
 
     rec = rp.record

@@ -23,7 +23,9 @@ to start and end at those cycles (:mod:`bevhil.replay.faults`).
 from __future__ import annotations
 
 import math
+import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -39,7 +41,7 @@ from bevhil.node.node import PlantNode
 from bevhil.node.quantities import ControlCommand, PlantState
 from bevhil.node.tables import build_tables
 from bevhil.plant import indices as ix
-from bevhil.replay.compare import compare_run
+from bevhil.replay.compare import Comparison, compare_run
 from bevhil.replay.faults import fault_events, load_recorded_faults
 from bevhil.replay.load import ReplayRecord, load_record
 from bevhil.replay.output import write_outputs
@@ -204,7 +206,8 @@ class Replay:
     :meth:`run` it to the end. *config*: another configuration (path or Config) for a
     what-if; None: the run's own (``replay/config.toml``)."""
 
-    def __init__(self, run_dir, config=None, *, record: ReplayRecord | None = None):
+    def __init__(self, run_dir: str | os.PathLike, config: str | os.PathLike | Config | None = None, *,
+                 record: ReplayRecord | None = None):
         self.record = rec = record if record is not None else load_record(run_dir)
         self.what_if = config is not None
         recorded = load_config(rec.file("config"))
@@ -252,7 +255,7 @@ class Replay:
         self.version = rec.record.get("bevhil_version")
 
     # ---- set-up ----
-    def _check_initial(self, ini: dict, skip=()) -> list[tuple]:
+    def _check_initial(self, ini: dict, skip: tuple[str, ...] = ()) -> list[tuple]:
         """(array, index, recorded, replayed) of the first differences from the recorded
         initial state (empty: the node and plant start exactly as the run's did)."""
         node = self.node
@@ -349,7 +352,7 @@ class Replay:
                 return st
         return None
 
-    def until(self, pred) -> CycleState | None:
+    def until(self, pred: Callable[[CycleState], object]) -> CycleState | None:
         """Step until ``pred(state)`` is true; that state (None: never)."""
         for st in self:
             if pred(st):
@@ -442,7 +445,9 @@ class ReplayResult:
         return {name: self.trace[:, i] for i, name in enumerate(TRACE_COLUMNS)}
 
 
-def run_replay(run_dir, out=None, config=None, can_log: str = "can.blf"):
+def run_replay(run_dir: str | os.PathLike, out: str | os.PathLike | None = None,
+               config: str | os.PathLike | Config | None = None,
+               can_log: str = "can.blf") -> tuple[Replay, ReplayResult, Comparison]:
     """Replay *run_dir* to the end, compare with the recording and, with *out*, write the
     outputs (:func:`bevhil.replay.output.write_outputs`). Returns ``(Replay, ReplayResult,
     Comparison)``."""

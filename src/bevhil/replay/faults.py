@@ -19,11 +19,17 @@ left out.
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 from bevhil.faults.engine import FaultEngine
 from bevhil.faults.spec import KINDS
 from bevhil.node import fault_kernels as fk
 from bevhil.replay.load import ReplayError
+
+if TYPE_CHECKING:  # annotations only
+    from bevhil.node.mapping import Mapping
+    from bevhil.node.node import PlantNode
+    from bevhil.node.tables import NodeTables
 
 __all__ = ["fault_events", "load_recorded_faults"]
 
@@ -53,7 +59,8 @@ def _spec(f: dict) -> dict:
     return spec
 
 
-def load_recorded_faults(node, tables, mapping, period_s: float, faults: list[dict],
+def load_recorded_faults(node: PlantNode, tables: NodeTables, mapping: Mapping, period_s: float,
+                         faults: list[dict],
                          where: str = "events.jsonl") -> int:
     """Load the recorded *faults* (:func:`fault_events`) into *node*'s fault table, each
     to start at its "applied" cycle and end at its "ended"/"cleared" cycle (never, if the

@@ -4,11 +4,15 @@ commands at the same cycles), six panels over plant time."""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from bevhil.reports.paper_figures import _pyplot
 from bevhil.sim.trace import TRACE_COLUMNS
+
+if TYPE_CHECKING:  # annotations only: the engine imports this module
+    from bevhil.replay.engine import Replay, ReplayResult
 
 __all__ = ["what_if_figure"]
 
@@ -20,7 +24,7 @@ _PANELS = (("vehicle_speed_m_s", "Vehicle speed (m/s)", 1.0),
            ("motor_speed_rad_s", "Motor speed (rad/s)", 1.0))
 
 
-def what_if_figure(path: Path, rp, res) -> Path:
+def what_if_figure(path: Path, rp: Replay, res: ReplayResult) -> Path:
     """Write *path* (PNG): each panel the recorded trace and the replayed one."""
 
     plt = _pyplot()

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import can
 import numpy as np
@@ -17,10 +18,14 @@ from bevhil.rundir import check_can_log, claim_run_dir
 from bevhil.rundir.atomic import write_atomic, write_json_atomic
 from bevhil.sim.trace import TRACE_COLUMNS
 
+if TYPE_CHECKING:  # annotations only: the engine imports this module
+    from bevhil.replay.compare import Comparison
+    from bevhil.replay.engine import Replay, ReplayResult
+
 __all__ = ["write_outputs", "write_can_log"]
 
 
-def write_can_log(path: Path, rp, res) -> int:
+def write_can_log(path: Path, rp: Replay, res: ReplayResult) -> int:
     """The frames the plant sent (not those whose send failed on the bench), python-can's
     writer for the suffix; timestamps = the cycle's deadline (s since the first).
     Returns the frames written."""
@@ -42,7 +47,8 @@ def write_can_log(path: Path, rp, res) -> int:
     return n
 
 
-def write_outputs(out: Path, rp, res, cmp, can_log: str = "can.blf") -> dict:
+def write_outputs(out: Path, rp: Replay, res: ReplayResult, cmp: Comparison,
+                  can_log: str = "can.blf") -> dict:
     """Write the replay's files into *out* (new or empty); returns the summary written as
     ``replay.json``."""
 

@@ -30,9 +30,14 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from collections.abc import Iterable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:  # annotations only
+    from numpy.typing import DTypeLike
 
 __all__ = ["REPLAY_DIR", "CYCLES_FILE", "FRAMES_FILE", "TRACE_BIN_FILE", "RECORD_FILE",
            "INITIAL_FILE", "CYCLE_COLUMNS", "FRAME_DTYPE", "FRAME_WORDS", "KIND_RX",
@@ -63,7 +68,7 @@ FORMATS = {CYCLES_FILE: "bevhil-replay-cycles", FRAMES_FILE: "bevhil-replay-fram
            TRACE_BIN_FILE: "bevhil-trace"}
 
 
-def binary_header(fmt: str, columns, extra: dict | None = None) -> bytes:
+def binary_header(fmt: str, columns: Iterable[str], extra: dict | None = None) -> bytes:
     """The 256-byte header of a replay binary file (``timing.bin``'s layout)."""
     head = {"format": fmt, "version": RECORD_VERSION, "dtype": "<f8" if fmt != FORMATS[FRAMES_FILE]
             else "frame80", "columns": list(columns), "header_size": HEADER_SIZE}
@@ -75,7 +80,7 @@ def binary_header(fmt: str, columns, extra: dict | None = None) -> bytes:
     return raw.ljust(HEADER_SIZE - 1, b" ") + b"\n"
 
 
-def read_binary(path: str | os.PathLike, fmt: str, dtype, width: int = 0) -> tuple[dict, np.ndarray]:
+def read_binary(path: str | os.PathLike, fmt: str, dtype: DTypeLike, width: int = 0) -> tuple[dict, np.ndarray]:
     """``(header, rows)`` of a replay binary file: *dtype* rows (float64 with *width*
     columns, or :data:`FRAME_DTYPE`); a trailing partial row is left out."""
     p = Path(path)

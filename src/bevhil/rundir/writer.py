@@ -357,6 +357,7 @@ class RunFiles:
         self.cycles = _BinSink(self.dir, rr.CYCLES_FILE, "cycles", rr.binary_header(
             rr.FORMATS[rr.CYCLES_FILE], rr.CYCLE_COLUMNS, {"period_s": period_s}),
             8 * len(rr.CYCLE_COLUMNS), self._file_failed)
+        assert rr.FRAME_DTYPE.names is not None  # a structured dtype
         self.replay_frames = _BinSink(self.dir, rr.FRAMES_FILE, "replay_frames",
                                       rr.binary_header(rr.FORMATS[rr.FRAMES_FILE],
                                                        rr.FRAME_DTYPE.names),
