@@ -16,7 +16,10 @@ In one run, one phase after the other, with the same scheduling (``--fifo``, ``-
    mapping (bench/node_two_bus.py: bevhil's five statuses on bus ``main``, 15 BMS messages
    on bus ``bms``, two socket pairs);
 3. the **python-can path** at 1 kHz on python-can's ``virtual`` bus, the ECU a thread of
-   this process (SCHED_FIFO ``--fifo`` - 10), quiet and under the same flood (a thread);
+   this process (SCHED_FIFO ``--fifo`` - 10), quiet and under the same flood (a thread),
+   both ways: behind the bridge (``loop.python_can_path = "bridge"``, the default: the
+   compiled loop, frames moved by bevhil.canio.bridge's threads, whose CPU per frame is
+   printed beside) and inline (the cycle in Python);
    then the same two phases on the code of ``--old-rev`` (default 05140e8, the loop before
    the plant node, extracted with ``git archive``; a child process with ``PYTHONPATH`` on
    it; that code has no per-cycle CPU hook, so only its wall compute time; ``--skip-old``);
@@ -377,10 +380,15 @@ def ab_warm(n: int, seconds: float, prio: int, cpu, spin) -> None:
 
 
 def run_pycan(tag, rate, seconds, prio, cpu, flood, workdir: Path, spin_s=None,
-              warm=False) -> dict:
+              warm=False, path=None) -> dict:
+    """One python-can phase: *path* ``"bridge"`` (the compiled loop behind
+    bevhil.canio.bridge) or ``"inline"`` (the cycle in Python); None: the code's default
+    (code before the bridge has no such setting)."""
     loop_cfg = {"rate_hz": rate}
     if spin_s is not None:
         loop_cfg["spin_s"] = spin_s
+    if path is not None:
+        loop_cfg["python_can_path"] = path
     cfg = with_overrides(Config(), loop=loop_cfg)
     codec = Codec.from_file(bevhil_dbc())
     channel = f"bench-node-{uuid.uuid4().hex}"
@@ -394,6 +402,8 @@ def run_pycan(tag, rate, seconds, prio, cpu, flood, workdir: Path, spin_s=None,
     if warm:
         loop.sched.warm = loop.node.warm_caches  # a dry plant step in the spin window
     loop.cycle_cpu = []
+    if getattr(loop, "bridges", None):
+        loop.shell_cpu = []
     loop.prepare()
     ecu.start()
     if fl:
@@ -410,9 +420,15 @@ def run_pycan(tag, rate, seconds, prio, cpu, flood, workdir: Path, spin_s=None,
         if fl:
             fl.join(5)
         bus.shutdown()
-    return _finish_phase(tag, loop, res, run_dir, steal, ecu.rx,
-                         {"flood_sent": fl.sent if fl else 0, "commands": ecu.sent,
-                          "spin_s": cfg.loop.spin_s})
+    extra = {"flood_sent": fl.sent if fl else 0, "commands": ecu.sent,
+             "spin_s": cfg.loop.spin_s}
+    bridge = getattr(res, "bridge", None)
+    if bridge:
+        b = bridge["main"]
+        extra["bridge"] = b
+        extra["shell_cpu"] = np.array(loop.shell_cpu or []) * 1e6
+        extra["chunk"] = loop.raw_chunk
+    return _finish_phase(tag, loop, res, run_dir, steal, ecu.rx, extra)
 
 
 def run_pycan_child(spec: dict) -> None:
@@ -666,6 +682,13 @@ def print_phases(phases: list[dict], floors: dict) -> None:
             s50, s99 = pct(p["shell_cpu"], (50, 99))
             extra = (f"; shell thread per {p['chunk']}-cycle ring set: CPU p50 {s50:.0f} us, "
                      f"p99 {s99:.0f} us, max {p['shell_cpu'].max():.0f} us")
+        if "bridge" in p:
+            b = p["bridge"]
+            nfr = max(1, b["rx_frames"] + b["tx_frames"])
+            extra += (f"; bridge threads: rx {b['rx_frames']} frames, {b['rx_thread_cpu_s']:.2f} s "
+                      f"CPU, tx {b['tx_frames']} frames, {b['tx_thread_cpu_s']:.2f} s CPU "
+                      f"({1e6 * (b['rx_thread_cpu_s'] + b['tx_thread_cpu_s']) / nfr:.1f} us a "
+                      f"frame)")
         if math.isfinite(p["per_rx_us"]):
             extra += f"; cycle CPU per received frame {p['per_rx_us']:.2f} us (linear fit)"
         extra += (f"; first cycle woke {p['first_late_ms']:.2f} ms late, next row is "
@@ -725,6 +748,7 @@ def main() -> None:
     ap.add_argument("--skip-callgrind", action="store_true")
     ap.add_argument("--skip-demo", action="store_true")
     ap.add_argument("--skip-10k", action="store_true")
+    ap.add_argument("--skip-raw", action="store_true", help="no raw 1 kHz phases")
     ap.add_argument("--skip-old", action="store_true",
                     help="no python-can phases and demo on the --old-rev code")
     ap.add_argument("--ab-warm", type=int, default=0, metavar="N",
@@ -777,18 +801,25 @@ def main() -> None:
 
         floor(1000.0)
         spin = Config().loop.spin_s if args.spin_1k is None else args.spin_1k
-        phase(run_raw, "raw 1k", 1000.0, s, prio, cpu, 0.0, False, wd, spin, target=20.0)
-        phase(run_raw, "raw 1k, no warm-up", 1000.0, s, prio, cpu, 0.0, False, wd, spin, False)
-        phase(run_raw, "raw 1k flood", 1000.0, s, prio, cpu, args.flood, False, wd, spin,
-              target=30.0)
-        phase(run_raw, "raw 1k two-bus (20 msg)", 1000.0, s, prio, cpu, 0.0, True, wd, spin,
-              target=40.0)
-        phase(run_pycan, "python-can 1k", 1000.0, s, prio, cpu, 0.0, wd, target=100.0)
-        phase(run_pycan, "python-can 1k, warm-up", 1000.0, s, prio, cpu, 0.0, wd, None, True)
+        if not args.skip_raw:
+            phase(run_raw, "raw 1k", 1000.0, s, prio, cpu, 0.0, False, wd, spin, target=20.0)
+            phase(run_raw, "raw 1k, no warm-up", 1000.0, s, prio, cpu, 0.0, False, wd, spin,
+                  False)
+            phase(run_raw, "raw 1k flood", 1000.0, s, prio, cpu, args.flood, False, wd, spin,
+                  target=30.0)
+            phase(run_raw, "raw 1k two-bus (20 msg)", 1000.0, s, prio, cpu, 0.0, True, wd, spin,
+                  target=40.0)
+        phase(run_pycan, "python-can 1k bridge", 1000.0, s, prio, cpu, 0.0, wd, None, False,
+              "bridge", target=100.0)
+        phase(run_pycan, "python-can 1k bridge flood", 1000.0, s, prio, cpu, args.flood, wd,
+              None, False, "bridge")
+        phase(run_pycan, "python-can 1k inline", 1000.0, s, prio, cpu, 0.0, wd, None, False,
+              "inline")
         if args.spin_pycan is not None:
-            phase(run_pycan, f"python-can 1k spin {args.spin_pycan * 1e3:g} ms", 1000.0, s,
-                  prio, cpu, 0.0, wd, args.spin_pycan, target=100.0)
-        phase(run_pycan, "python-can 1k flood", 1000.0, s, prio, cpu, args.flood, wd)
+            phase(run_pycan, f"python-can 1k inline spin {args.spin_pycan * 1e3:g} ms", 1000.0,
+                  s, prio, cpu, 0.0, wd, args.spin_pycan, False, "inline")
+        phase(run_pycan, "python-can 1k inline flood", 1000.0, s, prio, cpu, args.flood, wd,
+              None, False, "inline")
         old_src = None
         if not args.skip_old:
             old_src = extract_rev(args.old_rev, wd / "old")

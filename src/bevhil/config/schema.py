@@ -120,6 +120,10 @@ class Loop:
     recover_count: int = integer(3, lo=1, hi=100)
     status_window_s: float = num(0.1, lo=0.01, hi=10.0)
     max_rx_per_cycle: int = integer(64, lo=1, hi=10000, doc="frames drained per cycle, at most")
+    python_can_path: str = choice("bridge", ("bridge", "inline"),
+                                  doc="python-can buses: 'bridge' runs the compiled loop, "
+                                  "frames moved by two threads (bevhil.canio.bridge); 'inline' "
+                                  "runs the cycle in Python")
 
 
 @dataclass(frozen=True)

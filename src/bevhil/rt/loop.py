@@ -64,6 +64,7 @@ import cantools
 import numba
 import numpy as np
 
+from bevhil.canio.bridge import PythonCanBridge
 from bevhil.canio.bus import reopener
 from bevhil.canio.codec import Codec
 from bevhil.config import Config
@@ -142,6 +143,9 @@ class LoopResult:
     faults: list = field(default_factory=list)
     #: what the faults did to frames: dropped, delayed, duplicated, rx ignored, ...
     fault_effects: dict = field(default_factory=dict)
+    #: python-can buses behind the bridge (bevhil.canio.bridge), per bus: frames moved,
+    #: invalid frames, the threads' CPU time (s); empty on the raw path and inline
+    bridge: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -274,10 +278,24 @@ class HilLoop:
         self.rx_ids = tuple(i for i in (self.cmd_id, self.ctrl_id) if i is not None)
         self.state = PlantState.INIT
         self.result = LoopResult()
-        self.link = BusLink(bus, reopen, self.result, on_new_bus=self._new_bus,
-                            describe_loss=self._loss_text)
-        self.link.after_back = (f"; commands are accepted after {lp.recover_count} "
-                                f"consecutive valid frames")
+        after_back = (f"; commands are accepted after {lp.recover_count} consecutive valid "
+                      f"frames")
+        #: python-can buses on the compiled loop (bevhil.canio.bridge): one bridge a bus;
+        #: empty on the raw path and on the inline python-can path
+        self.bridges: list[PythonCanBridge] = []
+        if self._bridged(lp.python_can_path):
+            for i, b in enumerate(self.bus_list):
+                self.bridges.append(PythonCanBridge(
+                    b, names[i], self.result, reopen=reopen if i == 0 else reopener(b),
+                    describe_loss=self._loss_text, after_back=after_back,
+                    on_new_bus=self._bridged_new_bus if i == 0 else None, recorder=recorder))
+            self.bus_list = [br.loop_end for br in self.bridges]
+            # the loop's end of the pair never fails: bus loss is the bridge's (its link)
+            self.link = BusLink(self.bus_list[0], None, self.result, name=f"{names[0]} (pair)")
+        else:
+            self.link = BusLink(bus, reopen, self.result, on_new_bus=self._new_bus,
+                                describe_loss=self._loss_text)
+            self.link.after_back = after_back
         self._stop = False
         self._prepared = False
         rec_rate = cfg.recording.trace_rate_hz
@@ -304,6 +322,22 @@ class HilLoop:
         #: frames the last cycle took in (their records: node.rx_meta[:last_nrx], with the
         #: message index and the reason each got, bevhil.node.kernel.R_MSG / R_REASON)
         self.last_nrx = 0
+
+    def _bridged(self, mode: str) -> bool:
+        """python-can buses go behind bridges: with ``loop.python_can_path = "bridge"``, a
+        plant of the built-in kind and the wall clock (the compiled loop reads
+        CLOCK_MONOTONIC itself; a ManualClock's cycles run in Python)."""
+        if mode != "bridge" or self.external or type(self.clock) is not MonotonicClock:
+            return False
+        return not any(isinstance(b, rawio.RawSocket) for b in self.bus_list)
+
+    @property
+    def bus_links(self) -> list[BusLink]:
+        """The link of each bus (loss, recovery, counters): the bridges' behind a bridge."""
+        return [br.link for br in self.bridges] if self.bridges else [self.link]
+
+    def _bridged_new_bus(self, new) -> None:
+        self.bus = new
 
     def _load_scenario(self, name: str) -> None:
         path = resolve_scenario_path(name, self.cfg.source)
@@ -412,7 +446,9 @@ class HilLoop:
                 "mapping": {"source": self.mapping.source, "dbc": self.mapping.dbc_path,
                             "buses": list(self.tables.bus_names)},
                 "bus": {"channel_info": str(getattr(self.bus, "channel_info", "")),
-                        "class": type(self.bus).__name__},
+                        "class": type(self.bus).__name__,
+                        "path": ("python-can bridge" if self.bridges else
+                                 "raw" if self.raw else "python-can inline")},
                 "machine": machine_facts(), **self.extra_meta}
 
     # ---- run ----
@@ -496,6 +532,7 @@ class HilLoop:
         self.plant.t = float(node.s[kn.S_T])
         res.sim_time_s = self.plant.t
         res.tx_frames = self._tx_sent
+        self._stop_bridges()
         self.link.finish(self.clock.now())
         if self._fault_server is not None:
             self._fault_server.stop()
@@ -679,6 +716,8 @@ class HilLoop:
         thread = threading.Thread(target=self._raw_loop_body, name="bevhil-loop", daemon=True)
         thread.start()
         self.result.realtime["loop_thread"] = thread.native_id
+        if self.bridges:
+            self._start_bridges()
         self._shell_scheduling()
         clean = False
         try:
@@ -708,6 +747,34 @@ class HilLoop:
                               type(exc).__name__, exc)
         if self._rt_exc is not None:
             raise self._rt_exc
+
+    def _start_bridges(self) -> None:
+        """The bridges' threads: SCHED_FIFO one below the loop's priority when the loop has
+        SCHED_FIFO (a frame goes out as soon as the loop hands it over), on the shell's
+        CPUs when the loop is pinned and there are others."""
+        rt = self.rt
+        prio = 0
+        cpus: tuple[int, ...] = ()
+        if rt is not None:
+            if rt.scheduler == "SCHED_FIFO":
+                prio = max(1, self.realtime_request.fifo_priority - 1)
+            if self.realtime_request.cpus:
+                cpus = tuple(sorted(set(self._caller_cpus) - set(rt.cpus)))
+        for br in self.bridges:
+            br.start(fifo_priority=prio, cpus=cpus)
+        self.result.realtime["bridge"] = {"fifo_priority": prio, "cpus": list(cpus)}
+
+    def _stop_bridges(self) -> None:
+        res = self.result
+        now = self.clock.now()
+        for br in self.bridges:
+            br.stop()
+            br.finish(now)
+            res.bridge[br.name] = {"rx_frames": br.rx_frames, "tx_frames": br.tx_frames,
+                                   "rx_invalid": br.rx_invalid, "tx_invalid": br.tx_invalid,
+                                   "tx_failed": br.tx_failed,
+                                   "rx_thread_cpu_s": br.cpu_s["rx"],
+                                   "tx_thread_cpu_s": br.cpu_s["tx"]}
 
     def _shell_scheduling(self) -> None:
         """The shell thread (this one) leaves SCHED_FIFO and the loop's CPUs to the loop."""
