@@ -3,7 +3,8 @@
 The plant (the HIL loop) and the reference ECU run in real time in one process on the
 embedded default, ``pair`` (the plant on its compiled raw path over an AF_UNIX pair, the
 ECU on python-can bridged to it: :class:`bevhil.testing.harness.PlantHarness`), or on
-python-can's ``virtual`` bus (the plant's Python path), or, given a SocketCAN channel, as
+python-can's ``virtual`` bus (the compiled loop behind bevhil.canio.bridge, or the cycle
+in Python with ``loop.python_can_path = "inline"``), or, given a SocketCAN channel, as
 two processes (``bevhil run`` and the ECU here). The ECU drives the
 scenario's cycle over CAN; the run directory ends up with the CAN log, the plant trace,
 the ECU's own view, the paper-style figure (HIL against ``bevhil simulate`` of the same

@@ -25,9 +25,12 @@ OTHER = [(0x000, False), (0x0FF, False), (0x101, False), (0x123, False), (0x17F,
          (0x181, False), (0x7FF, False), (0x100, True), (0x180, True), (0x1ABCDEF, True)]
 
 
-def test_plant_and_ecu_processes_over_vcan0(start_plant, start_ecu, observe):
+@pytest.mark.parametrize("path, extra", [("raw", ()), ("python-can bridge", ("--python-can",))])
+def test_plant_and_ecu_processes_over_vcan0(start_plant, start_ecu, observe, path, extra):
+    """On the raw path and, with ``--python-can``, on python-can's socketcan bus behind the
+    bridge (bevhil.canio.bridge): the same frames, filters, counters and CAN log."""
     obs = observe("vcan0")
-    plant = start_plant("vcan0")
+    plant = start_plant("vcan0", *extra)
     plant.wait_up(obs)
     ps0 = obs.plant_status()
     assert all(f["PlantState"] != 2 for f in ps0), "Running before any command"
@@ -129,3 +132,8 @@ def test_plant_and_ecu_processes_over_vcan0(start_plant, start_ecu, observe):
     assert set(ids) == {0x100, *PLANT_IDS}
     assert ids.count(0x100) == summary["sent"]
     assert len(ids) == plant.meta()["recording"]["frames_logged"]
+    assert plant.meta()["bus"]["path"] == path
+    if path != "raw":  # every frame through the bridge's threads, none refused
+        br = loop["bridge"]["main"]
+        assert br["rx_frames"] == summary["sent"] and br["tx_failed"] == 0
+        assert br["tx_frames"] == loop["tx_frames"]

@@ -25,7 +25,8 @@ through *reopen* and both threads carry on with the new bus. The loop meanwhile 
 without commands its monitor reaches SafeState at the command timeout.
 
 What differs from the in-Python cycle: the CAN log records frames as the loop handed them
-to the bridge; a send the interface refused is counted (``tx_errors``,
+to the bridge (the loop's order and times, as replay compares them; the bridge's hop is
+not in it); a send the interface refused is counted (``tx_errors``,
 ``tx_errors_by_errno``; the first of each kind logged) but stays in the log, and the
 node's "failed PlantStatus hands its latched flags on" does not see it. So that the log
 cannot be read as if they went out, each run of consecutive failures (same errno) becomes

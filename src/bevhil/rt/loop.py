@@ -204,13 +204,20 @@ class HilLoop:
     ``recorder`` (a :class:`bevhil.rt.recorder.Recorder`, or None for no recording),
     ``notifier`` (default disabled), ``realtime`` (:class:`RealtimeRequest`; default from
     ``cfg.loop``), ``rate_hz`` (overrides ``loop.rate_hz``), ``duration_s`` (None: until
-    :meth:`request_stop`), ``on_cycle`` (called as ``on_cycle(loop)``: on the python-can
-    path at the end of each cycle's work, before its compute time is measured (tests use
-    it to advance a manual clock or to inject frames); on the raw path once per drained ring
-    set (~10 ms), on the shell thread while the loop runs on), ``meta`` (extra entries for meta.json), ``reopen`` (a
+    :meth:`request_stop`), ``on_cycle`` (called as ``on_cycle(loop)``: on the inline
+    python-can path at the end of each cycle's work, before its compute time is measured
+    (tests use it to advance a manual clock or to inject frames); on the raw path and behind
+    the bridge once per drained ring set (~10 ms), on the shell thread while the loop runs
+    on), ``meta`` (extra entries for meta.json), ``reopen`` (a
     zero-argument callable that opens the bus again after a bus fault; default
     :func:`bevhil.canio.bus.reopener` of ``bus``, None for a bus ``open_bus`` did not open:
     then the loop waits for the same bus to work again).
+
+    Which path runs: raw sockets (:class:`bevhil.rt.rawio.RawSocket`) -> the compiled loop;
+    python-can buses -> the compiled loop behind a :class:`bevhil.canio.bridge.PythonCanBridge`
+    each (``loop.python_can_path = "bridge"``, the default), or the cycle in Python
+    (``"inline"``; always for an FMU plant and under a clock other than
+    :class:`~bevhil.rt.clock.MonotonicClock`).
     """
 
     def __init__(self, cfg: Config, bus: can.BusABC, *, clock=None, codec: Codec | None = None,
