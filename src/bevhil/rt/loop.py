@@ -1,24 +1,26 @@
 """``HilLoop``: the plant on a CAN bus in soft real time.
 
-Lifecycle: **Init** (build codec, monitor and status senders; open the recorder; compile
-the numba kernels with ``Plant.warm_up``) -> real-time settings -> ``READY=1`` to systemd ->
-cycles until the duration is over or :meth:`HilLoop.request_stop` -> ``STOPPING=1``, the
-recorder flushed and closed. The bus is opened by the caller (``canio.bus.open_bus``) and
-handed in, so tests pass python-can's ``virtual`` bus or a fake one.
+Lifecycle: **Init** (the mapping's tables and the plant node; open the recorder; compile
+or load the numba kernels) -> real-time settings -> ``READY=1`` to systemd -> cycles until
+the duration is over or :meth:`HilLoop.request_stop` -> ``STOPPING=1``, the recorder
+flushed and closed. The bus is opened by the caller (``canio.bus.open_bus``) and handed
+in, so tests pass python-can's ``virtual`` bus, a fake one or a raw socket.
 
-One cycle (deadline index ``k``, see :mod:`bevhil.rt.schedule`):
+One cycle (deadline index ``k``, see :mod:`bevhil.rt.schedule`), on every path (the
+compiled loop of :mod:`bevhil.rt.rawio`, for raw sockets and behind
+:mod:`bevhil.canio.bridge`; :meth:`HilLoop._cycle` inline):
 1. wait for the deadline (sleep, then spin ``loop.spin_s``); the previous cycle's timing
-   row is completed with what the wait found (overrun, skipped) and committed;
-2. drain received frames without blocking, at most ``loop.max_rx_per_cycle``: every one is
-   logged; MotorCommand -> ``CommandMonitor.on_frame``; PlantControl -> applied only when
-   ``control.plant_control_enabled`` (else counted in ``control_rejected``); any other id
-   counted in ``rx_other``;
-3. ``monitor.update(now)``; the effective command goes to the plant: in Running the last
-   accepted command, in Ready, SafeState and Fault mode Off at zero torque;
-4. ``plant.step()`` (not while paused); a rolled-back non-finite step enters **Fault**;
-5. the status messages due on ``k`` (:mod:`bevhil.canio.tx`); the trace row when due;
-   watchdog ping and ``STATUS=`` line; the recorder's flush tick;
-6. the timing row (lateness, compute time, frames in/out, state).
+   row is completed with what the wait found (overrun, skipped);
+2. drain received frames without blocking, at most ``loop.max_rx_per_cycle``, into the
+   node's frame records (every one is logged);
+3. :func:`bevhil.node.kernel.node_cycle`: frame checks and E2E of each received frame
+   (commands to the monitor, PlantControl applied only with
+   ``control.plant_control_enabled``, other ids counted in ``rx_other``), the monitor's
+   update, the plant step (not while paused; a rolled-back non-finite step enters
+   **Fault**), the faults of the fault table, the status messages due on ``k``;
+4. send them; the trace row when due; watchdog ping and ``STATUS=`` line; the recorder's
+   flush tick (the shell thread, per ring set, on the compiled paths);
+5. the timing row (lateness, compute time, frames in/out, state).
 
 PlantState: Init before the loop runs (nothing is sent then); Ready / Running / SafeState
 from the command monitor (see docs/can-interface.md); Fault after a non-finite plant step
