@@ -20,7 +20,10 @@ from crccheck.crc import Crc8SaeJ1850
 from bevhil.canio.bridge import PythonCanBridge
 from bevhil.config import Config
 from bevhil.config.load import with_overrides
+from bevhil.errors import ConfigError
+from bevhil.replay.engine import run_replay
 from bevhil.rt import rawio
+from bevhil.rt.clock import ManualClock
 from bevhil.rt.loop import HilLoop, LoopResult
 from bevhil.rt.recorder import Recorder
 from tests.rt.conftest import DBC_PATH
@@ -142,6 +145,10 @@ def test_closed_loop_over_the_bridge_every_frame_on_the_bus_and_in_the_log(tmp_p
     rx = [m for m in log if m.is_rx]
     tx = [m for m in log if not m.is_rx]
     assert len(rx) == sent[0] and len(tx) == res.tx_frames
+    # the run replays bit for bit (trace and the frames in the CAN log)
+    _, _, cmp = run_replay(run)
+    assert cmp.identical, cmp.divergence and cmp.divergence.text()
+    assert cmp.frames[0] == cmp.frames[1] == res.tx_frames
 
 
 def test_inline_python_can_path_is_still_there(tmp_path):
@@ -320,3 +327,20 @@ def test_bus_loss_behind_the_bridge_reopens_and_statuses_flow_again(tmp_path):
     # statuses reached the ECU after the outage, through the reopened bus
     t_end = max(stamps)
     assert sum(1 for s in stamps if s > t_end - 0.5) > 50
+
+
+def test_python_can_path_is_validated():
+    with pytest.raises(ConfigError, match=r'loop.python_can_path: expected one of "bridge", '
+                                          r'"inline", but got "fast"'):
+        with_overrides(Config(), loop={"python_can_path": "fast"})
+
+
+def test_a_manual_clock_keeps_the_cycle_inline():
+    """The compiled loop reads CLOCK_MONOTONIC itself: under a ManualClock (tests that
+    step time) the cycle runs in Python even with the bridge asked for."""
+    bus = can.Bus(interface="virtual", channel=_channel())
+    try:
+        loop = HilLoop(Config(), bus, clock=ManualClock(), duration_s=0.01)
+        assert loop.bridges == [] and not loop.raw
+    finally:
+        bus.shutdown()
