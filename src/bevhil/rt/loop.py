@@ -328,6 +328,8 @@ class HilLoop:
                               "from Python), but got raw SocketCAN sockets: use --python-can")
         if self.raw:
             self._raw_setup()
+        log.info("I/O path: %s (%d bus%s)", self.io_path, len(self.bus_list),
+                 "es" if len(self.bus_list) > 1 else "")
         #: frames the last cycle took in (their records: node.rx_meta[:last_nrx], with the
         #: message index and the reason each got, bevhil.node.kernel.R_MSG / R_REASON)
         self.last_nrx = 0
@@ -339,6 +341,14 @@ class HilLoop:
         if mode != "bridge" or self.external or type(self.clock) is not MonotonicClock:
             return False
         return not any(isinstance(b, rawio.RawSocket) for b in self.bus_list)
+
+    @property
+    def io_path(self) -> str:
+        """Which path moves the frames: ``"raw"``, ``"python-can bridge"`` or
+        ``"python-can inline"`` (meta.json ``bus.path``)."""
+        if self.bridges:
+            return "python-can bridge"
+        return "raw" if self.raw else "python-can inline"
 
     @property
     def bus_links(self) -> list[BusLink]:
@@ -456,8 +466,7 @@ class HilLoop:
                             "buses": list(self.tables.bus_names)},
                 "bus": {"channel_info": str(getattr(self.bus, "channel_info", "")),
                         "class": type(self.bus).__name__,
-                        "path": ("python-can bridge" if self.bridges else
-                                 "raw" if self.raw else "python-can inline")},
+                        "path": self.io_path},
                 "machine": machine_facts(), **self.extra_meta}
 
     # ---- run ----
