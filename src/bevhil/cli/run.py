@@ -62,8 +62,10 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    help="mapping of the plant's inputs and outputs onto the ECU's DBC "
                         "(docs/mapping.md; default: the config's [bus] mapping, else bevhil's own)")
     p.add_argument("--python-can", action="store_true",
-                   help="with --interface socketcan: go through python-can instead of the raw "
-                        "AF_CAN fast path (docs/hil-loop.md)")
+                   help="with --interface socketcan: go through python-can instead of raw "
+                        "AF_CAN sockets (the compiled loop behind the python-can bridge, or "
+                        "the cycle in Python with loop.python_can_path = \"inline\"; "
+                        "docs/hil-loop.md)")
     p.add_argument("--faults", default=None, metavar="TOML",
                    help="fault scenario: a timeline of faults to inject (docs/faults.md; "
                         "default: the config's faults.scenario)")
