@@ -3,9 +3,10 @@
 Default: the paper's car on the hill-up scenario, both nodes in this process: the plant
 on its compiled raw path over an AF_UNIX pair (interface ``pair``), the ECU on python-can
 bridged to it. ``--interface virtual`` puts the plant on python-can's virtual bus instead
-(the compiled loop behind bevhil.canio.bridge). ``--interface socketcan --channel vcan0`` runs the plant as a second
-process (``bevhil run``). The run directory gets the CAN log, trace.csv, the ECU's view,
-fig.png (HIL against the offline simulation) and report.json/.png/.html.
+(the compiled loop behind bevhil.canio.bridge). ``--interface socketcan --channel vcan0``
+runs the plant as a second process (``bevhil run``). The run directory gets the CAN log,
+trace.csv, the ECU's view, fig.png (HIL against the offline simulation) and
+report.json/.png/.html.
 """
 
 from __future__ import annotations
