@@ -610,7 +610,7 @@ def run_callgrind(workdir: Path, cycles: int, old_rev: str) -> dict:
     dbc = ROOT / "dbc" / "bevhil.dbc"
     out = {"cycles": cycles, "old_rev": old_rev}
     variants = [("old", snaps["old"], []), ("new", snaps["new"], []),
-                ("new-raw", snaps["new"], ["--raw"])]
+                ("new-raw", snaps["new"], ["--raw"]), ("new-bridge", snaps["new"], ["--bridge"])]
     for name, src, flags in variants:
         # numba's cache is keyed by CPU name and features, and valgrind's CPU has no AVX-512:
         # both snapshots are compiled for the generic x86-64 CPU, outside valgrind first
@@ -878,14 +878,16 @@ def main() -> None:
     if "error" in cg:
         print(f"callgrind: {cg['error']}")
     else:
-        for name in ("old", "new", "new-raw"):
+        for name in ("old", "new", "new-raw", "new-bridge"):
             r = cg.get(name, {})
             if "error" in r:
                 print(f"callgrind {name}: {r['error']}")
                 continue
             label = {"old": f"{cg['old_rev']} (before the node), python-can shell",
                      "new": "this tree, python-can shell",
-                     "new-raw": "this tree, raw path (AF_UNIX pair, catch-up, no spin)"}[name]
+                     "new-raw": "this tree, raw path (AF_UNIX pair, catch-up, no spin)",
+                     "new-bridge": "this tree, python-can bus behind the bridge (loop + the "
+                                   "bridge's threads; catch-up, no spin)"}[name]
             t, n = r["totals"], cg["cycles"]
             walls = " + ".join(f"{r['info'][k]['wall_s']:.0f}" for k in sorted(t))
             print(f"callgrind {label}: {r['per_cycle']:,.0f} instructions per cycle = "

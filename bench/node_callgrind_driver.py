@@ -16,6 +16,11 @@ back to back, none is dropped, nothing spins, so every cycle does the same work 
 bench); ``on_cycle`` (called between the compiled 10-cycle chunks) drains what the plant
 sent and queues one MotorCommand per chunk: again one command every 10 cycles.
 
+``--bridge``: the same on a python-can bus (an in-memory one whose receive blocks up to
+its timeout, as python-can's do) behind ``bevhil.canio.bridge``: the compiled loop plus the
+bridge's two threads, all counted (callgrind counts every thread of the process); one
+command per 10-cycle chunk, queued from ``on_cycle``.
+
 Usage: ``PYTHONPATH=<src> valgrind --tool=callgrind .venv/bin/python
 bench/node_callgrind_driver.py --cycles 2000 --dbc dbc/bevhil.dbc``.
 """
@@ -62,9 +67,13 @@ def main() -> None:
     ap.add_argument("--cycles", type=int, default=2000)
     ap.add_argument("--dbc", required=True)
     ap.add_argument("--raw", action="store_true", help="the raw fast path (AF_UNIX pair)")
+    ap.add_argument("--bridge", action="store_true",
+                    help="the compiled loop behind the python-can bridge")
     args = ap.parse_args()
     if args.raw:
         return main_raw(args)
+    if args.bridge:
+        return main_bridge(args)
     codec = Codec.from_file(args.dbc)
     enc = codec.encoder("MotorCommand")
     cmds = [can.Message(arbitration_id=enc.frame_id, is_extended_id=False,
@@ -129,6 +138,62 @@ def main_raw(args) -> None:
                    overruns=res.overruns, skipped=res.skipped)
     a.close()
     b.close()
+    print(json.dumps(out))
+
+
+class QueueBus(can.BusABC):
+    """In memory, with python-can's receive semantics: blocks up to *timeout* when empty."""
+
+    def __init__(self):
+        import queue
+
+        self.rx = queue.SimpleQueue()
+        self._empty = queue.Empty
+        self.sent = 0
+        self.channel_info = "queue"
+        self._periodic_tasks = []
+        self._filters = None
+        self._is_shutdown = False
+
+    def _recv_internal(self, timeout):
+        try:
+            return self.rx.get(timeout=timeout), True
+        except self._empty:
+            return None, True
+
+    def send(self, msg, timeout=None):
+        self.sent += 1
+
+    def shutdown(self):
+        self._is_shutdown = True
+
+
+def main_bridge(args) -> None:
+    from bevhil.config.load import with_overrides
+
+    codec = Codec.from_file(args.dbc)
+    enc = codec.encoder("MotorCommand")
+    cmds = [can.Message(arbitration_id=enc.frame_id, is_extended_id=False,
+                        data=enc.encode([20.0, 0.0, 1, 1, c])) for c in range(16)]
+    bus = QueueBus()
+    queued = [0]
+
+    def on_cycle(loop):  # between chunks
+        bus.rx.put(cmds[queued[0] % 16])
+        queued[0] += 1
+
+    cfg = with_overrides(Config(), loop={"overrun_policy": "catch-up", "spin_s": 0.0,
+                                         "command_timeout_s": 1.0})
+    loop = HilLoop(cfg, bus, duration_s=max(args.cycles, 1) / 1000.0, on_cycle=on_cycle,
+                   realtime=RealtimeRequest(freeze_gc=False, switch_interval_s=None))
+    loop.prepare()
+    out = {"bevhil": bevhil.__file__, "bridged": bool(loop.bridges), "cycles": 0}
+    if args.cycles > 0:
+        res = loop.run()
+        out.update(cycles=res.cycles, ok=res.command_reasons.get("OK", 0), queued=queued[0],
+                   sent=bus.sent, state=res.final_state, overruns=res.overruns,
+                   skipped=res.skipped)
+    bus.shutdown()
     print(json.dumps(out))
 
 
