@@ -1,24 +1,26 @@
 """``HilLoop``: the plant on a CAN bus in soft real time.
 
-Lifecycle: **Init** (build codec, monitor and status senders; open the recorder; compile
-the numba kernels with ``Plant.warm_up``) -> real-time settings -> ``READY=1`` to systemd ->
-cycles until the duration is over or :meth:`HilLoop.request_stop` -> ``STOPPING=1``, the
-recorder flushed and closed. The bus is opened by the caller (``canio.bus.open_bus``) and
-handed in, so tests pass python-can's ``virtual`` bus or a fake one.
+Lifecycle: **Init** (the mapping's tables and the plant node; open the recorder; compile
+or load the numba kernels) -> real-time settings -> ``READY=1`` to systemd -> cycles until
+the duration is over or :meth:`HilLoop.request_stop` -> ``STOPPING=1``, the recorder
+flushed and closed. The bus is opened by the caller (``canio.bus.open_bus``) and handed
+in, so tests pass python-can's ``virtual`` bus, a fake one or a raw socket.
 
-One cycle (deadline index ``k``, see :mod:`bevhil.rt.schedule`):
+One cycle (deadline index ``k``, see :mod:`bevhil.rt.schedule`), on every path (the
+compiled loop of :mod:`bevhil.rt.rawio`, for raw sockets and behind
+:mod:`bevhil.canio.bridge`; :meth:`HilLoop._cycle` inline):
 1. wait for the deadline (sleep, then spin ``loop.spin_s``); the previous cycle's timing
-   row is completed with what the wait found (overrun, skipped) and committed;
-2. drain received frames without blocking, at most ``loop.max_rx_per_cycle``: every one is
-   logged; MotorCommand -> ``CommandMonitor.on_frame``; PlantControl -> applied only when
-   ``control.plant_control_enabled`` (else counted in ``control_rejected``); any other id
-   counted in ``rx_other``;
-3. ``monitor.update(now)``; the effective command goes to the plant: in Running the last
-   accepted command, in Ready, SafeState and Fault mode Off at zero torque;
-4. ``plant.step()`` (not while paused); a rolled-back non-finite step enters **Fault**;
-5. the status messages due on ``k`` (:mod:`bevhil.canio.tx`); the trace row when due;
-   watchdog ping and ``STATUS=`` line; the recorder's flush tick;
-6. the timing row (lateness, compute time, frames in/out, state).
+   row is completed with what the wait found (overrun, skipped);
+2. drain received frames without blocking, at most ``loop.max_rx_per_cycle``, into the
+   node's frame records (every one is logged);
+3. :func:`bevhil.node.kernel.node_cycle`: frame checks and E2E of each received frame
+   (commands to the monitor, PlantControl applied only with
+   ``control.plant_control_enabled``, other ids counted in ``rx_other``), the monitor's
+   update, the plant step (not while paused; a rolled-back non-finite step enters
+   **Fault**), the faults of the fault table, the status messages due on ``k``;
+4. send them; the trace row when due; watchdog ping and ``STATUS=`` line; the recorder's
+   flush tick (the shell thread, per ring set, on the compiled paths);
+5. the timing row (lateness, compute time, frames in/out, state).
 
 PlantState: Init before the loop runs (nothing is sent then); Ready / Running / SafeState
 from the command monitor (see docs/can-interface.md); Fault after a non-finite plant step
@@ -64,6 +66,7 @@ import cantools
 import numba
 import numpy as np
 
+from bevhil.canio.bridge import PythonCanBridge
 from bevhil.canio.bus import reopener
 from bevhil.canio.codec import Codec
 from bevhil.config import Config
@@ -142,6 +145,9 @@ class LoopResult:
     faults: list = field(default_factory=list)
     #: what the faults did to frames: dropped, delayed, duplicated, rx ignored, ...
     fault_effects: dict = field(default_factory=dict)
+    #: python-can buses behind the bridge (bevhil.canio.bridge), per bus: frames moved,
+    #: invalid frames, the threads' CPU time (s); empty on the raw path and inline
+    bridge: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -200,13 +206,20 @@ class HilLoop:
     ``recorder`` (a :class:`bevhil.rt.recorder.Recorder`, or None for no recording),
     ``notifier`` (default disabled), ``realtime`` (:class:`RealtimeRequest`; default from
     ``cfg.loop``), ``rate_hz`` (overrides ``loop.rate_hz``), ``duration_s`` (None: until
-    :meth:`request_stop`), ``on_cycle`` (called as ``on_cycle(loop)``: on the python-can
-    path at the end of each cycle's work, before its compute time is measured (tests use
-    it to advance a manual clock or to inject frames); on the raw path once per drained ring
-    set (~10 ms), on the shell thread while the loop runs on), ``meta`` (extra entries for meta.json), ``reopen`` (a
+    :meth:`request_stop`), ``on_cycle`` (called as ``on_cycle(loop)``: on the inline
+    python-can path at the end of each cycle's work, before its compute time is measured
+    (tests use it to advance a manual clock or to inject frames); on the raw path and behind
+    the bridge once per drained ring set (~10 ms), on the shell thread while the loop runs
+    on), ``meta`` (extra entries for meta.json), ``reopen`` (a
     zero-argument callable that opens the bus again after a bus fault; default
     :func:`bevhil.canio.bus.reopener` of ``bus``, None for a bus ``open_bus`` did not open:
     then the loop waits for the same bus to work again).
+
+    Which path runs: raw sockets (:class:`bevhil.rt.rawio.RawSocket`) -> the compiled loop;
+    python-can buses -> the compiled loop behind a :class:`bevhil.canio.bridge.PythonCanBridge`
+    each (``loop.python_can_path = "bridge"``, the default), or the cycle in Python
+    (``"inline"``; always for an FMU plant and under a clock other than
+    :class:`~bevhil.rt.clock.MonotonicClock`).
     """
 
     def __init__(self, cfg: Config, bus: can.BusABC, *, clock=None, codec: Codec | None = None,
@@ -274,10 +287,24 @@ class HilLoop:
         self.rx_ids = tuple(i for i in (self.cmd_id, self.ctrl_id) if i is not None)
         self.state = PlantState.INIT
         self.result = LoopResult()
-        self.link = BusLink(bus, reopen, self.result, on_new_bus=self._new_bus,
-                            describe_loss=self._loss_text)
-        self.link.after_back = (f"; commands are accepted after {lp.recover_count} "
-                                f"consecutive valid frames")
+        after_back = (f"; commands are accepted after {lp.recover_count} consecutive valid "
+                      f"frames")
+        #: python-can buses on the compiled loop (bevhil.canio.bridge): one bridge a bus;
+        #: empty on the raw path and on the inline python-can path
+        self.bridges: list[PythonCanBridge] = []
+        if self._bridged(lp.python_can_path):
+            for i, b in enumerate(self.bus_list):
+                self.bridges.append(PythonCanBridge(
+                    b, names[i], self.result, reopen=reopen if i == 0 else reopener(b),
+                    describe_loss=self._loss_text, after_back=after_back,
+                    on_new_bus=self._bridged_new_bus if i == 0 else None, recorder=recorder))
+            self.bus_list = [br.loop_end for br in self.bridges]
+            # the loop's end of the pair never fails: bus loss is the bridge's (its link)
+            self.link = BusLink(self.bus_list[0], None, self.result, name=f"{names[0]} (pair)")
+        else:
+            self.link = BusLink(bus, reopen, self.result, on_new_bus=self._new_bus,
+                                describe_loss=self._loss_text)
+            self.link.after_back = after_back
         self._stop = False
         self._prepared = False
         rec_rate = cfg.recording.trace_rate_hz
@@ -302,9 +329,35 @@ class HilLoop:
                               "from Python), but got raw SocketCAN sockets: use --python-can")
         if self.raw:
             self._raw_setup()
+        log.info("I/O path: %s (%d bus%s)", self.io_path, len(self.bus_list),
+                 "es" if len(self.bus_list) > 1 else "")
         #: frames the last cycle took in (their records: node.rx_meta[:last_nrx], with the
         #: message index and the reason each got, bevhil.node.kernel.R_MSG / R_REASON)
         self.last_nrx = 0
+
+    def _bridged(self, mode: str) -> bool:
+        """python-can buses go behind bridges: with ``loop.python_can_path = "bridge"``, a
+        plant of the built-in kind and the wall clock (the compiled loop reads
+        CLOCK_MONOTONIC itself; a ManualClock's cycles run in Python)."""
+        if mode != "bridge" or self.external or type(self.clock) is not MonotonicClock:
+            return False
+        return not any(isinstance(b, rawio.RawSocket) for b in self.bus_list)
+
+    @property
+    def io_path(self) -> str:
+        """Which path moves the frames: ``"raw"``, ``"python-can bridge"`` or
+        ``"python-can inline"`` (meta.json ``bus.path``)."""
+        if self.bridges:
+            return "python-can bridge"
+        return "raw" if self.raw else "python-can inline"
+
+    @property
+    def bus_links(self) -> list[BusLink]:
+        """The link of each bus (loss, recovery, counters): the bridges' behind a bridge."""
+        return [br.link for br in self.bridges] if self.bridges else [self.link]
+
+    def _bridged_new_bus(self, new) -> None:
+        self.bus = new
 
     def _load_scenario(self, name: str) -> None:
         path = resolve_scenario_path(name, self.cfg.source)
@@ -413,7 +466,8 @@ class HilLoop:
                 "mapping": {"source": self.mapping.source, "dbc": self.mapping.dbc_path,
                             "buses": list(self.tables.bus_names)},
                 "bus": {"channel_info": str(getattr(self.bus, "channel_info", "")),
-                        "class": type(self.bus).__name__},
+                        "class": type(self.bus).__name__,
+                        "path": self.io_path},
                 "machine": machine_facts(), **self.extra_meta}
 
     # ---- run ----
@@ -497,6 +551,7 @@ class HilLoop:
         self.plant.t = float(node.s[kn.S_T])
         res.sim_time_s = self.plant.t
         res.tx_frames = self._tx_sent
+        self._stop_bridges()
         self.link.finish(self.clock.now())
         if self._fault_server is not None:
             self._fault_server.stop()
@@ -682,6 +737,8 @@ class HilLoop:
         thread = threading.Thread(target=self._raw_loop_body, name="bevhil-loop", daemon=True)
         thread.start()
         self.result.realtime["loop_thread"] = thread.native_id
+        if self.bridges:
+            self._start_bridges()
         self._shell_scheduling()
         clean = False
         try:
@@ -711,6 +768,34 @@ class HilLoop:
                               type(exc).__name__, exc)
         if self._rt_exc is not None:
             raise self._rt_exc
+
+    def _start_bridges(self) -> None:
+        """The bridges' threads: SCHED_FIFO one below the loop's priority when the loop has
+        SCHED_FIFO (a frame goes out as soon as the loop hands it over), on the shell's
+        CPUs when the loop is pinned and there are others."""
+        rt = self.rt
+        prio = 0
+        cpus: tuple[int, ...] = ()
+        if rt is not None:
+            if rt.scheduler == "SCHED_FIFO":
+                prio = max(1, self.realtime_request.fifo_priority - 1)
+            if self.realtime_request.cpus:
+                cpus = tuple(sorted(set(self._caller_cpus) - set(rt.cpus)))
+        for br in self.bridges:
+            br.start(fifo_priority=prio, cpus=cpus)
+        self.result.realtime["bridge"] = {"fifo_priority": prio, "cpus": list(cpus)}
+
+    def _stop_bridges(self) -> None:
+        res = self.result
+        now = self.clock.now()
+        for br in self.bridges:
+            br.stop()
+            br.finish(now)
+            res.bridge[br.name] = {"rx_frames": br.rx_frames, "tx_frames": br.tx_frames,
+                                   "rx_invalid": br.rx_invalid, "tx_invalid": br.tx_invalid,
+                                   "tx_failed": br.tx_failed,
+                                   "rx_thread_cpu_s": br.cpu_s["rx"],
+                                   "tx_thread_cpu_s": br.cpu_s["tx"]}
 
     def _shell_scheduling(self) -> None:
         """The shell thread (this one) leaves SCHED_FIFO and the loop's CPUs to the loop."""
