@@ -29,29 +29,45 @@ from fractions import Fraction
 from pathlib import Path
 
 import can
+import cantools
 import numpy as np
 import pytest
+from crccheck.crc import Crc8SaeJ1850
 
-from bevhil.canio.codec import Codec
-from bevhil.canio.command import CommandMonitor, MonitorState
-from bevhil.canio.dbc import load_and_check
 from bevhil.config import Config
 from bevhil.config.load import with_overrides
+from bevhil.node import kernel as kn
+from bevhil.node.mapping import mapping_for
+from bevhil.node.node import PlantNode
+from bevhil.node.quantities import Fault
+from bevhil.node.tables import build_tables
 from bevhil.plant import indices as ix
 from bevhil.rt.clock import ManualClock
 from bevhil.rt.loop import HilLoop
 from bevhil.rt.realtime import RealtimeRequest
+from bevhil.sim.plant import Plant
 
 REPO = Path(__file__).resolve().parents[2]
-CODEC = Codec(load_and_check(REPO / "dbc" / "bevhil.dbc")[0])
-ENC = CODEC.encoder("MotorCommand")
-CMD_ID = CODEC.command_frame_id
+DB = cantools.database.load_file(str(REPO / "dbc" / "bevhil.dbc"), strict=True)
+CMD = DB.get_message_by_name("MotorCommand")
+CMD_ID = CMD.frame_id
+MAPPING = mapping_for(Config())
 #: every loop rate the loop accepts whose period divides all DBC cycle times (10, 20, 100 ms)
 RATES = [r for r in range(100, 5001, 100)
-         if all((c * r) % 1000 == 0 for c in set(CODEC.cycle_times_ms.values()))]
+         if all((m.cycle_time * r) % 1000 == 0 for m in DB.messages if m.cycle_time)]
 JITTER_STEPS = 64  # wake lateness in units of period / 64, at most 31 of them
 T0 = 100.0
 READY, RUNNING, SAFE = 1, 2, 3
+
+
+def command(torque: float, counter: int, mode: int = 1, enable: int = 1) -> bytes:
+    """A MotorCommand built with cantools, its CRC-8 SAE J1850 (byte 7) by crccheck:
+    independent of the node's encoder (*mode* may be off the value table)."""
+    data = bytearray(CMD.encode({"TorqueRequest": torque, "SpeedRequest": 0.0,
+                                 "ControlMode": mode, "Enable": enable,
+                                 "AliveCounter": counter, "Checksum": 0}, strict=False))
+    data[7] = Crc8SaeJ1850.calc(data[:7])
+    return bytes(data)
 
 
 def fuzz_seed() -> int:
@@ -133,7 +149,7 @@ def run_trial(rng: np.random.Generator, tr: dict) -> dict:
 
     def valid(torque, mode=1, enable=1):
         nonlocal ecu_counter
-        data = ENC.encode([torque, 0.0, mode, enable, ecu_counter])
+        data = command(torque, ecu_counter, mode, enable)
         ecu_counter = (ecu_counter + 1) % 16
         return data
 
@@ -224,7 +240,7 @@ def run_trial(rng: np.random.Generator, tr: dict) -> dict:
     for data in plan.pop(-1, ()):
         bus.rx.append(frame(data))
     clock = JitterClock(T0, 1.0 / rate, late)
-    loop = HilLoop(cfg, bus, clock=clock, codec=CODEC, duration_s=end / rate, on_cycle=hook,
+    loop = HilLoop(cfg, bus, clock=clock, duration_s=end / rate, on_cycle=hook,
                    realtime=RealtimeRequest(freeze_gc=False, switch_interval_s=None))
     try:
         loop.run()
@@ -299,11 +315,55 @@ def test_timeout_and_recovery_trials_through_the_loop():
     assert sum(tally.values()) == n_trials >= 1
 
 
+class NodeCycles:
+    """The compiled node (``PlantNode``) of one trial's config, cycled by hand at explicit
+    wake times: no loop, no clock, no bus. Its plant is shared per rate (it takes ~25 ms to
+    build; the monitor does not read it)."""
+
+    _plants: dict[int, Plant] = {}
+
+    def __init__(self, rate: int, timeout_us: int, recover: int):
+        cfg = with_overrides(Config(), loop={"command_timeout_s": timeout_us / 1e6,
+                                             "recover_count": recover})
+        plant = self._plants.get(rate)
+        if plant is None:
+            plant = self._plants[rate] = Plant(Config(), 1.0 / rate)
+        self.node = PlantNode(build_tables(MAPPING, 1.0 / rate), plant, cfg)
+        assert self.node.par[kn.P_TIMEOUT] == timeout_us / 1e6
+        self.k = 0
+
+    def reset(self, now: float) -> None:
+        self.node.reset_monitor(now)
+
+    def cycle(self, now: float, frame: bytes | None = None) -> int:
+        """One cycle woken at *now* (taking *frame*, if any); returns the frame's reason."""
+        node = self.node
+        nrx = 0
+        if frame is not None:
+            node.rx_meta[0, :4] = (0, CMD_ID, 0, len(frame))
+            node.rx_data[0, :len(frame)] = np.frombuffer(frame, dtype=np.uint8)
+            nrx = 1
+        node.cycle(nrx, now, self.k, 0, 0.0, False)
+        self.k += 1
+        return int(node.rx_meta[0, kn.R_REASON]) if nrx else -1
+
+    @property
+    def state(self) -> int:
+        return self.node.state
+
+    @property
+    def effective(self) -> tuple[float, float]:
+        """(mode, torque) the plant got this cycle."""
+        u = self.node.plant.u
+        return float(u[ix.U_MODE]), float(u[ix.U_TORQUE])
+
+
 def test_monitor_trials_with_random_frame_times_within_a_cycle():
-    """The monitor alone (it never reads a clock): 2,000 trials with the last valid frame at
-    a random time inside a cycle (k + j/1000 periods), the full timeout range up to 10 s,
-    ``update`` at every cycle deadline around the expected one. SafeState at the first
-    deadline at or after t_last + timeout, i.e. within timeout + one cycle of the frame."""
+    """The compiled node's monitor alone (it never reads a clock; the cycles are called
+    with explicit wake times): 2,000 trials with the last valid frame at a random time
+    inside a cycle (k + j/1000 periods), the full timeout range up to 10 s, a cycle at
+    every cycle deadline around the expected one. SafeState at the first deadline at or
+    after t_last + timeout, i.e. within timeout + one cycle of the frame."""
     seed = fuzz_seed()
     print(f"\nmonitor trials: BEVHIL_FUZZ_SEED={seed}")
     rng = np.random.default_rng(seed)
@@ -312,7 +372,7 @@ def test_monitor_trials_with_random_frame_times_within_a_cycle():
         P = Fraction(1, rate)
         timeout = Fraction(int(rng.integers(5000, 10_000_001)), 1_000_000)
         R = int(rng.integers(1, 10))
-        m = CommandMonitor(CODEC, timeout_s=float(timeout), recover_count=R)
+        m = NodeCycles(rate, int(timeout * 1_000_000), R)
         t0 = 50.0
         ctr = int(rng.integers(0, 16))
         c_f = int(rng.integers(0, 50))
@@ -321,23 +381,26 @@ def test_monitor_trials_with_random_frame_times_within_a_cycle():
         m.reset(t0 + float(t_f))  # armed at the frame: it is Running, not late
         where = f"seed {seed} trial {i}: rate {rate}, timeout {float(timeout)}, frame at " \
                 f"{float(t_f)} s"
-        assert m.on_frame(ENC.encode([10.0, 0.0, 1, 1, ctr]), 8, t0 + float(t_f)) == 0, where
-        assert m.state == MonitorState.RUNNING, where
+        assert m.cycle(t0 + float(t_f), command(10.0, ctr)) == kn.OK, where
+        assert m.state == RUNNING and m.effective == (ix.MODE_TORQUE, 10.0), where
         c_exp = math.ceil((t_f + timeout) / P)  # first deadline at or after
         assert c_exp * P - (t_f + timeout) < P  # within timeout + one cycle of the frame
         for c in sorted({c_f + 1, max(c_f + 1, c_exp - 2), max(c_f + 1, c_exp - 1)}):
             if c < c_exp:
-                assert m.update(t0 + float(c * P)) == MonitorState.RUNNING, f"{where}: c {c}"
-        assert m.update(t0 + float(c_exp * P)) == MonitorState.SAFE_STATE, where
-        assert m.effective.torque_nm == 0.0 and m.faults & 1, where
+                m.cycle(t0 + float(c * P))
+                assert m.state == RUNNING, f"{where}: c {c}"
+        m.cycle(t0 + float(c_exp * P))
+        assert m.state == SAFE, where
+        assert m.effective == (ix.MODE_OFF, 0.0), where
+        assert m.node.faults & Fault.COMMAND_TIMEOUT, where
         # recovery: R consecutive valid frames within the timeout of each other
         t = c_exp * P
         ctr = int(rng.integers(0, 16))
         for j in range(R):
             t += min(timeout / 2, P * int(rng.integers(0, 4)))
-            m.update(t0 + float(t))
-            assert m.on_frame(ENC.encode([20.0 + j, 0.0, 1, 1, ctr]), 8, t0 + float(t)) == 0
+            m.cycle(t0 + float(t))
+            assert m.cycle(t0 + float(t), command(20.0 + j, ctr)) == kn.OK, where
             ctr = (ctr + 1) % 16
-            want = MonitorState.RUNNING if j == R - 1 else MonitorState.SAFE_STATE
+            want = RUNNING if j == R - 1 else SAFE
             assert m.state == want, f"{where}: after {j + 1} of {R} frames"
-        assert m.effective.torque_nm == 20.0 + R - 1, where
+        assert m.effective == (ix.MODE_TORQUE, 20.0 + R - 1), where

@@ -1,6 +1,7 @@
 """Numerical guards as properties (hypothesis): random valid configs and random command
 sequences keep the plant finite, SOC in [0, 1] with BatteryLimit flagged at the edges, and
-every value the plant would publish inside its DBC range."""
+every value the plant would publish inside its DBC range. The frames are the compiled
+node's (its outputs and tx encoder, as its cycle runs them), decoded with cantools."""
 
 import math
 from pathlib import Path
@@ -9,18 +10,43 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from bevhil.canio.codec import Codec
 from bevhil.canio.dbc import load_dbc
-from bevhil.canio.tx import TX_SIGNALS, TxStatus, plant_providers
 from bevhil.config import Config, with_overrides
+from bevhil.node import kernel as kn
+from bevhil.node.mapping import mapping_for
+from bevhil.node.node import PlantNode
+from bevhil.node.tables import M_LEN, M_ROLE, MAX_DATA, ROLE_TX, build_tables
 from bevhil.plant import indices as ix
 from bevhil.sim.plant import Plant
 
 ROOT = Path(__file__).resolve().parents[2]
 DB = load_dbc(ROOT / "dbc/bevhil.dbc")
+TABLES = build_tables(mapping_for(Config()), 1e-3)
+#: the value each physics signal publishes, in its DBC unit, from the plant's SI arrays
+#: (docs/can-interface.md); the odometer and the counter echo are 0 here (no node cycle ran)
+EXPECTED = {
+    "MotorStatus": {"MotorSpeed": lambda y, x: y[ix.Y_OMEGA] * 60.0 / (2.0 * math.pi),
+                    "MotorTorque": lambda y, x: y[ix.Y_TORQUE],
+                    "MotorCurrent": lambda y, x: y[ix.Y_MOTOR_I],
+                    "MotorVoltage": lambda y, x: y[ix.Y_MOTOR_V],
+                    "CommandCounterEcho": lambda y, x: 0.0},
+    "BatteryStatus": {"PackVoltage": lambda y, x: y[ix.Y_PACK_V],
+                      "PackCurrent": lambda y, x: y[ix.Y_PACK_I],
+                      "SOC": lambda y, x: x[ix.X_SOC] * 100.0},
+    "VehicleStatus": {"VehicleSpeed": lambda y, x: y[ix.Y_SPEED] * 3.6,
+                      "Grade": lambda y, x: math.tan(y[ix.Y_GRADE]) * 100.0,
+                      "Odometer": lambda y, x: 0.0},
+    "BatteryLimits": {"MaxDischargeCurrent": lambda y, x: y[ix.Y_IDIS_LIM],
+                      "MaxChargeCurrent": lambda y, x: y[ix.Y_ICHG_LIM]},
+}
+TX_MSGS = [(m, TABLES.names[m]) for m in range(TABLES.n_messages)
+           if TABLES.msg[m, M_ROLE] == ROLE_TX and TABLES.names[m] != "PlantStatus"]
+assert sorted(n for _, n in TX_MSGS) == sorted(EXPECTED)
 RANGES = {name: [(s.name, s.minimum, s.maximum) for s in
                  (DB.get_message_by_name(name).get_signal_by_name(n) for n in sigs)]
-          for name, sigs in TX_SIGNALS.items() if name != "PlantStatus"}
+          for name, sigs in EXPECTED.items()}
+for _name, _ranges in RANGES.items():  # the oracle names every signal of the message
+    assert {n for n, *_ in _ranges} == {s.name for s in DB.get_message_by_name(_name).signals}
 # "no limit" (a guard that is not configured) publishes as the top of the range
 OPEN_ENDED = {"MaxDischargeCurrent", "MaxChargeCurrent"}
 
@@ -48,33 +74,38 @@ segment = st.tuples(
 )
 
 
-CODEC = Codec(DB)
-ENC = {name: CODEC.encoder(name, list(TX_SIGNALS[name])) for name in RANGES}
-
-
-def _check_published(pl, status, strict):
+def _check_published(node, strict):
     """Every published value decodes inside its DBC range. With the rating limits on
     (``strict``) the plant's own values are inside without clamping; with the paper's ideal
     parts an extreme command can drive e.g. the motor current past the DBC range, and the
-    encoder then clamps it and counts the clamp."""
-    prov = plant_providers(pl.y, pl.x, status)
-    for name, fn in prov.items():
-        values = fn()
-        enc = ENC[name]
-        before = enc.clamp_count
-        data = enc.encode(values)
-        decoded = DB.decode_message(enc.frame_id, data, decode_choices=False)
+    node's encoder then clamps it and counts the clamp. A value inside its range is
+    published as itself (within half a step of the signal's scale)."""
+    pl, t = node.plant, node.tables
+    kn.fill_outputs(node.s, pl.buf, node.ring, node.out)
+    data = np.zeros(MAX_DATA, dtype=np.uint8)
+    for m, name in TX_MSGS:
+        clamped = kn.encode_message(t.msg, t.bind, t.bindf, t.enum, t.muxv, t.e2e, node.ms, m,
+                                    node.out, data)
+        frame = data[: t.msg[m, M_LEN]].tobytes()
+        msg = DB.get_message_by_name(name)
+        decoded = DB.decode_message(msg.frame_id, frame, decode_choices=False)
         outside = False
-        for (sig, lo, hi), v in zip(RANGES[name], values):
+        for sig, lo, hi in RANGES[name]:
+            v = EXPECTED[name][sig](pl.y, pl.x)
             assert lo <= decoded[sig] <= hi, f"{name}.{sig} published {decoded[sig]}"
             if sig in OPEN_ENDED and v == math.inf:
+                assert decoded[sig] == hi, f"{name}.{sig}: no limit published as {decoded[sig]}"
                 continue  # no limit configured: published as the top of the range
             assert math.isfinite(v), f"{name}.{sig} = {v}"
             if not lo - 1e-9 <= v <= hi + 1e-9:
                 outside = True
                 assert not strict, f"{name}.{sig} = {v} outside [{lo}, {hi}] with limits on"
+            else:
+                half = msg.get_signal_by_name(sig).scale / 2
+                assert abs(decoded[sig] - v) <= half + 1e-9 * max(1.0, abs(v)), (
+                    f"{name}.{sig}: {v} published as {decoded[sig]}")
         if outside:
-            assert enc.clamp_count > before
+            assert clamped > 0, f"{name}: a value outside its range, no clamp counted"
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -82,7 +113,7 @@ def _check_published(pl, status, strict):
 def test_random_commands_keep_the_plant_finite_and_in_range(over, segments):
     cfg = with_overrides(Config(), **over)
     pl = Plant(cfg, 1e-3)
-    status = TxStatus()
+    node = PlantNode(TABLES, pl, cfg)
     for steps, mode, torque, speed, grade in segments:
         pl.command(mode, torque, speed)
         pl.set_grade_override(grade)
@@ -101,7 +132,7 @@ def test_random_commands_keep_the_plant_finite_and_in_range(over, segments):
                 assert pl.y[ix.Y_PACK_I] >= -1e-9  # no charge above the guard
             if i % 50 == 0 or i == steps - 1:
                 assert np.all(np.isfinite(pl.x))
-                _check_published(pl, status, strict=cfg.limits.enabled)
+                _check_published(node, strict=cfg.limits.enabled)
 
 
 @settings(max_examples=15, deadline=None)

@@ -4,8 +4,18 @@ from __future__ import annotations
 
 import pytest
 
-from bevhil.canio.tx import tx_schedule
+from bevhil.config import Config
 from bevhil.errors import ConfigError
+from bevhil.node.mapping import mapping_for
+from bevhil.node.tables import build_tables
+
+MAPPING = mapping_for(Config())
+
+
+def tx_schedule(period_s: float) -> list[tuple[str, int, int, int]]:
+    """(message, frame id, every, phase) of the node's tx messages at *period_s*."""
+    return build_tables(MAPPING, period_s).schedule()
+
 
 IDS = {"MotorStatus": 0x200, "BatteryStatus": 0x210, "VehicleStatus": 0x220,
        "BatteryLimits": 0x300, "PlantStatus": 0x310}
@@ -29,9 +39,10 @@ def test_phase_locked_cycle_indices_at_1khz(make_loop):
     (5000.0, {"MotorStatus": (50, 0), "BatteryStatus": (50, 1), "VehicleStatus": (100, 2),
               "BatteryLimits": (500, 3), "PlantStatus": (500, 4)}),
 ])
-def test_schedule_other_rates(codec, rate, expect):
-    got = {n: (e, p) for n, _, e, p in tx_schedule(codec, 1.0 / rate)}
+def test_schedule_other_rates(rate, expect):
+    got = {n: (e, p) for n, _, e, p in tx_schedule(1.0 / rate)}
     assert got == expect
+    assert {n: fid for n, fid, _, _ in tx_schedule(1.0 / rate)} == IDS
 
 
 def test_phase_at_100hz_through_the_loop(make_loop):
@@ -41,15 +52,15 @@ def test_phase_at_100hz_through_the_loop(make_loop):
     assert bus.ids_at(0x310) == [4, 14, 24, 34, 44]
 
 
-def test_rate_not_dividing_the_cycle_times(codec):
-    assert len(tx_schedule(codec, 1.0 / 300)) == 5  # 3, 6 and 30 periods: fine
+def test_rate_not_dividing_the_cycle_times():
+    assert len(tx_schedule(1.0 / 300)) == 5  # 3, 6 and 30 periods: fine
     with pytest.raises(ConfigError) as exc:
-        tx_schedule(codec, 1.0 / 333)
+        tx_schedule(1.0 / 333)
     assert str(exc.value) == ("loop.rate_hz: expected a rate at which every DBC cycle time is "
                               "a whole number of loop periods, but got 333 Hz (MotorStatus: "
                               "10 ms = 3.33 periods)")
     with pytest.raises(ConfigError, match=r"but got 250 Hz \(MotorStatus: 10 ms = 2.5 periods\)"):
-        tx_schedule(codec, 1.0 / 250)
+        tx_schedule(1.0 / 250)
 
 
 def test_skip_policy_keeps_phase_on_the_deadline_grid(make_loop):
