@@ -46,15 +46,17 @@ import cantools
 import numpy as np
 import pytest
 
-from bevhil.canio.codec import Codec
-from bevhil.canio.dbc import load_and_check
 from bevhil.config import Config
 from bevhil.config.load import with_overrides
 from bevhil.node import kernel as kn
+from bevhil.node.mapping import mapping_for
+from bevhil.node.node import PlantNode
+from bevhil.node.tables import build_tables
 from bevhil.plant import indices as ix
 from bevhil.rt.clock import ManualClock
 from bevhil.rt.loop import HilLoop
 from bevhil.rt.realtime import RealtimeRequest
+from bevhil.sim.plant import Plant
 
 REPO = Path(__file__).resolve().parents[2]
 DBC_PATH = REPO / "dbc" / "bevhil.dbc"
@@ -614,7 +616,6 @@ def run_fuzz(seed: int, cycles: int, frames_per_cycle: int, control_enabled: boo
     """One deterministic fuzz run; returns (loop, result, oracle, table, mismatches, bus,
     cycles by state, fault cycles)."""
     rng = np.random.default_rng(seed)
-    codec = Codec(load_and_check(DBC_PATH)[0])
     # a batch is at most 2 n + 2 frames (+ the ECU's, + a Reset): the loop takes all of it
     cfg = with_overrides(Config(), loop={"max_rx_per_cycle": 2 * frames_per_cycle + 3},
                          control={"plant_control_enabled": control_enabled}, **overrides)
@@ -622,7 +623,7 @@ def run_fuzz(seed: int, cycles: int, frames_per_cycle: int, control_enabled: boo
     T = round(cfg.loop.command_timeout_s * rate)
     assert abs(T - cfg.loop.command_timeout_s * rate) < 1e-9
     bus = FuzzBus()
-    loop = HilLoop(cfg, bus, clock=ManualClock(100.0), codec=codec, duration_s=cycles / rate,
+    loop = HilLoop(cfg, bus, clock=ManualClock(100.0), duration_s=cycles / rate,
                    realtime=RealtimeRequest(freeze_gc=False, switch_interval_s=None))
     oracle = Oracle(cfg, T, loop.plant.step_s)
     gen = Generator(rng, oracle, frames_per_cycle, weights)
@@ -835,12 +836,23 @@ def test_oracle_crc_and_builder_match_the_documented_examples():
     assert REASONS == tuple(kn.REASON_NAMES)  # the names of the rx records' stable codes
 
 
-def test_non_finite_requests_are_rejected_through_the_python_api():
-    """NON_FINITE cannot come from the bus (integer signals): the Python API path."""
-    from bevhil.canio.command import CommandValidator, Reason
-
-    v = CommandValidator(Codec(load_and_check(DBC_PATH)[0]))
-    for t, s in ((math.nan, 0.0), (0.0, math.inf), (-math.inf, math.nan)):
-        assert v.check_values(t, s, 1) == Reason.NON_FINITE
-    assert v.check_values(3000.0, 20000.0, 2) == Reason.OK
-    assert v.check_values(3000.1, 0.0, 1) == Reason.OUT_OF_RANGE
+def test_no_frame_is_non_finite_and_the_largest_raw_requests_are_out_of_range():
+    """NON_FINITE cannot come from the bus (integer signals): the largest raw values
+    (+-3276.7 N*m, +-32767 rpm) are OUT_OF_RANGE in the compiled node even with the limits
+    at the top of their range; the DBC range's ends (3000 N*m, 20000 rpm) pass."""
+    cfg = with_overrides(Config(), loop={"command_torque_limit_nm": 3000.0,
+                                         "command_speed_limit_rpm": 20000.0})
+    node = PlantNode(build_tables(mapping_for(cfg), 1e-3), Plant(cfg, 1e-3), cfg)
+    got = []
+    cases = ((30000, 20000, 2, "OK"), (-30000, -20000, 1, "OK"), (30001, 0, 1, "OUT_OF_RANGE"),
+             (0, 20001, 2, "OUT_OF_RANGE"), (32767, 0, 1, "OUT_OF_RANGE"),
+             (-32768, 0, 1, "OUT_OF_RANGE"), (0, 32767, 2, "OUT_OF_RANGE"),
+             (0, -32768, 2, "OUT_OF_RANGE"), (-32768, -32768, 1, "OUT_OF_RANGE"))
+    for i, (t_raw, s_raw, mode, _) in enumerate(cases):
+        data = command_bytes(t_raw, s_raw, mode, 1, i)
+        node.rx_meta[0, :4] = (0, CMD_ID, 0, 8)
+        node.rx_data[0, :8] = np.frombuffer(data, dtype=np.uint8)
+        node.cycle(1, i * 1e-3, i, 0, 0.0, False)
+        got.append(REASONS[node.rx_meta[0, kn.R_REASON]])
+    assert got == [want for *_, want in cases]
+    assert node.counts["NON_FINITE"] == 0

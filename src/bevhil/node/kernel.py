@@ -17,7 +17,7 @@ Rules (docs/can-interface.md has the user's view):
   counter (COUNTER_REPEAT / COUNTER_JUMP, against the reference, which every frame that
   passed the checksum becomes); SNA, a value outside the DBC range or the configured
   limits, a raw value outside the value table (OUT_OF_RANGE);
-* the command monitor of :mod:`bevhil.canio.command` (Ready / Running / SafeState, timeout,
+* the command monitor (:func:`monitor_update`, :func:`monitor_reset`: Ready / Running / SafeState, timeout,
   ``recover_count`` consecutive valid frames to leave SafeState or after a Reset);
 * PlantControl, when enabled: the same frame checks (counted in ``control_rejected`` and
   by reason), a grade outside the signal's DBC range or a SOC outside
