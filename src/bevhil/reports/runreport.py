@@ -27,7 +27,7 @@ from typing import Any
 import jsonschema
 import numpy as np
 
-from bevhil.canio.codec import Codec
+from bevhil.canio.dbc import load_and_check
 from bevhil.canio.dbcpath import resolve_dbc_path
 from bevhil.errors import BevhilError
 from bevhil.reports.capture import CaptureError, ChunkAnalysis
@@ -152,6 +152,24 @@ def _loop_section(header: dict, rows: np.ndarray) -> dict:
     }
 
 
+class _Field:
+    """An integer signal of bevhil's DBC (little-endian, all of them; load_and_check checks
+    the layout) read from a frame's bytes: raw bits, sign, ``raw * scale + offset``."""
+
+    __slots__ = ("shift", "mask", "sign", "scale", "offset")
+
+    def __init__(self, sig):
+        self.shift, self.mask = sig.start, (1 << sig.length) - 1
+        self.sign = 1 << (sig.length - 1) if sig.is_signed else 0
+        self.scale, self.offset = sig.scale, sig.offset
+
+    def value(self, data: bytes) -> int:
+        r = (int.from_bytes(data, "little") >> self.shift) & self.mask
+        if r & self.sign:
+            r -= self.mask + 1
+        return int(r * self.scale + self.offset)
+
+
 class _Latency:
     """AliveCounter of each received MotorCommand to its first CommandCounterEcho, fed
     with the run's frame chunks."""
@@ -164,14 +182,12 @@ class _Latency:
         if not self.ok:
             return
 
-        codec = Codec.from_file(dbc_path)
-        self.cmd_id = codec.encoder("MotorCommand").frame_id
-        self.st_id = codec.encoder("MotorStatus").frame_id
-        self.dec_cmd = codec.decoder("MotorCommand")
-        self.dec_st = codec.decoder("MotorStatus")
-        self.i_counter = list(self.dec_cmd.signal_names).index("AliveCounter")
-        self.i_echo = list(self.dec_st.signal_names).index("CommandCounterEcho")
-        self.st_period = codec.cycle_times_ms.get("MotorStatus", 10) / 1000.0
+        db, cycles = load_and_check(dbc_path)
+        cmd, st = db.get_message_by_name("MotorCommand"), db.get_message_by_name("MotorStatus")
+        self.cmd_id, self.st_id = cmd.frame_id, st.frame_id
+        self.f_counter = _Field(cmd.get_signal_by_name("AliveCounter"))
+        self.f_echo = _Field(st.get_signal_by_name("CommandCounterEcho"))
+        self.st_period = cycles.get("MotorStatus", 10) / 1000.0
 
     def add(self, fr) -> None:
         if not self.ok or not len(fr):
@@ -184,14 +200,11 @@ class _Latency:
             data = fr.data[i, :8].tobytes()
             t = float(fr.ts[i])
             if fr.ids[i] == self.cmd_id:
-                try:
-                    counter = int(self.dec_cmd.decode(data)[self.i_counter])
-                except Exception:  # malformed frames are the plant's to count, not ours
-                    continue
+                counter = self.f_counter.value(data)
                 self.commands += 1
                 self.pending.setdefault(counter, t)
             else:
-                echo = int(self.dec_st.decode(data)[self.i_echo])
+                echo = self.f_echo.value(data)
                 t0 = self.pending.pop(echo, None)
                 if t0 is not None:
                     self.lat.append(t - t0)

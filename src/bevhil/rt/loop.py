@@ -68,7 +68,6 @@ import numpy as np
 
 from bevhil.canio.bridge import PythonCanBridge
 from bevhil.canio.bus import reopener
-from bevhil.canio.codec import Codec
 from bevhil.config import Config
 from bevhil.config.load import to_dict
 from bevhil.errors import ConfigError
@@ -222,7 +221,7 @@ class HilLoop:
     :class:`~bevhil.rt.clock.MonotonicClock`).
     """
 
-    def __init__(self, cfg: Config, bus: can.BusABC, *, clock=None, codec: Codec | None = None,
+    def __init__(self, cfg: Config, bus: can.BusABC, *, clock=None, codec: object | None = None,
                  mapping: Mapping | None = None, plant: Plant | None = None, buses=None,
                  recorder=None, notifier: Notifier | None = None,
                  realtime: RealtimeRequest | None = None, rate_hz: float | None = None,
