@@ -4,8 +4,8 @@ The fake plant integrates a 1-D vehicle, ``v' = K * T`` (K = 1 / 58.4 m/s^2 per 
 paper car's ``R / (rho m_eq)``, config comment in configs/paper-2010.toml), a pack at a fixed
 voltage whose current is the motor power over that voltage (``I = T omega / V``), and a
 PlantState that follows the MotorCommands (Ready -> Running on Enable=1, 100 ms timeout ->
-SafeState) unless a test forces one. Every frame it sends is encoded with the Codec, on
-the DBC's cycle times. It runs two ways:
+SafeState) unless a test forces one. Every frame it sends is encoded with cantools
+(``Dbc`` of tests/rt/conftest.py), on the DBC's cycle times. It runs two ways:
 
 - ``plant_thread(...)``: a thread on python-can's ``virtual`` bus (unique channel per
   test), on the wall clock;
@@ -16,7 +16,9 @@ the DBC's cycle times. It runs two ways:
 from __future__ import annotations
 
 import collections
+import importlib.util
 import math
+import sys
 import threading
 import time
 import uuid
@@ -25,8 +27,6 @@ from pathlib import Path
 import can
 import pytest
 
-from bevhil.canio.codec import Codec, Reason
-from bevhil.canio.dbc import load_and_check
 from bevhil.rt.clock import ManualClock
 
 DBC_PATH = Path(__file__).resolve().parents[2] / "dbc" / "bevhil.dbc"
@@ -41,9 +41,19 @@ SCHEDULE = (("MotorStatus", 0.010, 0.000), ("BatteryStatus", 0.010, 0.001),
             ("PlantStatus", 0.100, 0.004))
 
 
+# the loop tests' cantools encoder and decoder (tests/rt/conftest.py), reused
+_NAME = "bevhil_tests_rt_conftest"
+if _NAME not in sys.modules:
+    _spec = importlib.util.spec_from_file_location(
+        _NAME, Path(__file__).resolve().parents[1] / "rt" / "conftest.py")
+    sys.modules[_NAME] = importlib.util.module_from_spec(_spec)
+    _spec.loader.exec_module(sys.modules[_NAME])
+Dbc = sys.modules[_NAME].Dbc
+
+
 @pytest.fixture(scope="session")
-def codec() -> Codec:
-    return Codec(load_and_check(DBC_PATH)[0])
+def codec() -> Dbc:
+    return Dbc(DBC_PATH)
 
 
 class FakePlant:
@@ -53,10 +63,11 @@ class FakePlant:
     ``commands``: ``(now, reason, values)`` of every MotorCommand frame received.
     """
 
-    def __init__(self, codec: Codec, *, pack_v: float = 300.0, max_dis: float = 3000.0,
+    def __init__(self, codec: Dbc, *, pack_v: float = 300.0, max_dis: float = 3000.0,
                  max_chg: float = 3000.0, force_state=None, soc: float = 80.0,
                  timeout_s: float = 0.1):
         self.codec = codec
+        self.cmd_id = codec.db.get_message_by_name("MotorCommand").frame_id
         self.enc = {name: codec.encoder(name, sigs) for name, sigs in (
             ("MotorStatus", ("MotorSpeed", "MotorTorque", "MotorCurrent", "MotorVoltage",
                              "CommandCounterEcho")),
@@ -78,7 +89,7 @@ class FakePlant:
         self.t0: float | None = None
         self.t = 0.0
         self.last_cmd: float | None = None
-        self.commands: list[tuple[float, Reason, tuple | None]] = []
+        self.commands: list[tuple[float, str, tuple | None]] = []
         self.currents: list[tuple[float, float]] = []  # (plant time, pack current)
         self.next_due = {name: phase for name, _, phase in SCHEDULE}
         self.lock = threading.Lock()
@@ -96,11 +107,11 @@ class FakePlant:
         self.t0 = now
 
     def on_frame(self, frame_id: int, data: bytes, now: float) -> None:
-        if frame_id != self.codec.command_frame_id:
+        if frame_id != self.cmd_id:
             return
         reason, values = self.codec.decode_command(bytes(data))
         self.commands.append((now, reason, values))
-        if reason != Reason.OK:
+        if reason != "OK":
             return
         torque, _speed, mode, enable, counter = values
         self.echo = int(counter)
@@ -159,7 +170,7 @@ class FakePlant:
         return enc.frame_id, enc.encode(vals)
 
     def ok_commands(self) -> list[tuple]:
-        return [v for _, r, v in self.commands if r == Reason.OK]
+        return [v for _, r, v in self.commands if r == "OK"]
 
 
 class PlantThread(threading.Thread):

@@ -34,7 +34,7 @@ def test_hill_up_over_the_virtual_bus_matches_offline(codec, tmp_path):
     channel = f"bevhil-closed-loop-{uuid.uuid4().hex}"
     plant_bus = can.Bus(interface="virtual", channel=channel)
     ecu_bus = can.Bus(interface="virtual", channel=channel)
-    loop = HilLoop(cfg, plant_bus, codec=codec, plant=Plant(cfg, 1e-3, terrain=sc),
+    loop = HilLoop(cfg, plant_bus, plant=Plant(cfg, 1e-3, terrain=sc),
                    realtime=RealtimeRequest(freeze_gc=False))
     node = EcuNode(cfg, sc, ecu_bus, record_dir=tmp_path / "ecu",
                    start_timeout_s=60.0)

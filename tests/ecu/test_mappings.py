@@ -28,6 +28,7 @@ import bevhil
 from bevhil.config import Config
 from bevhil.ecu import EcuNode
 from bevhil.errors import ConfigError
+from bevhil.node.codec import TableCodec
 from bevhil.node.mapping import default_mapping_path, load_mapping, mapping_from_dict
 from bevhil.rt.loop import HilLoop
 from bevhil.rt.realtime import RealtimeRequest
@@ -184,9 +185,7 @@ def test_ids_filters_and_fd_of_a_mapping():
     own = load_mapping(default_mapping_path(), BEVHIL_DBC)
     assert EcuNode.status_ids(own) == (0x200, 0x210, 0x220, 0x300, 0x310)
     assert not EcuNode.bus_fd(own)
-    from bevhil.canio.codec import Codec
-
-    assert EcuNode.status_ids(Codec.from_file(BEVHIL_DBC)) == (0x200, 0x210, 0x220, 0x300, 0x310)
+    assert EcuNode.status_ids(TableCodec(own)) == (0x200, 0x210, 0x220, 0x300, 0x310)
     node = EcuNode(Config(), "hill-up", None, mapping=synth)
     assert node.period == 0.01 and node.counter_mod == 16 and node.brs is False
     assert node.cmd_id == 0x18DA0DF1 and node.plan.extended

@@ -14,7 +14,6 @@ import math
 import numpy as np
 import pytest
 
-from bevhil.canio.codec import Reason
 from bevhil.config import Config
 from bevhil.ecu import ECU_COLUMNS, EcuError, EcuNode, derate_factor
 from bevhil.ecu.node import FAULT_FLAGS
@@ -64,7 +63,7 @@ def test_commands_valid_counters_and_disable_at_the_end(plant_thread, ecu_bus, c
     _stop(th, s.commands_sent)
     p = th.plant
     reasons = [r for _, r, _ in p.commands]
-    assert reasons and all(r == Reason.OK for r in reasons)  # checksum and length valid
+    assert reasons and all(r == "OK" for r in reasons)  # checksum and length valid
     cmds = p.ok_commands()
     assert _counters_ok(cmds)
     assert int(cmds[0][4]) == 0

@@ -48,7 +48,7 @@ def run_script(codec, plant=None, duration_s=0.7):
         if k == 500:
             bus.inject(ctl.frame_id, ctl.encode([4, 0, 0]))  # Reset
 
-    loop = HilLoop(CFG, bus, clock=ManualClock(100.0), plant=plant, codec=codec,
+    loop = HilLoop(CFG, bus, clock=ManualClock(100.0), plant=plant,
                    duration_s=duration_s, on_cycle=hook,
                    realtime=RealtimeRequest(freeze_gc=False, switch_interval_s=None))
     bus.loop = loop

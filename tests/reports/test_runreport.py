@@ -7,10 +7,11 @@ from html.parser import HTMLParser
 from pathlib import Path
 
 import can
+import cantools
 import numpy as np
 import pytest
+from crccheck.crc import Crc8SaeJ1850
 
-from bevhil.canio.codec import Codec
 from bevhil.reports.runreport import REPORT_SCHEMA, ReportError, build_report, validate, write_report
 from bevhil.rt.timing import TIMING_COLUMNS, timing_header
 
@@ -42,20 +43,21 @@ def _synthetic_run(tmp_path, n=1000):
     rows[:, col["state"]] = 2
     _write_timing(tmp_path / "timing.bin", rows)
     # CAN log: MotorCommand every 10 ms (counter i % 16) echoed in MotorStatus 3 ms later
-    codec = Codec.from_file(DBC)
-    cmd = codec.encoder("MotorCommand")
-    st = codec.encoder("MotorStatus")
+    db = cantools.database.load_file(str(DBC), strict=True)
+    cmd = db.get_message_by_name("MotorCommand")
+    st = db.get_message_by_name("MotorStatus")
     with can.Logger(str(tmp_path / "can.log")) as log:
         for i in range(100):
             t = 100.0 + i * 0.010
             vals = {"TorqueRequest": 10.0, "SpeedRequest": 0.0, "ControlMode": 1,
-                    "Enable": 1, "AliveCounter": i % 16}
-            data = cmd.encode([vals[s] for s in cmd.signal_names])
+                    "Enable": 1, "AliveCounter": i % 16, "Checksum": 0}
+            data = bytearray(cmd.encode(vals))
+            data[7] = Crc8SaeJ1850.calc(data[:7])
             log(can.Message(timestamp=t, arbitration_id=cmd.frame_id, data=data,
                             is_extended_id=False, is_rx=True))
             svals = {"MotorSpeed": 0.0, "MotorTorque": 0.0, "MotorCurrent": 0.0,
                      "MotorVoltage": 0.0, "CommandCounterEcho": i % 16}
-            sdata = st.encode([svals[s] for s in st.signal_names])
+            sdata = st.encode(svals)
             log(can.Message(timestamp=t + 0.003, arbitration_id=st.frame_id, data=sdata,
                             is_extended_id=False, is_rx=False))
     (tmp_path / "meta.json").write_text(json.dumps(

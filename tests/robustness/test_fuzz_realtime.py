@@ -24,11 +24,11 @@ import uuid
 from pathlib import Path
 
 import can
+import cantools
 import numpy as np
 import pytest
+from crccheck.crc import Crc8SaeJ1850
 
-from bevhil.canio.codec import Codec
-from bevhil.canio.dbc import load_and_check
 from bevhil.config import Config
 from bevhil.config.load import with_overrides
 from bevhil.rt.loop import HilLoop
@@ -37,14 +37,14 @@ from bevhil.rt.recorder import Recorder
 
 REPO = Path(__file__).resolve().parents[2]
 FUZZ_RATE = 500.0  # frames/s
-CODEC = Codec(load_and_check(REPO / "dbc" / "bevhil.dbc")[0])
+CMD = cantools.database.load_file(str(REPO / "dbc" / "bevhil.dbc"), strict=True).get_message_by_name(
+    "MotorCommand")
 
 
 class Ecu(threading.Thread):
     def __init__(self, channel: str):
         super().__init__(name="ecu", daemon=True)
         self.bus = can.Bus(interface="virtual", channel=channel)
-        self.enc = CODEC.encoder("MotorCommand")
         self.stop = threading.Event()
         self.sent = 0
 
@@ -52,8 +52,12 @@ class Ecu(threading.Thread):
         due, ctr = time.monotonic(), 0
         try:
             while not self.stop.is_set():
-                self.bus.send(can.Message(arbitration_id=self.enc.frame_id, data=self.enc.encode(
-                    [60.0, 0.0, 1, 1, ctr]), is_extended_id=False))
+                data = bytearray(CMD.encode({"TorqueRequest": 60.0, "SpeedRequest": 0.0,
+                                             "ControlMode": 1, "Enable": 1,
+                                             "AliveCounter": ctr, "Checksum": 0}))
+                data[7] = Crc8SaeJ1850.calc(data[:7])
+                self.bus.send(can.Message(arbitration_id=CMD.frame_id, data=bytes(data),
+                                          is_extended_id=False))
                 ctr, self.sent = (ctr + 1) % 16, self.sent + 1
                 due += 0.01
                 self.stop.wait(max(0.0, due - time.monotonic()))
@@ -97,7 +101,7 @@ def one_run(run_dir: Path, seconds: float, fuzz_rate: float, seed: int) -> dict:
     bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
     rec = Recorder(run_dir, can_log="can.blf", period_s=1e-3,
                    flush_interval_s=cfg.recording.flush_interval_s)
-    loop = HilLoop(cfg, bus, codec=CODEC, recorder=rec, duration_s=seconds,
+    loop = HilLoop(cfg, bus, recorder=rec, duration_s=seconds,
                    realtime=RealtimeRequest(fifo_priority=0))
     loop.prepare()
     ecu = Ecu(channel)

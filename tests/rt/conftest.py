@@ -1,5 +1,6 @@
-"""Fixtures of the real-time loop tests: codec, a fake bus, a scripted ECU encoder, and a
-loop factory under a manual clock."""
+"""Fixtures of the real-time loop tests: codec (cantools on bevhil's DBC, independent of the
+node's tables), a fake bus, a scripted ECU encoder, and a loop factory under a manual
+clock."""
 
 from __future__ import annotations
 
@@ -7,10 +8,10 @@ import collections
 from pathlib import Path
 
 import can
+import cantools
 import pytest
+from crccheck.crc import Crc8SaeJ1850
 
-from bevhil.canio.codec import Codec
-from bevhil.canio.dbc import load_and_check
 from bevhil.config import Config
 from bevhil.config.load import with_overrides
 from bevhil.rt.clock import ManualClock
@@ -19,9 +20,60 @@ from bevhil.rt.loop import HilLoop
 DBC_PATH = Path(__file__).resolve().parents[2] / "dbc" / "bevhil.dbc"
 
 
+class Encoder:
+    """Frames of one message from values in *signals* order, built with cantools: each
+    value clamped to its signal's DBC range (NaN: the value of the range closest to 0), the
+    other signals 0; a ``Checksum`` signal (byte 7, bevhil's E2E) is CRC-8 SAE J1850 by
+    crccheck."""
+
+    def __init__(self, msg, signals):
+        self.msg, self.frame_id, self.signals = msg, msg.frame_id, tuple(signals)
+        self.ranges = {s.name: (s.minimum, s.maximum) for s in msg.signals}
+        self.crc = any(s.name == "Checksum" for s in msg.signals)
+
+    def encode(self, values) -> bytes:
+        vals = {s.name: 0 for s in self.msg.signals}
+        for name, v in zip(self.signals, values):
+            lo, hi = self.ranges[name]
+            vals[name] = min(max(0, lo), hi) if v != v else min(max(v, lo), hi)
+        data = bytearray(self.msg.encode(vals, strict=False))
+        if self.crc:
+            data[7] = Crc8SaeJ1850.calc(data[:7])
+        return bytes(data)
+
+
+class Dbc:
+    """bevhil's DBC through cantools, for the test side: ``decode(frame_id, data)`` (raw
+    numbers for enumerations) and ``encoder(message, signals)``."""
+
+    def __init__(self, path):
+        self.db = cantools.database.load_file(str(path), strict=True)
+
+    def decode(self, frame_id: int, data: bytes) -> dict:
+        return self.db.decode_message(frame_id, data, decode_choices=False)
+
+    def encoder(self, name: str, signals) -> Encoder:
+        return Encoder(self.db.get_message_by_name(name), signals)
+
+    def decode_command(self, data: bytes) -> tuple[str, tuple | None]:
+        """(reason, (torque, speed, mode, enable, counter)) of a MotorCommand: length and
+        CRC checked (reason WRONG_LENGTH / BAD_CHECKSUM and None), nothing else."""
+        cmd = self.db.get_message_by_name("MotorCommand")
+        if len(data) != cmd.length:
+            return "WRONG_LENGTH", None
+        if Crc8SaeJ1850.calc(data[:7]) != data[7]:
+            return "BAD_CHECKSUM", None
+        v = cmd.decode(bytes(data), decode_choices=False)
+        return "OK", tuple(v[n] for n in COMMAND_SIGNALS)
+
+
+#: MotorCommand's signals in the order Ecu.command takes them
+COMMAND_SIGNALS = ("TorqueRequest", "SpeedRequest", "ControlMode", "Enable", "AliveCounter")
+
+
 @pytest.fixture(scope="session")
-def codec() -> Codec:
-    return Codec(load_and_check(DBC_PATH)[0])
+def codec() -> Dbc:
+    return Dbc(DBC_PATH)
 
 
 class FakeBus(can.BusABC):
@@ -62,8 +114,8 @@ class FakeBus(can.BusABC):
 class Ecu:
     """Encodes valid MotorCommands with a progressing AliveCounter (and bad ones on request)."""
 
-    def __init__(self, codec: Codec):
-        self.enc = codec.encoder("MotorCommand")
+    def __init__(self, codec: Dbc):
+        self.enc = codec.encoder("MotorCommand", COMMAND_SIGNALS)
         self.frame_id = self.enc.frame_id
         self.counter = 0
 
@@ -93,7 +145,7 @@ def make_loop(codec):
         from bevhil.rt.realtime import RealtimeRequest
 
         kw.setdefault("realtime", RealtimeRequest(freeze_gc=False, switch_interval_s=None))
-        loop = HilLoop(cfg, bus, clock=clock, codec=codec, **kw)
+        loop = HilLoop(cfg, bus, clock=clock, **kw)
         if isinstance(bus, FakeBus):
             bus.loop = loop
         made.append(loop)

@@ -65,7 +65,7 @@ def test_torque_from_standstill_on_the_virtual_bus(codec, ecu, tmp_path):
     bus = can.Bus(interface="virtual", channel=channel)
     ecu_thread = EcuThread(channel, ecu, codec, TORQUE)
     rec = Recorder(tmp_path / "run", can_log="can.blf", period_s=1e-3)
-    loop = HilLoop(cfg, bus, codec=codec, recorder=rec, duration_s=3.0,
+    loop = HilLoop(cfg, bus, recorder=rec, duration_s=3.0,
                    realtime=RealtimeRequest(freeze_gc=True))
     loop.prepare()
     ecu_thread.start()

@@ -11,10 +11,10 @@ from __future__ import annotations
 
 import re
 
+import cantools
 import numpy as np
 import pytest
 
-from bevhil.canio.codec import Codec
 from bevhil.rundir.reader import open_run
 from tests.systemd.conftest import N_FRAMES, ROOT, TORQUE_NM
 
@@ -148,7 +148,11 @@ def test_loop_runs_sched_fifo_pinned_with_locked_memory_and_hardening_on(bench):
 def test_cansend_drives_the_plant_through_the_unit(bench):
     r = bench.results
     assert r["cansend"] == [0] * N_FRAMES
-    codec = Codec.from_file(ROOT / "dbc" / "bevhil.dbc")
+    db = cantools.database.load_file(str(ROOT / "dbc" / "bevhil.dbc"), strict=True)
+
+    def decode(fid, data):
+        return db.decode_message(fid, data, decode_choices=False)
+
     frames = []
     for line in bench.job.joinpath("candump.log").read_text().splitlines():
         stamp, _iface, frame = line.split()
@@ -157,13 +161,13 @@ def test_cansend_drives_the_plant_through_the_unit(bench):
     commands = [f for f in frames if f[1] == 0x100]
     assert len(commands) == N_FRAMES
     t_first, t_last = commands[0][0], commands[-1][0]
-    during = [codec.decode(0x200, d) for t, i, d in frames if i == 0x200 and t_first < t <= t_last]
-    status = [codec.decode(0x310, d) for t, i, d in frames if i == 0x310 and t_first < t <= t_last]
+    during = [decode(0x200, d) for t, i, d in frames if i == 0x200 and t_first < t <= t_last]
+    status = [decode(0x310, d) for t, i, d in frames if i == 0x310 and t_first < t <= t_last]
     assert any(s["PlantState"] == RUNNING for s in status), status
     # the plant answered the ECU: positive torque (the motor's limit caps the 100 N·m asked),
     # and it echoes the alive counter of the last command
     assert max(m["MotorTorque"] for m in during) > 10.0, during[-5:]
-    after = [codec.decode(0x200, d) for t, i, d in frames if i == 0x200 and t > t_last]
+    after = [decode(0x200, d) for t, i, d in frames if i == 0x200 and t > t_last]
     assert after[0]["CommandCounterEcho"] == (N_FRAMES - 1) % 16
     # the run (the one the watchdog ends later) recorded every command it received
     run = open_run(run_folders(bench)[0])

@@ -17,9 +17,11 @@ import subprocess
 import sys
 import threading
 import time
+import types
 from pathlib import Path
 
 import can
+import cantools
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -208,9 +210,10 @@ class EcuProc:
 
 @pytest.fixture(scope="session")
 def plant_codec():
-    from bevhil.canio.codec import Codec
-
-    return Codec.from_file(DBC)
+    """bevhil's DBC through cantools: ``decode(frame_id, data)`` (raw enumeration values)."""
+    db = cantools.database.load_file(str(DBC), strict=True)
+    return types.SimpleNamespace(
+        decode=lambda frame_id, data: db.decode_message(frame_id, data, decode_choices=False))
 
 
 @pytest.fixture

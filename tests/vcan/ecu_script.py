@@ -3,8 +3,8 @@
     python tests/vcan/ecu_script.py --channel vcan0 --torque 100 [--period 0.01]
                                     [--duration S] [--counter-start N]
 
-Encodes each frame with bevhil's Codec (TorqueRequest, ControlMode Torque, Enable 1,
-AliveCounter +1 mod 16, Checksum = CRC-8 J1850 over bytes 0..6) and sends it on absolute
+Encodes each frame with cantools (TorqueRequest, ControlMode Torque, Enable 1,
+AliveCounter +1 mod 16, Checksum = CRC-8 J1850 over bytes 0..6 by crccheck) and sends it on absolute
 deadlines (``due += period``). Prints ``ready`` once the bus is open, and at exit (SIGTERM,
 SIGINT or ``--duration``) one JSON line: frames sent, the counter of the last frame sent,
 send errors by errno name and bus reopens.
@@ -39,9 +39,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--counter-start", type=int, default=0)
     args = p.parse_args(argv)
 
-    from bevhil.canio.codec import Codec
+    # after the arguments are parsed: cantools takes a while to import (--help stays quick)
+    import cantools
+    from crccheck.crc import Crc8SaeJ1850
 
-    enc = Codec.from_file(ROOT / "dbc" / "bevhil.dbc").encoder("MotorCommand")
+    cmd = cantools.database.load_file(str(ROOT / "dbc" / "bevhil.dbc"),
+                                      strict=True).get_message_by_name("MotorCommand")
+
+    def encode(torque: float, counter: int) -> bytes:
+        data = bytearray(cmd.encode({"TorqueRequest": torque, "SpeedRequest": 0.0,
+                                     "ControlMode": 1, "Enable": 1, "AliveCounter": counter,
+                                     "Checksum": 0}))
+        data[7] = Crc8SaeJ1850.calc(data[:7])
+        return bytes(data)
+
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
     signal.signal(signal.SIGINT, lambda *_: stop.append(1))
@@ -68,9 +79,9 @@ def main(argv: list[str] | None = None) -> int:
             except (OSError, can.CanError):
                 bus = None
         if bus is not None:
-            data = enc.encode([args.torque, 0.0, 1, 1, counter])
+            data = encode(args.torque, counter)
             try:
-                bus.send(can.Message(arbitration_id=enc.frame_id, data=data,
+                bus.send(can.Message(arbitration_id=cmd.frame_id, data=data,
                                      is_extended_id=False), 0.0)
             except (OSError, can.CanError) as exc:
                 code = getattr(exc, "error_code", None) or getattr(exc, "errno", None)

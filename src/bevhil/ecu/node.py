@@ -72,9 +72,6 @@ __all__ = ["EcuError", "EcuNode", "EcuSummary", "derate_factor", "FAULT_FLAGS", 
 
 log = logging.getLogger(__name__)
 
-#: bevhil's status messages (for :meth:`EcuNode.status_ids` of a ``bevhil.canio`` Codec).
-_STATUS_MESSAGES = ("MotorStatus", "BatteryStatus", "VehicleStatus", "BatteryLimits",
-                    "PlantStatus")
 #: Fault flags the summary counts (frames with the flag set), by their bevhil DBC names ...
 FAULT_FLAGS = ("CommandTimeout", "ChecksumError", "CounterError", "OutOfRange", "Overrun",
                "BatteryLimit")
@@ -399,12 +396,10 @@ class EcuNode:
     @staticmethod
     def status_ids(source) -> tuple[int, ...]:
         """Frame ids the node reads: the tx messages on the main bus of a :class:`Mapping`
-        or :class:`TableCodec` (bevhil's five status ids for a ``bevhil.canio`` Codec)."""
+        or :class:`TableCodec`."""
         if isinstance(source, TableCodec):
             source = source.tables.mapping
-        if isinstance(source, Mapping):
-            return tuple(m.frame_id for m in source.tx if m.bus == DEFAULT_BUS)
-        return tuple(source.decoder(n).frame_id for n in _STATUS_MESSAGES)
+        return tuple(m.frame_id for m in source.tx if m.bus == DEFAULT_BUS)
 
     @staticmethod
     def rx_filters(source) -> list[dict]:
