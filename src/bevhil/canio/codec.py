@@ -60,9 +60,8 @@ class Reason(enum.IntEnum):
     OK: accepted. WRONG_LENGTH: DLC is not the DBC length (8). BAD_CHECKSUM: CRC mismatch.
     COUNTER_REPEAT: same AliveCounter as the reference. COUNTER_JUMP: AliveCounter advanced
     by more than the tolerated step. OUT_OF_RANGE: request beyond the configured limits, or
-    ControlMode not in the value table. NON_FINITE: a NaN/inf request (only reachable through
-    :meth:`bevhil.canio.command.CommandValidator.check_values`; integer signals cannot carry
-    one). WRONG_ID: the frame is not a MotorCommand.
+    ControlMode not in the value table. NON_FINITE: a NaN/inf request (integer signals cannot
+    carry one: no frame gives it). WRONG_ID: the frame is not a MotorCommand.
     """
 
     OK = 0
@@ -371,7 +370,7 @@ class Codec:
         Returns ``(Reason.WRONG_LENGTH, None)`` if ``len(data)`` is not the DBC length,
         ``(Reason.BAD_CHECKSUM, None)`` on a CRC mismatch, else ``(Reason.OK, values)`` with
         values in :data:`COMMAND_SIGNALS` order: ``(torque N*m, speed rpm, mode, enable,
-        counter)``. Counter and range checks belong to :mod:`bevhil.canio.command`.
+        counter)``. Counter and range checks are the node's (:mod:`bevhil.node.kernel`).
         """
         dec = self.command
         if len(data) != dec.dlc:
