@@ -52,7 +52,6 @@ import math
 import os
 import threading
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
 
 import can
 import numpy as np
@@ -70,16 +69,10 @@ from bevhil.rt.clock import Clock, MonotonicClock
 from bevhil.sim.driver import D_KAW, D_PERIOD, NS, S_INT, driver_gains, driver_update
 from bevhil.sim.scenarios import KIND_SPEED, Scenario, get_scenario
 
-if TYPE_CHECKING:  # annotations only
-    from bevhil.canio.codec import Codec
-
 __all__ = ["EcuError", "EcuNode", "EcuSummary", "derate_factor", "FAULT_FLAGS", "STATE_NAMES"]
 
 log = logging.getLogger(__name__)
 
-#: bevhil's status messages (for :meth:`EcuNode.status_ids` of a ``bevhil.canio`` Codec).
-_STATUS_MESSAGES = ("MotorStatus", "BatteryStatus", "VehicleStatus", "BatteryLimits",
-                    "PlantStatus")
 #: Fault flags the summary counts (frames with the flag set), by their bevhil DBC names ...
 FAULT_FLAGS = ("CommandTimeout", "ChecksumError", "CounterError", "OutOfRange", "Overrun",
                "BatteryLimit")
@@ -403,14 +396,12 @@ class EcuNode:
         codec.check(self.cmd_id, data, extended=plan.extended, fd=plan.fd)
 
     @staticmethod
-    def status_ids(source: Mapping | TableCodec | Codec) -> tuple[int, ...]:
+    def status_ids(source: Mapping | TableCodec) -> tuple[int, ...]:
         """Frame ids the node reads: the tx messages on the main bus of a :class:`Mapping`
-        or :class:`TableCodec` (bevhil's five status ids for a ``bevhil.canio`` Codec)."""
+        or :class:`TableCodec`."""
         if isinstance(source, TableCodec):
             source = source.tables.mapping
-        if isinstance(source, Mapping):
-            return tuple(m.frame_id for m in source.tx if m.bus == DEFAULT_BUS)
-        return tuple(source.decoder(n).frame_id for n in _STATUS_MESSAGES)
+        return tuple(m.frame_id for m in source.tx if m.bus == DEFAULT_BUS)
 
     @staticmethod
     def rx_filters(source: Mapping | TableCodec) -> list[dict]:
