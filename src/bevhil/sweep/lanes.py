@@ -136,8 +136,8 @@ T_FROM_X = (X_SOC, X_VTS, X_VTL, X_IM, X_OMEGA, X_POS, X_E_PACK, X_E_CU, X_E_CON
 (K_NS, K_NP, K_SOCMIN, K_SOCMAX, K_VCMIN, K_VCMAX, K_RATE_HI, K_RATE_LO, K_LIM, K_PMAX,
  K_K, K_RA, K_LA, K_CA, K_CB, K_CC, K_IPEAK, K_PPEAK, K_GEAR, K_RADIUS, K_BRAKEMAX, K_MASS,
  K_G, K_CRR, K_CDA, K_RHO, K_VEPS, K_INVJEQ, K_INVTAU, K_DSOC, K_RG, K_ROAD, K_BLEND,
- K_TORQUE, K_SR, K_IUNSAT, K_INVSR) = range(37)
-NK = 37
+ K_TORQUE, K_SR, K_IUNSAT, K_INVSR, K_INVVEPS, K_GR) = range(39)
+NK = 39
 
 # ---- tile rows: cell exponentials E (battery.cell_params_cached's cache) ----
 E_VALID, E_REF, E_VOC, E_RS, E_RTS, E_CTS, E_RTL, E_CTL = range(8)
@@ -204,6 +204,8 @@ def _load_tile(lo, cnt, X0, P, TORQUE, BLEND, T, K, E, M):
         K[K_SR, j] = p[P_NS] / p[P_NP]
         K[K_INVSR, j] = p[P_NP] / p[P_NS]
         K[K_IUNSAT, j] = TORQUE[i] / p[P_K]
+        K[K_INVVEPS, j] = 1.0 / p[P_V_EPS]
+        K[K_GR, j] = p[P_GEAR] / p[P_RADIUS]
         for r in range(NE):
             E[r, j] = 0.0
         for r in range(NM):
@@ -272,6 +274,85 @@ def _tanh(typingctx, x):
     return types.float64(x), codegen
 
 
+_SHIFT = 6755399441055744.0  # 1.5 * 2^52: x + _SHIFT rounds x to an integer in its low bits
+
+
+@intrinsic
+def _pow2_shifted(typingctx, sh):
+    """2.0**k from ``sh = k + 1.5 * 2^52`` (|k| < 1022): the integer difference of the bit
+    patterns of ``sh`` and 1.5 * 2^52 is k, added to 1023 and shifted into the exponent
+    field (bitcast, sub, add, shl: vectorizes)."""
+    if not isinstance(sh, types.Float):
+        return None
+
+    def codegen(context, builder, sig, args):
+        i64 = ir.IntType(64)
+        v = context.cast(builder, args[0], sig.args[0], types.float64)
+        k = builder.sub(builder.bitcast(v, i64), ir.Constant(i64, 0x4338000000000000))
+        bits = builder.shl(builder.add(k, ir.Constant(i64, 1023)), ir.Constant(i64, 52))
+        return builder.bitcast(bits, ir.DoubleType())
+
+    return types.float64(sh), codegen
+
+
+LN2_HI = 6.93147180369123816490e-01  # fdlibm's split of ln 2: k * LN2_HI exact for |k| < 2^11
+LN2_LO = 1.90821492927058770002e-10
+INV_LN2 = 1.44269504088896338700e+00
+
+
+@intrinsic
+def _fma(typingctx, a, b, c):
+    """a * b + c rounded once (``llvm.fma.f64``, a vfmadd; vectorizes). Only in
+    :func:`_tanh_poly`: the plant's own arithmetic stays unfused (bit for bit the rows)."""
+    if not all(isinstance(t, types.Float) for t in (a, b, c)):
+        return None
+
+    def codegen(context, builder, sig, args):
+        v = [context.cast(builder, x, t, types.float64) for x, t in zip(args, sig.args)]
+        fnty = ir.FunctionType(ir.DoubleType(), [ir.DoubleType()] * 3)
+        fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.fma.f64")
+        return builder.call(fn, v)
+
+    return types.float64(a, b, c), codegen
+
+
+# 1/(i+1)! for i = 0..12: expm1(r) = r * sum a_i r^i (Taylor, truncation < 5e-18 on |r| <= ln2/2)
+_A0, _A1, _A2, _A3 = 1.0, 0.5, 1.6666666666666666e-01, 4.1666666666666664e-02
+_A4, _A5, _A6 = 8.3333333333333332e-03, 1.3888888888888889e-03, 1.9841269841269841e-04
+_A7, _A8, _A9 = 2.4801587301587302e-05, 2.7557319223985893e-06, 2.7557319223985888e-07
+_A10, _A11, _A12 = 2.5052108385441720e-08, 2.0876756987868100e-09, 1.6059043836821613e-10
+
+
+@njit(inline="always")
+def _tanh_poly(x):
+    """tanh(x) in straight-line arithmetic that vectorizes fully (no call): ``-m / (2 + m)``
+    with ``m = expm1(-2|x|)``; ``expm1`` by Cody-Waite reduction (fdlibm's split of ln 2), a
+    degree-13 Taylor series on |r| <= ln2/2 in Estrin's scheme with fused multiply-adds (its
+    latency is what the substep waits on: 5 levels instead of 13 multiply-add pairs), and
+    ``(2^k - 1) + 2^k q`` so that small |x| keep full relative accuracy. Within 4 ulps of
+    libm's ``tanh`` (tests/sweep/test_lanes.py); |x| >= 20 gives +-1 exactly as libm does,
+    NaN gives NaN."""
+    ax = abs(x)
+    y = -2.0 * (20.0 if 20.0 < ax else ax)  # tanh(20) is 1.0 in double; NaN stays NaN
+    yc = y if y == y else 0.0  # NaN: the exponent from a number (r stays NaN)
+    # k = round(y / ln 2) by the 1.5 * 2^52 shift (two adds, no conversion on the critical
+    # path: strict IEEE arithmetic keeps them as written); 2^k from the shifted value's bits
+    sh = yc * INV_LN2 + _SHIFT
+    kf = sh - _SHIFT
+    r = _fma(-kf, LN2_LO, _fma(-kf, LN2_HI, y))
+    r2 = r * r
+    r4 = r2 * r2
+    r8 = r4 * r4
+    q0 = _fma(_fma(_A3, r, _A2), r2, _fma(_A1, r, _A0))
+    q1 = _fma(_fma(_A7, r, _A6), r2, _fma(_A5, r, _A4))
+    q2 = _fma(_fma(_A11, r, _A10), r2, _fma(_A9, r, _A8))
+    p = _fma(_fma(_A12, r4, q2), r8, _fma(q1, r4, q0))
+    sc = _pow2_shifted(sh)
+    m = _fma(sc, r * p, sc - 1.0)
+    t = abs(m) / (2.0 + m)  # m <= 0; abs: +0.0 at x = 0
+    return math.copysign(t, x)  # llvm.copysign: tanh(-0.0) is -0.0
+
+
 @njit(inline="always")
 def _fmin(a, b):
     """min(a, b) exactly as numba's builtin computes it (``b if b < a else a``), written out:
@@ -288,10 +369,13 @@ def _fmax(a, b):
 
 @njit(inline="always")
 def _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0, dbts, atl0,
-           datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j, sin_a, cos_a, gts, gtl, cvts, cvtl):
+           datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j, sin_a, cos_a, acc, exact):
     """model.dynamics_at for one lane (torque mode): the derivatives of the 12 tile states.
-    (At most 30 arguments: beyond that CPython passes them as a tuple, which numba's inliner
-    does not take.)"""
+    ``acc`` = (g_ts, g_tl, cv_ts, cv_tl): the loss and capacitance-variation coefficients.
+    ``exact`` (a constant where inlined): libm's ``tanh(v / v_eps)``, else
+    :func:`_tanh_poly` of ``v * (1 / v_eps)``. (At most 30 arguments: beyond that CPython
+    passes them as a tuple, which numba's inliner does not take.)"""
+    gts, gtl, cvts, cvtl = acc
     k = K[K_K, j]
     ra = K[K_RA, j]
     la = K[K_LA, j]
@@ -307,6 +391,7 @@ def _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0,
     cda = K[K_CDA, j]
     rho = K[K_RHO, j]
     veps = K[K_VEPS, j]
+    inv_veps = K[K_INVVEPS, j]
     road = K[K_ROAD, j] > 0.5
     inv_jeq = K[K_INVJEQ, j]
     s = _fmin(_fmax(soc, 0.0), 1.0)
@@ -324,9 +409,12 @@ def _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0,
     p_pack = vm * im + p_conv
     # battery.pack_current_for_power as selects
     disc = e_th * e_th - 4.0 * r_s * p_pack
-    ip = 2.0 * p_pack / (e_th + math.sqrt(abs(disc)))  # abs: lets LLVM vectorize sqrt
-    ip_mpp = e_th / (2.0 * r_s)
-    ip = ip_mpp if disc < 0.0 else ip
+    # 2 p / (e_th + sqrt(disc)), or e_th / (2 r_s) (the maximum-power current) where
+    # disc < 0: the arms' numerators and denominators selected first, one division
+    neg = disc < 0.0
+    num = e_th if neg else 2.0 * p_pack
+    den = 2.0 * r_s if neg else e_th + math.sqrt(abs(disc))  # abs: lets LLVM vectorize sqrt
+    ip = num / den
     ip = ip if e_th > 0.0 else 0.0
     ip = i_hi if ip > i_hi else (i_lo if ip < i_lo else ip)
     v_t = e_th - r_s * ip
@@ -334,7 +422,7 @@ def _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0,
     v = omega * r_g
     f_grav = mass * g * sin_a
     # the plant calls tanh only under ``road or fbm > 0``: computed always here and selected
-    th = _tanh(v / veps)
+    th = _tanh(v / veps) if exact else _tanh_poly(v * inv_veps)
     f_res_r = crr * mass * g * cos_a * th + 0.5 * rho * cda * v * abs(v)
     f_res = f_res_r if road else 0.0
     f_brake_b = fbm * th
@@ -352,9 +440,11 @@ def _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0,
 
 
 @njit(inline="always")
-def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4):
+def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4, exact):
     """One RK4 substep of lane ``j`` (rk4_substep with prepare), in place when the lane is
-    alive and the increment finite; returns whether it was finite."""
+    alive and the increment finite; returns whether it was finite. ``exact``: the plant's
+    divisions; else reciprocals (one division for the five of the cell, ``gear / radius``
+    per configuration) and :func:`_stage`'s series tanh (docs/sweep.md, tolerance)."""
     ns = K[K_NS, j]
     limits = K[K_LIM, j] > 0.5
     soc = T[T_SOC, j]
@@ -388,10 +478,21 @@ def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4)
     dctl = 27.12 * 6056.0 * e_ctl
     # model._pack_coeffs
     sr = K[K_SR, j]  # ns / npar, as _pack_coeffs computes it
-    g_ts = 1.0 / rts
-    g_tl = 1.0 / rtl
-    e_ts = 1.0 / cts
-    e_tl = 1.0 / ctl
+    inv_sr = K[K_INVSR, j]
+    # the five reciprocals 1/R_ts, 1/R_tl, 1/C_ts, 1/C_tl, 1/(sr R_s): the plant's five
+    # divisions (exact), or one division of their product and eleven multiplications
+    # (each within a few ulps; the product stays within 1e-3..1e8 on SOC in [0, 1])
+    pa = rts * rtl
+    pb = cts * ctl
+    pc = pa * pb
+    q = 1.0 / (pc * rs)
+    qc = q * rs  # 1 / (R_ts R_tl C_ts C_tl)
+    qa = qc * pb  # 1 / (R_ts R_tl)
+    qb = qc * pa  # 1 / (C_ts C_tl)
+    g_ts = 1.0 / rts if exact else qa * rtl
+    g_tl = 1.0 / rtl if exact else qa * rts
+    e_ts = 1.0 / cts if exact else qb * ctl
+    e_tl = 1.0 / ctl if exact else qb * cts
     c_voc = ns * voc
     c_dvoc = ns * dvoc
     c_rs = sr * rs
@@ -407,13 +508,12 @@ def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4)
     c_btl = b
     c_dbtl = -(drtl * ctl + rtl * dctl) * (b * b)
     # prepare: the loss and capacitance-variation accounts' coefficients
-    inv_sr = K[K_INVSR, j]
     q_gts = inv_sr * g_ts
     q_gtl = inv_sr * g_tl
     q_cvts = 0.5 * dcts * inv_sr
     q_cvtl = 0.5 * dctl * inv_sr
     # 1. pack current window
-    inv_rs = 1.0 / c_rs
+    inv_rs = 1.0 / c_rs if exact else (q * pc) * inv_sr
     e_th = c_voc - vts - vtl
     i_hi = 0.5 * e_th * inv_rs
     i_lo = -math.inf
@@ -454,9 +554,11 @@ def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4)
     B = kw + cb
     C = ca - p_hi
     sd = math.sqrt(abs(B * B - 4.0 * A * C))  # >= 0 where used: C < 0 < A
-    im_hi_a = -2.0 * C / (B + sd)
-    im_hi_b = (-B + sd) / (2.0 * A)
-    im_hi = im_hi_a if B >= 0.0 else im_hi_b
+    # -2 C / (B + sd) where B >= 0, else (-B + sd) / (2 A): arms selected, one division
+    pos = B >= 0.0
+    num = -2.0 * C if pos else -B + sd
+    den = B + sd if pos else 2.0 * A
+    im_hi = num / den
     im_hi = 0.0 if C >= 0.0 else im_hi
     im_hi = INF if abs(p_hi) > BIG else im_hi
     B = kw - cb
@@ -478,33 +580,35 @@ def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4)
     i_ref = m_hi if i_unsat > m_hi else (m_lo if i_unsat < m_lo else i_unsat)
     # 4. friction brake
     short_nm = torque - k * i_ref
-    fbm = _fmin(-short_nm * K[K_GEAR, j] / K[K_RADIUS, j], K[K_BRAKEMAX, j])
+    f_short = -short_nm * K[K_GEAR, j] / K[K_RADIUS, j] if exact else -short_nm * K[K_GR, j]
+    fbm = _fmin(f_short, K[K_BRAKEMAX, j])
     fbm = fbm if ((blend > 0.5) & (short_nm < 0.0)) else 0.0
 
     im_x = T[T_IM, j]
     im = i_ref if qs else im_x
     q0 = T[T_POS, j]
     hh = 0.5 * hs
+    acc = (q_gts, q_gtl, q_cvts, q_cvtl)
     (a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, a11, a12, a13,
      a14) = _stage(
         soc, vts, vtl, im, omega, s, c_voc, c_dvoc, c_rs, c_drs, c_ats, c_dats, c_bts,
-        c_dbts, c_atl, c_datl, c_btl, c_dbtl, i_ref, i_lo, i_hi, fbm, K, j, sa1, ca1, q_gts,
-        q_gtl, q_cvts, q_cvtl)
+        c_dbts, c_atl, c_datl, c_btl, c_dbtl, i_ref, i_lo, i_hi, fbm, K, j, sa1, ca1, acc,
+        exact)
     (b1, b2, b3, b4, b5, b6, b7, b8, b9, b10, b11, b12, b13,
      b14) = _stage(
         soc + hh * a1, vts + hh * a2, vtl + hh * a3, im + hh * a4, omega + hh * a5, s, c_voc,
         c_dvoc, c_rs, c_drs, c_ats, c_dats, c_bts, c_dbts, c_atl, c_datl, c_btl, c_dbtl,
-        i_ref, i_lo, i_hi, fbm, K, j, sa2, ca2, q_gts, q_gtl, q_cvts, q_cvtl)
+        i_ref, i_lo, i_hi, fbm, K, j, sa2, ca2, acc, exact)
     (c1, c2, c3, c4, c5, c6, c7, c8, c9, c10, c11, c12, c13,
      c14) = _stage(
         soc + hh * b1, vts + hh * b2, vtl + hh * b3, im + hh * b4, omega + hh * b5, s, c_voc,
         c_dvoc, c_rs, c_drs, c_ats, c_dats, c_bts, c_dbts, c_atl, c_datl, c_btl, c_dbtl,
-        i_ref, i_lo, i_hi, fbm, K, j, sa2, ca2, q_gts, q_gtl, q_cvts, q_cvtl)
+        i_ref, i_lo, i_hi, fbm, K, j, sa2, ca2, acc, exact)
     (d1, d2, d3, d4, d5, d6, d7, d8, d9, d10, d11, d12, d13,
      d14) = _stage(
         soc + hs * c1, vts + hs * c2, vtl + hs * c3, im + hs * c4, omega + hs * c5, s, c_voc,
         c_dvoc, c_rs, c_drs, c_ats, c_dats, c_bts, c_dbts, c_atl, c_datl, c_btl, c_dbtl,
-        i_ref, i_lo, i_hi, fbm, K, j, sa4, ca4, q_gts, q_gtl, q_cvts, q_cvtl)
+        i_ref, i_lo, i_hi, fbm, K, j, sa4, ca4, acc, exact)
     n1 = a1 + 2.0 * b1 + 2.0 * c1 + d1
     n2 = a2 + 2.0 * b2 + 2.0 * c2 + d2
     n3 = a3 + 2.0 * b3 + 2.0 * c3 + d3
@@ -577,12 +681,12 @@ def _shared_grade(ts, hs, gx, gy, cg, const_grade):
 
 
 @njit(inline="always")
-def _lane_substep(T, K, E, M, j, step, hs, qs, sa1, ca1, sa2, ca2, sa4, ca4):
+def _lane_substep(T, K, E, M, j, step, hs, qs, sa1, ca1, sa2, ca2, sa4, ca4, exact):
     """:func:`_substep` of lane ``j`` and its bookkeeping (a lane whose increment was not
     finite dies at ``step``). (Calling it for lanes ``j`` and ``j + W/2`` in one iteration,
     two dependency chains per vector iteration, measured no better than 8-wide vectors.)"""
     ok = _substep(T, K, E, M, j, hs, K[K_TORQUE, j], K[K_BLEND, j], qs, sa1, ca1,
-                  sa2, ca2, sa4, ca4)
+                  sa2, ca2, sa4, ca4, exact)
     alive = M[M_ALIVE, j]
     done = M[M_DONE, j]
     dead = (not ok) & (alive > 0.5)
@@ -591,7 +695,7 @@ def _lane_substep(T, K, E, M, j, step, hs, qs, sa1, ca1, sa2, ca2, sa4, ca4):
 
 
 @njit(inline="always")
-def _step(T, K, E, M, B, R, step, t, h, nsub, qs, gx, gy, cg, const_grade):
+def _step(T, K, E, M, B, R, step, t, h, nsub, qs, gx, gy, cg, const_grade, exact):
     """One plant step of every lane: ``nsub`` RK4 substeps, roll-back of lanes whose
     increment was not finite (``M_DONE`` = ``step``, lane dead), SOC clamp."""
     if nsub > 1:
@@ -604,7 +708,7 @@ def _step(T, K, E, M, B, R, step, t, h, nsub, qs, gx, gy, cg, const_grade):
         sa1, ca1, sa2, ca2, sa4, ca4 = _shared_grade(ts, hs, gx, gy, cg, const_grade)
         _refresh_exps(T, E, R)
         for j in range(W):
-            _lane_substep(T, K, E, M, j, step, hs, qs, sa1, ca1, sa2, ca2, sa4, ca4)
+            _lane_substep(T, K, E, M, j, step, hs, qs, sa1, ca1, sa2, ca2, sa4, ca4, exact)
     any_dead_now = False
     for j in range(W):
         any_dead_now |= M[M_DONE, j] == step and M[M_ALIVE, j] < 0.5
@@ -617,10 +721,11 @@ def _step(T, K, E, M, B, R, step, t, h, nsub, qs, gx, gy, cg, const_grade):
                     T[r, j] = B[r, j]
 
 
-@njit
+@njit(inline="always")
 def _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs,
-                CY):
-    """batch.cycle_one for configurations lo..lo+cnt-1 advanced together."""
+                CY, exact):
+    """batch.cycle_one for configurations lo..lo+cnt-1 advanced together (``exact``: a
+    constant, see :func:`_cycle_tile_fast`)."""
     _prefer_512_bit()
     T = np.empty((NT, W))
     K = np.empty((NK, W))
@@ -665,7 +770,7 @@ def _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_e
                 M[M_INT, j] += dt * (M[M_KI, j] * e + M[M_KAW, j] * (u - u_unsat))
                 K[K_TORQUE, j] = u
                 K[K_IUNSAT, j] = u / K[K_K, j]
-        _step(T, K, E, M, B, R, step, t, h, nsub, qs, gx, gy, cg, np.nan)
+        _step(T, K, E, M, B, R, step, t, h, nsub, qs, gx, gy, cg, np.nan, exact)
         if step % 64 == 63:
             n_alive = 0.0
             for j in range(W):
@@ -687,8 +792,8 @@ def _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_e
         cy[CY_E_CONV] = T[T_ECONV, j]
 
 
-@njit
-def _accel_tile(lo, cnt, X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC):
+@njit(inline="always")
+def _accel_tile(lo, cnt, X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC, exact):
     """batch.accel_one for configurations lo..lo+cnt-1 advanced together (flat, torque mode
     at ``TORQUE``, no brake blending); a lane stops once it reached the last target."""
     _prefer_512_bit()
@@ -707,7 +812,7 @@ def _accel_tile(lo, cnt, X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC)
         M[M_DONE, j] = max_steps
         M[M_VPREV, j] = T[T_OMEGA, j] * K[K_RG, j]
     for step in range(max_steps):
-        _step(T, K, E, M, B, R, step, step * h, h, nsub, qs, flat, flat, cg, 0.0)
+        _step(T, K, E, M, B, R, step, step * h, h, nsub, qs, flat, flat, cg, 0.0, exact)
         for k in range(m):
             tk = targets[k]
             for j in range(W):
@@ -741,7 +846,38 @@ def _accel_tile(lo, cnt, X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC)
         AC[lo + j, AC_V_END] = T[T_OMEGA, j] * K[K_RG, j]
 
 
-# ---- drivers over tiles: prange (the CLI) or serial (a Dask task owns one core) ----------
+# ---- one compiled copy per arithmetic: ``exact`` is a constant in each, so LLVM folds the
+# selects on it before it vectorizes (the flag costs nothing in the loop) -----------------
+
+@njit
+def _cycle_tile_fast(lo, cnt, X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every,
+                     qs, CY):
+    """:func:`_cycle_tile` with reciprocals and the series tanh (within docs/sweep.md's
+    tolerance of the plant)."""
+    _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs, CY,
+                False)
+
+
+@njit
+def _cycle_tile_exact(lo, cnt, X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every,
+                      qs, CY):
+    """:func:`_cycle_tile` with the plant's arithmetic (bit for bit the rows)."""
+    _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs, CY,
+                True)
+
+
+@njit
+def _accel_tile_fast(lo, cnt, X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC):
+    _accel_tile(lo, cnt, X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC, False)
+
+
+@njit
+def _accel_tile_exact(lo, cnt, X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC):
+    _accel_tile(lo, cnt, X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC, True)
+
+
+# ---- drivers over tiles: prange (the CLI) or serial (a Dask task owns one core); the
+# ``_exact`` ones bit for bit the rows --------------------------------------------------
 
 @njit(parallel=True)
 def cycle_parallel(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs, CY):
@@ -749,8 +885,8 @@ def cycle_parallel(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, 
     n = P.shape[0]
     for b in prange((n + W - 1) // W):
         lo = b * W
-        _cycle_tile(lo, min(W, n - lo), X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps,
-                    drv_every, qs, CY)
+        _cycle_tile_fast(lo, min(W, n - lo), X0, P, G, BLEND, nsub, gx, gy, ct, cv, h,
+                         nsteps, drv_every, qs, CY)
 
 
 @njit
@@ -758,8 +894,27 @@ def cycle_serial(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs
     n = P.shape[0]
     for b in range((n + W - 1) // W):
         lo = b * W
-        _cycle_tile(lo, min(W, n - lo), X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps,
-                    drv_every, qs, CY)
+        _cycle_tile_fast(lo, min(W, n - lo), X0, P, G, BLEND, nsub, gx, gy, ct, cv, h,
+                         nsteps, drv_every, qs, CY)
+
+
+@njit(parallel=True)
+def cycle_parallel_exact(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs,
+                         CY):
+    n = P.shape[0]
+    for b in prange((n + W - 1) // W):
+        lo = b * W
+        _cycle_tile_exact(lo, min(W, n - lo), X0, P, G, BLEND, nsub, gx, gy, ct, cv, h,
+                          nsteps, drv_every, qs, CY)
+
+
+@njit
+def cycle_serial_exact(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs, CY):
+    n = P.shape[0]
+    for b in range((n + W - 1) // W):
+        lo = b * W
+        _cycle_tile_exact(lo, min(W, n - lo), X0, P, G, BLEND, nsub, gx, gy, ct, cv, h,
+                          nsteps, drv_every, qs, CY)
 
 
 @njit(parallel=True)
@@ -768,8 +923,8 @@ def accel_parallel(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC):
     n = P.shape[0]
     for b in prange((n + W - 1) // W):
         lo = b * W
-        _accel_tile(lo, min(W, n - lo), X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA,
-                    AC)
+        _accel_tile_fast(lo, min(W, n - lo), X0, P, TORQUE, nsub, h, max_steps, qs, targets,
+                         TA, AC)
 
 
 @njit
@@ -777,5 +932,23 @@ def accel_serial(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC):
     n = P.shape[0]
     for b in range((n + W - 1) // W):
         lo = b * W
-        _accel_tile(lo, min(W, n - lo), X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA,
-                    AC)
+        _accel_tile_fast(lo, min(W, n - lo), X0, P, TORQUE, nsub, h, max_steps, qs, targets,
+                         TA, AC)
+
+
+@njit(parallel=True)
+def accel_parallel_exact(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC):
+    n = P.shape[0]
+    for b in prange((n + W - 1) // W):
+        lo = b * W
+        _accel_tile_exact(lo, min(W, n - lo), X0, P, TORQUE, nsub, h, max_steps, qs, targets,
+                          TA, AC)
+
+
+@njit
+def accel_serial_exact(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC):
+    n = P.shape[0]
+    for b in range((n + W - 1) // W):
+        lo = b * W
+        _accel_tile_exact(lo, min(W, n - lo), X0, P, TORQUE, nsub, h, max_steps, qs, targets,
+                          TA, AC)
