@@ -303,7 +303,7 @@ INV_LN2 = 1.44269504088896338700e+00
 @intrinsic
 def _fma(typingctx, a, b, c):
     """a * b + c rounded once (``llvm.fma.f64``, a vfmadd; vectorizes). Only in
-    :func:`_tanh_poly`: the plant's own arithmetic stays unfused (bit for bit the rows)."""
+    :func:`_tanh_poly` (the fast tiles); the exact tiles' arithmetic stays unfused."""
     if not all(isinstance(t, types.Float) for t in (a, b, c)):
         return None
 
@@ -680,6 +680,37 @@ def _shared_grade(ts, hs, gx, gy, cg, const_grade):
     return sa1, math.cos(a1), sa2, math.cos(a2), sa4, math.cos(a4)
 
 
+@njit
+def _grade_table(nsteps, nsub, h, gx, gy, const_grade):
+    """(sin, cos) of the grade at the three stage times of every substep of a run (row
+    ``step * nsub + sub``), by :func:`_shared_grade` in the order a tile calls it: the same
+    calls, so the same values, once for all tiles instead of once a tile (the libm sin and
+    cos were 6-11% of a tile's time)."""
+    SG = np.empty((nsteps * nsub, 6))
+    cg = np.zeros(NC)
+    hs = h / nsub
+    for step in range(nsteps):
+        t = step * h
+        for sub in range(nsub):
+            ts = t + sub * hs
+            sa1, ca1, sa2, ca2, sa4, ca4 = _shared_grade(ts, hs, gx, gy, cg, const_grade)
+            r = step * nsub + sub
+            SG[r, 0] = sa1
+            SG[r, 1] = ca1
+            SG[r, 2] = sa2
+            SG[r, 3] = ca2
+            SG[r, 4] = sa4
+            SG[r, 5] = ca4
+    return SG
+
+
+@njit
+def _flat_table(nsub, h):
+    """:func:`_grade_table` of one step on flat ground (the full-torque run): every row."""
+    flat = np.zeros(1)
+    return _grade_table(1, nsub, h, flat, flat, 0.0)
+
+
 @njit(inline="always")
 def _lane_substep(T, K, E, M, j, step, hs, qs, sa1, ca1, sa2, ca2, sa4, ca4, exact):
     """:func:`_substep` of lane ``j`` and its bookkeeping (a lane whose increment was not
@@ -695,17 +726,18 @@ def _lane_substep(T, K, E, M, j, step, hs, qs, sa1, ca1, sa2, ca2, sa4, ca4, exa
 
 
 @njit(inline="always")
-def _step(T, K, E, M, B, R, step, t, h, nsub, qs, gx, gy, cg, const_grade, exact):
-    """One plant step of every lane: ``nsub`` RK4 substeps, roll-back of lanes whose
-    increment was not finite (``M_DONE`` = ``step``, lane dead), SOC clamp."""
+def _step(T, K, E, M, B, R, step, h, nsub, qs, SG, base, exact):
+    """One plant step of every lane: ``nsub`` RK4 substeps (the grade's sin and cos from
+    rows ``base + sub`` of :func:`_grade_table`), roll-back of lanes whose increment was not
+    finite (``M_DONE`` = ``step``, lane dead), SOC clamp."""
     if nsub > 1:
         for r in range(NT):
             for j in range(W):
                 B[r, j] = T[r, j]
     hs = h / nsub
     for sub in range(nsub):
-        ts = t + sub * hs
-        sa1, ca1, sa2, ca2, sa4, ca4 = _shared_grade(ts, hs, gx, gy, cg, const_grade)
+        r = base + sub
+        sa1, ca1, sa2, ca2, sa4, ca4 = SG[r, 0], SG[r, 1], SG[r, 2], SG[r, 3], SG[r, 4], SG[r, 5]
         _refresh_exps(T, E, R)
         for j in range(W):
             _lane_substep(T, K, E, M, j, step, hs, qs, sa1, ca1, sa2, ca2, sa4, ca4, exact)
@@ -722,8 +754,8 @@ def _step(T, K, E, M, B, R, step, t, h, nsub, qs, gx, gy, cg, const_grade, exact
 
 
 @njit(inline="always")
-def _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs,
-                CY, exact):
+def _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, qs, CY,
+                exact):
     """batch.cycle_one for configurations lo..lo+cnt-1 advanced together (``exact``: a
     constant, see :func:`_cycle_tile_fast`)."""
     _prefer_512_bit()
@@ -733,7 +765,6 @@ def _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_e
     M = np.empty((NM, W))
     B = np.empty((NT, W))
     R = np.empty(W, np.int64)
-    cg = np.zeros(NC)
     _load_tile(lo, cnt, X0, P, np.zeros(X0.shape[0]), BLEND, T, K, E, M)
     for j in range(W):
         g = G[lo + min(j, cnt - 1)]
@@ -770,7 +801,7 @@ def _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_e
                 M[M_INT, j] += dt * (M[M_KI, j] * e + M[M_KAW, j] * (u - u_unsat))
                 K[K_TORQUE, j] = u
                 K[K_IUNSAT, j] = u / K[K_K, j]
-        _step(T, K, E, M, B, R, step, t, h, nsub, qs, gx, gy, cg, np.nan, exact)
+        _step(T, K, E, M, B, R, step, h, nsub, qs, SG, step * nsub, exact)
         if step % 64 == 63:
             n_alive = 0.0
             for j in range(W):
@@ -793,7 +824,7 @@ def _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_e
 
 
 @njit(inline="always")
-def _accel_tile(lo, cnt, X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC, exact):
+def _accel_tile(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, qs, targets, TA, AC, exact):
     """batch.accel_one for configurations lo..lo+cnt-1 advanced together (flat, torque mode
     at ``TORQUE``, no brake blending); a lane stops once it reached the last target."""
     _prefer_512_bit()
@@ -803,8 +834,6 @@ def _accel_tile(lo, cnt, X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC,
     M = np.empty((NM, W))
     B = np.empty((NT, W))
     R = np.empty(W, np.int64)
-    cg = np.zeros(NC)
-    flat = np.zeros(1)  # no terrain table: the grade is 0 (const_grade)
     _load_tile(lo, cnt, X0, P, TORQUE, np.zeros(X0.shape[0]), T, K, E, M)
     m = targets.shape[0]
     ta = np.full((m, W), np.nan)
@@ -812,7 +841,7 @@ def _accel_tile(lo, cnt, X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC,
         M[M_DONE, j] = max_steps
         M[M_VPREV, j] = T[T_OMEGA, j] * K[K_RG, j]
     for step in range(max_steps):
-        _step(T, K, E, M, B, R, step, step * h, h, nsub, qs, flat, flat, cg, 0.0, exact)
+        _step(T, K, E, M, B, R, step, h, nsub, qs, SG, 0, exact)
         for k in range(m):
             tk = targets[k]
             for j in range(W):
@@ -849,31 +878,38 @@ def _accel_tile(lo, cnt, X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC,
 # ---- one compiled copy per arithmetic: ``exact`` is a constant in each, so LLVM folds the
 # selects on it before it vectorizes (the flag costs nothing in the loop) -----------------
 
-@njit
-def _cycle_tile_fast(lo, cnt, X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every,
-                     qs, CY):
-    """:func:`_cycle_tile` with reciprocals and the series tanh (within docs/sweep.md's
-    tolerance of the plant)."""
-    _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs, CY,
+@njit(fastmath={"contract"})
+def _cycle_tile_fast(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, qs,
+                     CY):
+    """:func:`_cycle_tile` with reciprocals, the series tanh and fused multiply-adds (numba's
+    ``fastmath={"contract"}``: ``a * b + c`` may round once; nothing reordered, no finite-math
+    assumption, so the finiteness checks hold): within docs/sweep.md's tolerance of the
+    plant."""
+    _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, qs, CY,
                 False)
 
 
 @njit
-def _cycle_tile_exact(lo, cnt, X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every,
-                      qs, CY):
+def _cycle_tile_exact(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, qs,
+                      CY):
     """:func:`_cycle_tile` with the plant's arithmetic (bit for bit the rows)."""
-    _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs, CY,
+    _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, qs, CY,
                 True)
 
 
-@njit
-def _accel_tile_fast(lo, cnt, X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC):
-    _accel_tile(lo, cnt, X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC, False)
+@njit(fastmath={"contract"})
+def _accel_tile_fast(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, qs, targets, TA, AC):
+    """:func:`_accel_tile` in :func:`_cycle_tile_fast`'s arithmetic."""
+    _accel_tile(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, qs, targets, TA, AC,
+                False)
 
 
 @njit
-def _accel_tile_exact(lo, cnt, X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC):
-    _accel_tile(lo, cnt, X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC, True)
+def _accel_tile_exact(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, qs, targets, TA,
+                      AC):
+    """:func:`_accel_tile` with the plant's arithmetic (bit for bit the rows)."""
+    _accel_tile(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, qs, targets, TA, AC,
+                True)
 
 
 # ---- drivers over tiles: prange (the CLI) or serial (a Dask task owns one core); the
@@ -883,72 +919,80 @@ def _accel_tile_exact(lo, cnt, X0, P, TORQUE, nsub, h, max_steps, qs, targets, T
 def cycle_parallel(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs, CY):
     """:func:`_cycle_tile` over every tile of the rows of ``P``; one ``nsub`` for all."""
     n = P.shape[0]
+    SG = _grade_table(nsteps, nsub, h, gx, gy, np.nan)
     for b in prange((n + W - 1) // W):
         lo = b * W
-        _cycle_tile_fast(lo, min(W, n - lo), X0, P, G, BLEND, nsub, gx, gy, ct, cv, h,
-                         nsteps, drv_every, qs, CY)
+        _cycle_tile_fast(lo, min(W, n - lo), X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps,
+                         drv_every, qs, CY)
 
 
 @njit
 def cycle_serial(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs, CY):
     n = P.shape[0]
+    SG = _grade_table(nsteps, nsub, h, gx, gy, np.nan)
     for b in range((n + W - 1) // W):
         lo = b * W
-        _cycle_tile_fast(lo, min(W, n - lo), X0, P, G, BLEND, nsub, gx, gy, ct, cv, h,
-                         nsteps, drv_every, qs, CY)
+        _cycle_tile_fast(lo, min(W, n - lo), X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps,
+                         drv_every, qs, CY)
 
 
 @njit(parallel=True)
 def cycle_parallel_exact(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs,
                          CY):
     n = P.shape[0]
+    SG = _grade_table(nsteps, nsub, h, gx, gy, np.nan)
     for b in prange((n + W - 1) // W):
         lo = b * W
-        _cycle_tile_exact(lo, min(W, n - lo), X0, P, G, BLEND, nsub, gx, gy, ct, cv, h,
-                          nsteps, drv_every, qs, CY)
+        _cycle_tile_exact(lo, min(W, n - lo), X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps,
+                          drv_every, qs, CY)
 
 
 @njit
 def cycle_serial_exact(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs, CY):
     n = P.shape[0]
+    SG = _grade_table(nsteps, nsub, h, gx, gy, np.nan)
     for b in range((n + W - 1) // W):
         lo = b * W
-        _cycle_tile_exact(lo, min(W, n - lo), X0, P, G, BLEND, nsub, gx, gy, ct, cv, h,
-                          nsteps, drv_every, qs, CY)
+        _cycle_tile_exact(lo, min(W, n - lo), X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps,
+                          drv_every, qs, CY)
 
 
 @njit(parallel=True)
 def accel_parallel(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC):
     """:func:`_accel_tile` over every tile of the rows of ``P``; one ``nsub`` for all."""
     n = P.shape[0]
+    SG = _flat_table(nsub, h)
     for b in prange((n + W - 1) // W):
         lo = b * W
-        _accel_tile_fast(lo, min(W, n - lo), X0, P, TORQUE, nsub, h, max_steps, qs, targets,
-                         TA, AC)
+        _accel_tile_fast(lo, min(W, n - lo), X0, P, TORQUE, nsub, SG, h, max_steps, qs,
+                         targets, TA, AC)
 
 
 @njit
 def accel_serial(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC):
     n = P.shape[0]
+    SG = _flat_table(nsub, h)
     for b in range((n + W - 1) // W):
         lo = b * W
-        _accel_tile_fast(lo, min(W, n - lo), X0, P, TORQUE, nsub, h, max_steps, qs, targets,
-                         TA, AC)
+        _accel_tile_fast(lo, min(W, n - lo), X0, P, TORQUE, nsub, SG, h, max_steps, qs,
+                         targets, TA, AC)
 
 
 @njit(parallel=True)
 def accel_parallel_exact(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC):
     n = P.shape[0]
+    SG = _flat_table(nsub, h)
     for b in prange((n + W - 1) // W):
         lo = b * W
-        _accel_tile_exact(lo, min(W, n - lo), X0, P, TORQUE, nsub, h, max_steps, qs, targets,
-                          TA, AC)
+        _accel_tile_exact(lo, min(W, n - lo), X0, P, TORQUE, nsub, SG, h, max_steps, qs,
+                          targets, TA, AC)
 
 
 @njit
 def accel_serial_exact(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC):
     n = P.shape[0]
+    SG = _flat_table(nsub, h)
     for b in range((n + W - 1) // W):
         lo = b * W
-        _accel_tile_exact(lo, min(W, n - lo), X0, P, TORQUE, nsub, h, max_steps, qs, targets,
-                          TA, AC)
+        _accel_tile_exact(lo, min(W, n - lo), X0, P, TORQUE, nsub, SG, h, max_steps, qs,
+                          targets, TA, AC)

@@ -175,7 +175,7 @@ def prepare_batch(configs: list[Config], opt: MetricOptions = MetricOptions()) -
         opt.top_speed_cap_kmh / 3.6, math.atan(opt.max_grade_pct / 100.0), VMC)
 
 
-KERNELS = ("lanes", "rows")
+KERNELS = ("lanes", "lanes-exact", "rows")
 
 
 def run_kernels(b: BatchInputs, parallel: bool = True,
@@ -184,9 +184,11 @@ def run_kernels(b: BatchInputs, parallel: bool = True,
 
     ``kernel="lanes"`` (default): the structure-of-arrays tiles of :mod:`bevhil.sweep.lanes`
     for the cycle and the full-torque run, one call per substep count (the full plant's
-    substeps follow tau_c), equal to ``"rows"`` (:mod:`bevhil.sweep.batch`, one
-    configuration at a time, bit for bit the simulator) within docs/sweep.md's tolerance.
-    Terrain indexed by distance always takes ``"rows"``."""
+    substeps follow tau_c), with reciprocals, a series tanh and fused multiply-adds: equal to
+    ``"rows"`` (:mod:`bevhil.sweep.batch`, one configuration at a time, bit for bit the
+    simulator) within docs/sweep.md's tolerance. ``"lanes-exact"``: the same tiles with the
+    plant's arithmetic, bit for bit ``"rows"``. Terrain indexed by distance always takes
+    ``"rows"``."""
     if kernel not in KERNELS:
         raise ValueError(f"run_kernels: expected kernel one of {', '.join(KERNELS)}, "
                          f"but got {kernel!r}")
@@ -201,8 +203,12 @@ def run_kernels(b: BatchInputs, parallel: bool = True,
            b.cycle.t, b.cycle.v, b.h, b.nsteps, b.drv_every, b.qs, b.targets, b.accel_steps,
            b.v_grade, b.v_cap, b.alpha_max, CY, TA, AC, ST)
         return {"CY": CY, "TA": TA, "AC": AC, "ST": ST}
-    cyc = lanes.cycle_parallel if parallel else lanes.cycle_serial
-    acc = lanes.accel_parallel if parallel else lanes.accel_serial
+    if kernel == "lanes":
+        cyc = lanes.cycle_parallel if parallel else lanes.cycle_serial
+        acc = lanes.accel_parallel if parallel else lanes.accel_serial
+    else:
+        cyc = lanes.cycle_parallel_exact if parallel else lanes.cycle_serial_exact
+        acc = lanes.accel_parallel_exact if parallel else lanes.accel_serial_exact
     for nsub in np.unique(b.NSUB):
         rows = np.flatnonzero(b.NSUB == nsub)
         g = b if rows.size == n else b.take(rows)
