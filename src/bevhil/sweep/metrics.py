@@ -177,6 +177,27 @@ def prepare_batch(configs: list[Config], opt: MetricOptions = MetricOptions()) -
 
 KERNELS = ("lanes", "lanes-exact", "rows")
 
+#: the fast tiles' results are redone by the exact ones (docs/sweep.md, "Tolerance") for a
+#: configuration whose cycle ends early, whose SOC at the start or end of the cycle is below
+#: EXACT_SOC_BELOW (the cell model is singular near empty: C_ts crosses 0 at SOC 0.005, R_tl
+#: grows as exp(-155 SOC)), or within EXACT_SOC_MARGIN of one of its enabled SOC limits
+#: (where the plant switches the current off): there the plant is ill-conditioned, an ulp
+#: anywhere moves its results by percent
+EXACT_SOC_BELOW = 0.05
+EXACT_SOC_MARGIN = 0.01
+
+
+def ill_conditioned(b: BatchInputs, cy: np.ndarray) -> np.ndarray:
+    """Which rows of ``b`` the fast tiles' cycle outputs ``cy`` put where
+    :data:`EXACT_SOC_BELOW` says the plant is ill-conditioned (bool per row)."""
+    s0, s1 = cy[:, bk.CY_SOC0], cy[:, bk.CY_SOC1]
+    lo, hi = np.minimum(s0, s1), np.maximum(s0, s1)
+    lim = b.P[:, ix.P_LIMITS_ON] > 0.5
+    bad = (cy[:, bk.CY_STEPS] < b.nsteps) | ~(lo >= EXACT_SOC_BELOW)  # NaN: bad
+    bad |= lim & (lo < b.P[:, ix.P_SOC_MIN] + EXACT_SOC_MARGIN)
+    bad |= lim & (hi > b.P[:, ix.P_SOC_MAX] - EXACT_SOC_MARGIN)
+    return bad
+
 
 def run_kernels(b: BatchInputs, parallel: bool = True,
                 kernel: str = "lanes") -> dict[str, np.ndarray]:
@@ -186,8 +207,9 @@ def run_kernels(b: BatchInputs, parallel: bool = True,
     for the cycle and the full-torque run, one call per substep count (the full plant's
     substeps follow tau_c), with reciprocals, a series tanh and fused multiply-adds: equal to
     ``"rows"`` (:mod:`bevhil.sweep.batch`, one configuration at a time, bit for bit the
-    simulator) within docs/sweep.md's tolerance. ``"lanes-exact"``: the same tiles with the
-    plant's arithmetic, bit for bit ``"rows"``. Terrain indexed by distance always takes
+    simulator) within docs/sweep.md's tolerance; configurations where the plant is
+    ill-conditioned (:func:`ill_conditioned`) are redone by ``"lanes-exact"``: the same tiles
+    with the plant's arithmetic, bit for bit ``"rows"``. Terrain indexed by distance always takes
     ``"rows"``."""
     if kernel not in KERNELS:
         raise ValueError(f"run_kernels: expected kernel one of {', '.join(KERNELS)}, "
@@ -218,6 +240,16 @@ def run_kernels(b: BatchInputs, parallel: bool = True,
         cyc(g.X0, g.P, g.G, g.BLEND, int(nsub), g.cycle.grade_x, g.cycle.grade_rad, g.cycle.t,
             g.cycle.v, g.h, g.nsteps, g.drv_every, g.qs, cy)
         acc(g.X0, g.P, g.TORQUE, int(nsub), g.h, g.accel_steps, g.qs, g.targets, ta, ac)
+        redo = np.flatnonzero(ill_conditioned(g, cy)) if kernel == "lanes" else []
+        if len(redo):
+            e = g.take(redo)
+            cyx = lanes.cycle_parallel_exact if parallel else lanes.cycle_serial_exact
+            acx = lanes.accel_parallel_exact if parallel else lanes.accel_serial_exact
+            c2, t2, a2 = np.zeros((e.n, bk.NCY)), np.zeros_like(ta[redo]), np.zeros((e.n, bk.NAC))
+            cyx(e.X0, e.P, e.G, e.BLEND, int(nsub), e.cycle.grade_x, e.cycle.grade_rad,
+                e.cycle.t, e.cycle.v, e.h, e.nsteps, e.drv_every, e.qs, c2)
+            acx(e.X0, e.P, e.TORQUE, int(nsub), e.h, e.accel_steps, e.qs, e.targets, t2, a2)
+            cy[redo], ta[redo], ac[redo] = c2, t2, a2
         CY[rows], TA[rows], AC[rows] = cy, ta, ac
     st = bk.steady_parallel if parallel else bk.steady_serial
     st(b.X0, b.P, b.TORQUE, b.v_grade, b.v_cap, b.alpha_max, ST)
