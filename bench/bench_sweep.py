@@ -8,7 +8,10 @@ second:
 
 - looped ``bevhil.simulate`` (the single-run API, full plant, one core): the baseline;
 - the row kernels (``sweep/batch.py``, one configuration after the other), serial and prange;
-- the lane tiles (``sweep/lanes.py``, 32 configurations a tile), serial and prange;
+- the lane tiles (``sweep/lanes.py``, 32 configurations a tile), serial and prange, with
+  the plant's arithmetic (``lanes-exact``, bit for bit the rows: the kernel before the fast
+  arithmetic) and the fast arithmetic (``lanes``, the default: reciprocals, series tanh,
+  fused multiply-adds; within docs/sweep.md's 1e-8 of the rows);
   for the full plant (current loop, substeps <= tau_c) and the quasi-static one;
 - every metric per configuration (cycle + 0-100 run + steady state), lane tiles, prange;
 
@@ -24,7 +27,8 @@ AVX-512 (``NUMBA_CPU_FEATURES=<host>,-avx512f``: AVX2, 4 doubles). Each compiles
 minute or two.
 
 The configurations differ (mass and gear ratio spread). Asserts nothing about time;
-compile time is excluded (one warm-up call each). Checks that lanes and rows agree.
+compile time is excluded (one warm-up call each). Checks that lanes and rows agree (exact
+tiles: bit for bit; fast: within 1e-8 relative, on the raw cycle outputs).
 """
 
 from __future__ import annotations
@@ -63,9 +67,12 @@ def cycle_rows(b, parallel):
     return CY
 
 
-def cycle_lanes(b, parallel):
+def cycle_lanes(b, parallel, exact=False):
     CY = np.zeros((b.n, bk.NCY))
-    fn = lanes.cycle_parallel if parallel else lanes.cycle_serial
+    if exact:
+        fn = lanes.cycle_parallel_exact if parallel else lanes.cycle_serial_exact
+    else:
+        fn = lanes.cycle_parallel if parallel else lanes.cycle_serial
     fn(b.X0, b.P, b.G, b.BLEND, int(b.NSUB[0]), b.cycle.grade_x, b.cycle.grade_rad, b.cycle.t,
        b.cycle.v, b.h, b.nsteps, b.drv_every, b.qs, CY)
     return CY
@@ -157,7 +164,11 @@ def main() -> int:
     for plant in ("full", "quasi-static"):
         b = prepare_batch(cfgs, MetricOptions(cycle="hard", step_s=0.01, plant=plant))
         ref = None
-        for kname, fn in (("rows", cycle_rows), ("lanes", cycle_lanes)):
+        def exact_lanes(b, parallel):
+            return cycle_lanes(b, parallel, exact=True)
+
+        for kname, fn, tol in (("rows", cycle_rows, 0.0), ("lanes-exact", exact_lanes, 0.0),
+                               ("lanes", cycle_lanes, 1e-8)):
             for parallel in (False, True):
                 r, cy = rate(fn, b, parallel)
                 label = f"{kname} {plant}, {'prange' if parallel else 'serial'}"
@@ -165,14 +176,16 @@ def main() -> int:
                     ref, dev = cy, 0.0
                 else:
                     dev = float(np.max(np.abs(cy - ref) / np.maximum(np.abs(ref), 1e-6)))
-                    assert dev < 1e-9, f"{label}: {dev:.2e} from rows serial"
+                    assert dev <= tol, f"{label}: {dev:.2e} from rows serial"
                 print(f"  {label:44s}{r:10.1f} sims/s   x{r / loop:6.1f} vs loop"
                       f"   (max rel. dev. from rows serial {dev:.1e})")
-        run_kernels(b.rows(0, 4), True)
-        t0 = time.perf_counter()
-        run_kernels(b, True)
-        mr = b.n / (time.perf_counter() - t0)
-        print(f"  {'all metrics, lanes ' + plant + ', prange':44s}{mr:10.1f} configs/s")
+        for kernel in ("lanes-exact", "lanes"):
+            run_kernels(b.rows(0, 4), True, kernel)
+            t0 = time.perf_counter()
+            run_kernels(b, True, kernel)
+            mr = b.n / (time.perf_counter() - t0)
+            print(f"  {'all metrics, ' + kernel + ' ' + plant + ', prange':44s}{mr:10.1f} "
+                  "configs/s")
 
     print("UDDS (1369 s), quasi-static, every metric per configuration:")
     try:
@@ -181,15 +194,19 @@ def main() -> int:
         print(f"  skipped: {exc}")
         ub = None
     if ub is not None:
-        run_kernels(ub.rows(0, 4), False)
-        t0 = time.perf_counter()
-        run_kernels(ub, False)
-        u1 = ub.n / (time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        run_kernels(ub, True)
-        u2 = ub.n / (time.perf_counter() - t0)
-        print(f"  {'bevhil, 0.1 s steps, serial (1 core)':44s}{u1:10.1f} configs/s")
-        print(f"  {'bevhil, 0.1 s steps, prange (all cores)':44s}{u2:10.1f} configs/s")
+        for kernel in ("lanes-exact", "lanes"):
+            run_kernels(ub.rows(0, 4), False, kernel)
+            run_kernels(ub.rows(0, 4), True, kernel)
+            t0 = time.perf_counter()
+            run_kernels(ub, False, kernel)
+            u1 = ub.n / (time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            run_kernels(ub, True, kernel)
+            u2 = ub.n / (time.perf_counter() - t0)
+            print(f"  {'bevhil ' + kernel + ', 0.1 s steps, serial (1 core)':44s}{u1:10.1f}"
+                  " configs/s")
+            print(f"  {'bevhil ' + kernel + ', 0.1 s steps, prange (all cores)':44s}"
+                  f"{u2:10.1f} configs/s")
         fs, why = fastsim_udds(a.fastsim_runs)
         if fs is None:
             print(f"  FASTSim skipped: {why}")

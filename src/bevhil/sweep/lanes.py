@@ -354,6 +354,13 @@ def _tanh_poly(x):
 
 
 @njit(inline="always")
+def _exp_4(z):
+    """exp(z) by its degree-4 Taylor series: truncation below z^5 / 120, 1.5e-16 relative
+    for |z| <= 1.8e-3 (the cell exponentials but R_tl's within the cache's reach)."""
+    return 1.0 + z * (1.0 + z * (0.5 + z * (0.16666666666666666 + z * 0.041666666666666664)))
+
+
+@njit(inline="always")
 def _fmin(a, b):
     """min(a, b) exactly as numba's builtin computes it (``b if b < a else a``), written out:
     the builtin is a call to a separately compiled overload, and those calls are what stopped
@@ -432,9 +439,11 @@ def _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0,
     dvtl = a_tl * ip - b_tl * vtl
     domega = (k * im - tau_load) * inv_jeq
     # the plant's E_BATT and E_CVAR rates: not carried, but the plant stops a step whose
-    # increment of either is not finite (an RC voltage blowing up next to an empty battery)
-    e_batt = r_s * ip * ip + vts * vts * gts + vtl * vtl * gtl
-    e_cvar = dsoc * (cvts * vts * vts + cvtl * vtl * vtl)
+    # increment of either is not finite (an RC voltage blowing up next to an empty battery).
+    # The fast tiles leave them out (0): that happens at SOC ~0.005, where run_kernels redoes
+    # the configuration with the exact tiles anyway (metrics.ill_conditioned)
+    e_batt = r_s * ip * ip + vts * vts * gts + vtl * vtl * gtl if exact else 0.0
+    e_cvar = dsoc * (cvts * vts * vts + cvtl * vtl * vtl) if exact else 0.0
     return (dsoc, dvts, dvtl, di, domega, v, v_t * ip, ra * im * im, p_conv, f_brake * v,
             f_res * v, voc * ip, e_batt, e_cvar)
 
@@ -454,12 +463,13 @@ def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4,
     s = _fmin(_fmax(soc, 0.0), 1.0)
     # battery.cell_params_cached (the refresh pass made d = 0 where it re-evaluated)
     d = s - E[E_REF, j]
-    e_voc = E[E_VOC, j] * _exp_small(-35.0 * d)
-    e_rs = E[E_RS, j] * _exp_small(-24.37 * d)
-    e_rts = E[E_RTS, j] * _exp_small(-29.14 * d)
-    e_cts = E[E_CTS, j] * _exp_small(-13.51 * d)
+    # (fast: degree 4 where |z| <= 35 * EXP_CACHE_REACH = 1.8e-3, truncation < 1.5e-16)
+    e_voc = E[E_VOC, j] * (_exp_small(-35.0 * d) if exact else _exp_4(-35.0 * d))
+    e_rs = E[E_RS, j] * (_exp_small(-24.37 * d) if exact else _exp_4(-24.37 * d))
+    e_rts = E[E_RTS, j] * (_exp_small(-29.14 * d) if exact else _exp_4(-29.14 * d))
+    e_cts = E[E_CTS, j] * (_exp_small(-13.51 * d) if exact else _exp_4(-13.51 * d))
     e_rtl = E[E_RTL, j] * _exp_small(-155.2 * d)
-    e_ctl = E[E_CTL, j] * _exp_small(-27.12 * d)
+    e_ctl = E[E_CTL, j] * (_exp_small(-27.12 * d) if exact else _exp_4(-27.12 * d))
     # s**2 and s**3 as numba computes them (int_power: s*s and s*(s*s)) but without its
     # loop, which would be a loop inside the lane loop and stop vectorization
     s2 = s * s
