@@ -24,8 +24,8 @@ from bevhil.sweep.metrics import (
 
 #: fast tiles against rows, relative, on every metric and raw output (docs/sweep.md): the
 #: reciprocals, fused multiply-adds and the tanh series are each within a few ulps; carried
-#: through a cycle they come to <= 3.4e-10 (quasi-static on UDDS, 37 configurations) and
-#: <= 1e-13 (full plant): 1e-8 leaves a margin of 30
+#: through a cycle they come to <= 4.3e-10 (quasi-static, below) and <= 6.1e-14 (full
+#: plant): 1e-8 leaves a margin of 20
 LANES_RTOL = 1e-8
 #: absolute floor for outputs that are 0 (no friction braking, ...): J, m, s, m/s
 LANES_ATOL = 1e-9
