@@ -18,29 +18,37 @@ be vectorized") ran before those calls were inlined. Here they are :func:`_fmin`
 :func:`_fmax`, the same selects written out. libm's ``tanh`` is a call too, and there is no
 vector math library (numba's SVML path needs an SVML-patched llvmlite, which the PyPI wheels
 are not): :func:`_tanh` calls it as the intrinsic ``llvm.tanh.f64``, which the vectorizer
-takes and the backend splits back into libm calls, one per lane (same values; a branch-free
-series in its place measured 10-15% faster but not bit for bit, docs/sweep.md).
+takes and the backend splits back into libm calls, one per lane (same values).
 
-The arithmetic is :func:`bevhil.plant.model.prepare` / ``dynamics_at`` and
+Two compiled copies of the same source (``exact`` a constant in each, LLVM folds the
+selects on it): the exact tiles (``*_exact`` drivers) compute
+:func:`bevhil.plant.model.prepare` / ``dynamics_at`` and
 :func:`bevhil.integrate.rk4.rk4_substep` operation for operation, for torque mode (the only
-mode the sweep's experiments use), with these differences in how, not what, it computes:
+mode the sweep's experiments use); the fast ones (the default drivers) use reciprocals of
+per-configuration constants, one division for the cell's five reciprocals,
+:func:`_tanh_poly`, shorter exponential series and fused multiply-adds, within
+docs/sweep.md's tolerance (1e-8 relative on every metric; where the plant is
+ill-conditioned :func:`bevhil.sweep.metrics.run_kernels` redoes a configuration exactly).
+How both differ from the plant in how, not what, they compute:
 
-- ``tanh`` (the smoothed sign of rolling resistance and friction brake) is libm's, computed
-  in every stage and selected where the plant calls it under a branch;
+- ``tanh`` (the smoothed sign of rolling resistance and friction brake) is computed in
+  every stage and selected where the plant calls it under a branch;
 - ``n_s / n_p`` and ``torque / k`` are computed once per configuration or per driver update
   and kept in tile rows (the same divisions, the same bits);
 - the cell exponentials are refreshed in a scalar pass before the vector loop, with the same
   rule as :func:`bevhil.plant.battery.cell_params_cached` (bit-identical values), for the
   lanes due only;
-- the grade is a function of time only, so it is looked up once per stage for the whole
-  tile (the terrain cache of ``prepare``, same values). Grade-by-distance terrain would need
+- the grade is a function of time only, so its sin and cos at every stage time are
+  computed once per call for all tiles (:func:`_grade_table`; the terrain cache of
+  ``prepare``, same values). Grade-by-distance terrain would need
   a table search per lane: :func:`supported` says so and the caller uses ``batch``.
 - the plant's E_BATT and E_CVAR accounts are not carried, but their rates are computed in
   each stage as the plant computes them, so that a step whose increment of either is not
   finite stops the lane as it stops the plant (it happens next to an empty battery).
 
-So a lane equals the row kernels bit for bit (tests/sweep/test_lanes.py), and through them
-``simulate()`` for the full plant; a configuration's result does not depend on its tile.
+So an exact lane equals the row kernels bit for bit (tests/sweep/test_lanes.py), and through
+them ``simulate()`` for the full plant; a configuration's result does not depend on its
+tile.
 
 Units: SI throughout (s, m/s, rad/s, rad, N*m, J).
 """
