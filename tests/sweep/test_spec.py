@@ -121,3 +121,11 @@ def test_cli_error_exit_2(tmp_path, capsys):
     assert main(["sweep", str(tmp_path / "missing.toml")]) == 2
     assert capsys.readouterr().err == (
         f"error: {tmp_path / 'missing.toml'}: expected a readable TOML file, but it does not exist\n")
+
+
+def test_metrics_kernel_reaches_the_options():
+    data = {"parameters": {"vehicle.mass_kg": [1500.0]}}
+    assert spec_from_dict(data, S).options().kernel == "lanes"
+    spec = spec_from_dict({**data, "metrics": {"kernel": "lanes-exact"}}, S)
+    assert spec.options().kernel == "lanes-exact"
+    assert "metrics.kernel" in err({**data, "metrics": {"kernel": "simd"}})

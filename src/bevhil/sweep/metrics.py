@@ -53,6 +53,9 @@ class MetricOptions:
     cycle: str = "hard"
     step_s: float = 0.01
     plant: str = "quasi-static"
+    #: run_kernels' kernel: "lanes" (fast, within docs/sweep.md's tolerance), "lanes-exact"
+    #: or "rows" (bit for bit the simulator)
+    kernel: str = "lanes"
     accel_targets_kmh: tuple[float, ...] = (50.0, 100.0)
     accel_time_limit_s: float = 60.0
     grade_speed_kmh: float = 50.0
@@ -297,7 +300,7 @@ def evaluate(configs: list[Config], opt: MetricOptions = MetricOptions(),
              parallel: bool = True) -> dict[str, np.ndarray]:
     """Metric columns for a list of configurations in one batched call."""
     b = prepare_batch(configs, opt)
-    return derive(b, run_kernels(b, parallel), opt)
+    return derive(b, run_kernels(b, parallel, opt.kernel), opt)
 
 
 def metrics_for(cfg: Config, opt: MetricOptions = MetricOptions()) -> dict[str, float]:

@@ -29,7 +29,7 @@ def evaluate_chunk(spec: Spec, start: int, points: list[dict[str, Any]],
     opt = spec.options()
     cfgs = spec.configs(points, start)
     b = prepare_batch(cfgs, opt)
-    return start, derive(b, run_kernels(b, parallel), opt)
+    return start, derive(b, run_kernels(b, parallel, opt.kernel), opt)
 
 
 def assemble(spec: Spec, points: list[dict[str, Any]],

@@ -29,7 +29,7 @@ from bevhil.config.load import read_toml
 from bevhil.config.schema import SECTIONS
 from bevhil.errors import ConfigError
 from bevhil.sweep.cycles import CYCLE_NAMES
-from bevhil.sweep.metrics import PLANTS, MetricOptions
+from bevhil.sweep.metrics import KERNELS, PLANTS, MetricOptions
 
 SWEEPABLE_SECTIONS = ("battery", "converter", "motor", "vehicle", "driver", "limits")
 
@@ -50,6 +50,7 @@ class MetricsSection:
     cycle: str = choice("hard", CYCLE_NAMES)
     step_s: float = num(0.01, lo=1e-4, hi=0.1)
     plant: str = choice("quasi-static", PLANTS)
+    kernel: str = choice("lanes", KERNELS)
     accel_time_limit_s: float = num(60.0, lo=1.0, hi=600.0)
     grade_speed_kmh: float = num(50.0, lo=0.0, hi=300.0)
     full_torque_nm: float = num(math.nan, lo=0.0, lo_open=True)  # nan = not given
@@ -99,7 +100,7 @@ class Spec:
             lo = b.soc_min if math.isnan(m.soc_window_lo) else m.soc_window_lo
             hi = b.soc_max if math.isnan(m.soc_window_hi) else m.soc_window_hi
             win = (lo, hi)
-        return MetricOptions(cycle=m.cycle, step_s=m.step_s, plant=m.plant,
+        return MetricOptions(cycle=m.cycle, step_s=m.step_s, plant=m.plant, kernel=m.kernel,
                              accel_time_limit_s=m.accel_time_limit_s,
                              grade_speed_kmh=m.grade_speed_kmh,
                              full_torque_nm=opt(m.full_torque_nm), soc_window=win,
