@@ -161,6 +161,11 @@ INF = math.inf
 #: does not vectorize); no physical quantity here comes near 1e308
 BIG = 1e308
 
+#: the fast tiles' cell-exponential cache reach (SOC): 4x battery's, so a quarter of the
+#: libm exp refreshes (a third of the time on UDDS at 0.1 s); the series stay below 2e-19
+#: truncation (|z| <= 35 * 2e-4 = 7e-3 for degree 6, <= 2^-5 for R_tl's degree 8)
+FAST_CACHE_REACH = 4.0 * EXP_CACHE_REACH
+
 def supported(grade_by_distance: bool) -> bool:
     """Whether the lane kernels run this cycle: terrain indexed by time (or flat)."""
     return not grade_by_distance
@@ -222,16 +227,18 @@ def _load_tile(lo, cnt, X0, P, TORQUE, BLEND, T, K, E, M):
 
 
 @njit(inline="always")
-def _refresh_exps(T, E, R):
+def _refresh_exps(T, E, R, exact):
     """Re-evaluate the six cell exponentials of lanes whose SOC left the cache's reach
-    (battery.cell_params_cached's rule). In two passes: the lanes due (a few every few dozen
-    steps) are gathered into ``R`` first, then only those call exp. In one loop LLVM
-    vectorizes the lane loop, speculates the six exps for every lane (scalarized libm
-    calls, 192 a substep) and masks the stores: a quarter of the kernel's time."""
+    (battery.cell_params_cached's rule; the fast tiles with FAST_CACHE_REACH). In two
+    passes: the lanes due (a few every few dozen steps) are gathered into ``R`` first, then
+    only those call exp. In one loop LLVM vectorizes the lane loop, speculates the six exps
+    for every lane (scalarized libm calls, 192 a substep) and masks the stores: a quarter
+    of the kernel's time."""
     n = 0
     for j in range(W):
         s = _fmin(_fmax(T[T_SOC, j], 0.0), 1.0)
-        keep = (E[E_VALID, j] == 1.0) & (abs(s - E[E_REF, j]) <= EXP_CACHE_REACH)
+        reach = EXP_CACHE_REACH if exact else FAST_CACHE_REACH
+        keep = (E[E_VALID, j] == 1.0) & (abs(s - E[E_REF, j]) <= reach)
         R[n] = j
         n += 0 if keep else 1
     for q in range(n):
@@ -362,10 +369,11 @@ def _tanh_poly(x):
 
 
 @njit(inline="always")
-def _exp_4(z):
-    """exp(z) by its degree-4 Taylor series: truncation below z^5 / 120, 1.5e-16 relative
-    for |z| <= 1.8e-3 (the cell exponentials but R_tl's within the cache's reach)."""
-    return 1.0 + z * (1.0 + z * (0.5 + z * (0.16666666666666666 + z * 0.041666666666666664)))
+def _exp_8(z):
+    """exp(z) by its degree-8 Taylor series: truncation below 7e-20 for |z| <= 2^-5."""
+    return 1.0 + z * (1.0 + z * (0.5 + z * (0.16666666666666666 + z * (
+        0.041666666666666664 + z * (0.008333333333333333 + z * (0.001388888888888889 + z * (
+            0.0001984126984126984 + z * 2.48015873015873e-05)))))))
 
 
 @njit(inline="always")
@@ -471,13 +479,13 @@ def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4,
     s = _fmin(_fmax(soc, 0.0), 1.0)
     # battery.cell_params_cached (the refresh pass made d = 0 where it re-evaluated)
     d = s - E[E_REF, j]
-    # (fast: degree 4 where |z| <= 35 * EXP_CACHE_REACH = 1.8e-3, truncation < 1.5e-16)
-    e_voc = E[E_VOC, j] * (_exp_small(-35.0 * d) if exact else _exp_4(-35.0 * d))
-    e_rs = E[E_RS, j] * (_exp_small(-24.37 * d) if exact else _exp_4(-24.37 * d))
-    e_rts = E[E_RTS, j] * (_exp_small(-29.14 * d) if exact else _exp_4(-29.14 * d))
-    e_cts = E[E_CTS, j] * (_exp_small(-13.51 * d) if exact else _exp_4(-13.51 * d))
-    e_rtl = E[E_RTL, j] * _exp_small(-155.2 * d)
-    e_ctl = E[E_CTL, j] * (_exp_small(-27.12 * d) if exact else _exp_4(-27.12 * d))
+    # (fast: the cache reaches 4x as far, FAST_CACHE_REACH; R_tl's series then has degree 8)
+    e_voc = E[E_VOC, j] * _exp_small(-35.0 * d)
+    e_rs = E[E_RS, j] * _exp_small(-24.37 * d)
+    e_rts = E[E_RTS, j] * _exp_small(-29.14 * d)
+    e_cts = E[E_CTS, j] * _exp_small(-13.51 * d)
+    e_rtl = E[E_RTL, j] * (_exp_small(-155.2 * d) if exact else _exp_8(-155.2 * d))
+    e_ctl = E[E_CTL, j] * _exp_small(-27.12 * d)
     # s**2 and s**3 as numba computes them (int_power: s*s and s*(s*s)) but without its
     # loop, which would be a loop inside the lane loop and stop vectorization
     s2 = s * s
@@ -756,7 +764,7 @@ def _step(T, K, E, M, B, R, step, h, nsub, qs, SG, base, exact):
     for sub in range(nsub):
         r = base + sub
         sa1, ca1, sa2, ca2, sa4, ca4 = SG[r, 0], SG[r, 1], SG[r, 2], SG[r, 3], SG[r, 4], SG[r, 5]
-        _refresh_exps(T, E, R)
+        _refresh_exps(T, E, R, exact)
         for j in range(W):
             _lane_substep(T, K, E, M, j, step, hs, qs, sa1, ca1, sa2, ca2, sa4, ca4, exact)
     any_dead_now = False
