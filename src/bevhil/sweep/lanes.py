@@ -162,9 +162,10 @@ INF = math.inf
 BIG = 1e308
 
 #: the fast tiles' cell-exponential cache reach (SOC): 4x battery's, so a quarter of the
-#: libm exp refreshes (a third of the time on UDDS at 0.1 s); the series stay below 2e-19
-#: truncation (|z| <= 35 * 2e-4 = 7e-3 for degree 6, <= 2^-5 for R_tl's degree 8)
+#: libm exp refreshes (the cycle kernel on UDDS at 0.1 s: 1.16x); the series stay below
+#: 2e-19 truncation (|z| <= 35 * 2e-4 = 7e-3 for degree 6, <= 2^-5 for R_tl's degree 8)
 FAST_CACHE_REACH = 4.0 * EXP_CACHE_REACH
+
 
 def supported(grade_by_distance: bool) -> bool:
     """Whether the lane kernels run this cycle: terrain indexed by time (or flat)."""
