@@ -26,7 +26,7 @@ selects on it): the exact tiles (``*_exact`` drivers) compute
 :func:`bevhil.integrate.rk4.rk4_substep` operation for operation, for torque mode (the only
 mode the sweep's experiments use); the fast ones (the default drivers) use reciprocals of
 per-configuration constants, one division for the cell's five reciprocals,
-:func:`_tanh_poly`, shorter exponential series and fused multiply-adds, within
+:func:`_tanh_poly`, a 4x cell-exponential cache reach and fused multiply-adds, within
 docs/sweep.md's tolerance (1e-8 relative on every metric; where the plant is
 ill-conditioned :func:`bevhil.sweep.metrics.run_kernels` redoes a configuration exactly).
 How both differ from the plant in how, not what, they compute:
