@@ -18,29 +18,37 @@ be vectorized") ran before those calls were inlined. Here they are :func:`_fmin`
 :func:`_fmax`, the same selects written out. libm's ``tanh`` is a call too, and there is no
 vector math library (numba's SVML path needs an SVML-patched llvmlite, which the PyPI wheels
 are not): :func:`_tanh` calls it as the intrinsic ``llvm.tanh.f64``, which the vectorizer
-takes and the backend splits back into libm calls, one per lane (same values; a branch-free
-series in its place measured 10-15% faster but not bit for bit, docs/sweep.md).
+takes and the backend splits back into libm calls, one per lane (same values).
 
-The arithmetic is :func:`bevhil.plant.model.prepare` / ``dynamics_at`` and
+Two compiled copies of the same source (``exact`` a constant in each, LLVM folds the
+selects on it): the exact tiles (``*_exact`` drivers) compute
+:func:`bevhil.plant.model.prepare` / ``dynamics_at`` and
 :func:`bevhil.integrate.rk4.rk4_substep` operation for operation, for torque mode (the only
-mode the sweep's experiments use), with these differences in how, not what, it computes:
+mode the sweep's experiments use); the fast ones (the default drivers) use reciprocals of
+per-configuration constants, one division for the cell's five reciprocals,
+:func:`_tanh_poly`, a 4x cell-exponential cache reach and fused multiply-adds, within
+docs/sweep.md's tolerance (1e-8 relative on every metric; where the plant is
+ill-conditioned :func:`bevhil.sweep.metrics.run_kernels` redoes a configuration exactly).
+How both differ from the plant in how, not what, they compute:
 
-- ``tanh`` (the smoothed sign of rolling resistance and friction brake) is libm's, computed
-  in every stage and selected where the plant calls it under a branch;
+- ``tanh`` (the smoothed sign of rolling resistance and friction brake) is computed in
+  every stage and selected where the plant calls it under a branch;
 - ``n_s / n_p`` and ``torque / k`` are computed once per configuration or per driver update
   and kept in tile rows (the same divisions, the same bits);
 - the cell exponentials are refreshed in a scalar pass before the vector loop, with the same
   rule as :func:`bevhil.plant.battery.cell_params_cached` (bit-identical values), for the
   lanes due only;
-- the grade is a function of time only, so it is looked up once per stage for the whole
-  tile (the terrain cache of ``prepare``, same values). Grade-by-distance terrain would need
+- the grade is a function of time only, so its sin and cos at every stage time are
+  computed once per call for all tiles (:func:`_grade_table`; the terrain cache of
+  ``prepare``, same values). Grade-by-distance terrain would need
   a table search per lane: :func:`supported` says so and the caller uses ``batch``.
 - the plant's E_BATT and E_CVAR accounts are not carried, but their rates are computed in
   each stage as the plant computes them, so that a step whose increment of either is not
   finite stops the lane as it stops the plant (it happens next to an empty battery).
 
-So a lane equals the row kernels bit for bit (tests/sweep/test_lanes.py), and through them
-``simulate()`` for the full plant; a configuration's result does not depend on its tile.
+So an exact lane equals the row kernels bit for bit (tests/sweep/test_lanes.py), and through
+them ``simulate()`` for the full plant; a configuration's result does not depend on its
+tile.
 
 Units: SI throughout (s, m/s, rad/s, rad, N*m, J).
 """
@@ -136,8 +144,8 @@ T_FROM_X = (X_SOC, X_VTS, X_VTL, X_IM, X_OMEGA, X_POS, X_E_PACK, X_E_CU, X_E_CON
 (K_NS, K_NP, K_SOCMIN, K_SOCMAX, K_VCMIN, K_VCMAX, K_RATE_HI, K_RATE_LO, K_LIM, K_PMAX,
  K_K, K_RA, K_LA, K_CA, K_CB, K_CC, K_IPEAK, K_PPEAK, K_GEAR, K_RADIUS, K_BRAKEMAX, K_MASS,
  K_G, K_CRR, K_CDA, K_RHO, K_VEPS, K_INVJEQ, K_INVTAU, K_DSOC, K_RG, K_ROAD, K_BLEND,
- K_TORQUE, K_SR, K_IUNSAT, K_INVSR) = range(37)
-NK = 37
+ K_TORQUE, K_SR, K_IUNSAT, K_INVSR, K_INVVEPS, K_GR) = range(39)
+NK = 39
 
 # ---- tile rows: cell exponentials E (battery.cell_params_cached's cache) ----
 E_VALID, E_REF, E_VOC, E_RS, E_RTS, E_CTS, E_RTL, E_CTL = range(8)
@@ -152,6 +160,12 @@ INF = math.inf
 #: |x| > BIG stands for isinf(x): a comparison LLVM does not turn into llvm.is.fpclass (which
 #: does not vectorize); no physical quantity here comes near 1e308
 BIG = 1e308
+
+#: the fast tiles' cell-exponential cache reach (SOC): 4x battery's, so a quarter of the
+#: libm exp refreshes (the cycle kernel on UDDS at 0.1 s: 1.16x); the series stay below
+#: 2e-19 truncation (|z| <= 35 * 2e-4 = 7e-3 for degree 6, <= 2^-5 for R_tl's degree 8)
+FAST_CACHE_REACH = 4.0 * EXP_CACHE_REACH
+
 
 def supported(grade_by_distance: bool) -> bool:
     """Whether the lane kernels run this cycle: terrain indexed by time (or flat)."""
@@ -204,6 +218,8 @@ def _load_tile(lo, cnt, X0, P, TORQUE, BLEND, T, K, E, M):
         K[K_SR, j] = p[P_NS] / p[P_NP]
         K[K_INVSR, j] = p[P_NP] / p[P_NS]
         K[K_IUNSAT, j] = TORQUE[i] / p[P_K]
+        K[K_INVVEPS, j] = 1.0 / p[P_V_EPS]
+        K[K_GR, j] = p[P_GEAR] / p[P_RADIUS]
         for r in range(NE):
             E[r, j] = 0.0
         for r in range(NM):
@@ -212,16 +228,18 @@ def _load_tile(lo, cnt, X0, P, TORQUE, BLEND, T, K, E, M):
 
 
 @njit(inline="always")
-def _refresh_exps(T, E, R):
+def _refresh_exps(T, E, R, exact):
     """Re-evaluate the six cell exponentials of lanes whose SOC left the cache's reach
-    (battery.cell_params_cached's rule). In two passes: the lanes due (a few every few dozen
-    steps) are gathered into ``R`` first, then only those call exp. In one loop LLVM
-    vectorizes the lane loop, speculates the six exps for every lane (scalarized libm
-    calls, 192 a substep) and masks the stores: a quarter of the kernel's time."""
+    (battery.cell_params_cached's rule; the fast tiles with FAST_CACHE_REACH). In two
+    passes: the lanes due (a few every few dozen steps) are gathered into ``R`` first, then
+    only those call exp. In one loop LLVM vectorizes the lane loop, speculates the six exps
+    for every lane (scalarized libm calls, 192 a substep) and masks the stores: a quarter
+    of the kernel's time."""
     n = 0
     for j in range(W):
         s = _fmin(_fmax(T[T_SOC, j], 0.0), 1.0)
-        keep = (E[E_VALID, j] == 1.0) & (abs(s - E[E_REF, j]) <= EXP_CACHE_REACH)
+        reach = EXP_CACHE_REACH if exact else FAST_CACHE_REACH
+        keep = (E[E_VALID, j] == 1.0) & (abs(s - E[E_REF, j]) <= reach)
         R[n] = j
         n += 0 if keep else 1
     for q in range(n):
@@ -272,6 +290,93 @@ def _tanh(typingctx, x):
     return types.float64(x), codegen
 
 
+_SHIFT = 6755399441055744.0  # 1.5 * 2^52: x + _SHIFT rounds x to an integer in its low bits
+
+
+@intrinsic
+def _pow2_shifted(typingctx, sh):
+    """2.0**k from ``sh = k + 1.5 * 2^52`` (|k| < 1022): the integer difference of the bit
+    patterns of ``sh`` and 1.5 * 2^52 is k, added to 1023 and shifted into the exponent
+    field (bitcast, sub, add, shl: vectorizes)."""
+    if not isinstance(sh, types.Float):
+        return None
+
+    def codegen(context, builder, sig, args):
+        i64 = ir.IntType(64)
+        v = context.cast(builder, args[0], sig.args[0], types.float64)
+        k = builder.sub(builder.bitcast(v, i64), ir.Constant(i64, 0x4338000000000000))
+        bits = builder.shl(builder.add(k, ir.Constant(i64, 1023)), ir.Constant(i64, 52))
+        return builder.bitcast(bits, ir.DoubleType())
+
+    return types.float64(sh), codegen
+
+
+LN2_HI = 6.93147180369123816490e-01  # fdlibm's split of ln 2: k * LN2_HI exact for |k| < 2^11
+LN2_LO = 1.90821492927058770002e-10
+INV_LN2 = 1.44269504088896338700e+00
+
+
+@intrinsic
+def _fma(typingctx, a, b, c):
+    """a * b + c rounded once (``llvm.fma.f64``, a vfmadd; vectorizes). Only in
+    :func:`_tanh_poly` (the fast tiles); the exact tiles' arithmetic stays unfused."""
+    if not all(isinstance(t, types.Float) for t in (a, b, c)):
+        return None
+
+    def codegen(context, builder, sig, args):
+        v = [context.cast(builder, x, t, types.float64) for x, t in zip(args, sig.args)]
+        fnty = ir.FunctionType(ir.DoubleType(), [ir.DoubleType()] * 3)
+        fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.fma.f64")
+        return builder.call(fn, v)
+
+    return types.float64(a, b, c), codegen
+
+
+# 1/(i+1)! for i = 0..12: expm1(r) = r * sum a_i r^i (Taylor, truncation < 5e-18 on |r| <= ln2/2)
+_A0, _A1, _A2, _A3 = 1.0, 0.5, 1.6666666666666666e-01, 4.1666666666666664e-02
+_A4, _A5, _A6 = 8.3333333333333332e-03, 1.3888888888888889e-03, 1.9841269841269841e-04
+_A7, _A8, _A9 = 2.4801587301587302e-05, 2.7557319223985893e-06, 2.7557319223985888e-07
+_A10, _A11, _A12 = 2.5052108385441720e-08, 2.0876756987868100e-09, 1.6059043836821613e-10
+
+
+@njit(inline="always")
+def _tanh_poly(x):
+    """tanh(x) in straight-line arithmetic that vectorizes fully (no call): ``-m / (2 + m)``
+    with ``m = expm1(-2|x|)``; ``expm1`` by Cody-Waite reduction (fdlibm's split of ln 2), a
+    degree-13 Taylor series on |r| <= ln2/2 in Estrin's scheme with fused multiply-adds (its
+    latency is what the substep waits on: 5 levels instead of 13 multiply-add pairs), and
+    ``(2^k - 1) + 2^k q`` so that small |x| keep full relative accuracy. Within 4 ulps of
+    libm's ``tanh`` (tests/sweep/test_lanes.py); |x| >= 20 gives +-1 exactly as libm does,
+    NaN gives NaN."""
+    ax = abs(x)
+    y = -2.0 * (20.0 if 20.0 < ax else ax)  # tanh(20) is 1.0 in double; NaN stays NaN
+    yc = y if y == y else 0.0  # NaN: the exponent from a number (r stays NaN)
+    # k = round(y / ln 2) by the 1.5 * 2^52 shift (two adds, no conversion on the critical
+    # path: strict IEEE arithmetic keeps them as written); 2^k from the shifted value's bits
+    sh = yc * INV_LN2 + _SHIFT
+    kf = sh - _SHIFT
+    r = _fma(-kf, LN2_LO, _fma(-kf, LN2_HI, y))
+    r2 = r * r
+    r4 = r2 * r2
+    r8 = r4 * r4
+    q0 = _fma(_fma(_A3, r, _A2), r2, _fma(_A1, r, _A0))
+    q1 = _fma(_fma(_A7, r, _A6), r2, _fma(_A5, r, _A4))
+    q2 = _fma(_fma(_A11, r, _A10), r2, _fma(_A9, r, _A8))
+    p = _fma(_fma(_A12, r4, q2), r8, _fma(q1, r4, q0))
+    sc = _pow2_shifted(sh)
+    m = _fma(sc, r * p, sc - 1.0)
+    t = abs(m) / (2.0 + m)  # m <= 0; abs: +0.0 at x = 0
+    return math.copysign(t, x)  # llvm.copysign: tanh(-0.0) is -0.0
+
+
+@njit(inline="always")
+def _exp_8(z):
+    """exp(z) by its degree-8 Taylor series: truncation below 7e-20 for |z| <= 2^-5."""
+    return 1.0 + z * (1.0 + z * (0.5 + z * (0.16666666666666666 + z * (
+        0.041666666666666664 + z * (0.008333333333333333 + z * (0.001388888888888889 + z * (
+            0.0001984126984126984 + z * 2.48015873015873e-05)))))))
+
+
 @njit(inline="always")
 def _fmin(a, b):
     """min(a, b) exactly as numba's builtin computes it (``b if b < a else a``), written out:
@@ -288,10 +393,13 @@ def _fmax(a, b):
 
 @njit(inline="always")
 def _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0, dbts, atl0,
-           datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j, sin_a, cos_a, gts, gtl, cvts, cvtl):
+           datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j, sin_a, cos_a, acc, exact):
     """model.dynamics_at for one lane (torque mode): the derivatives of the 12 tile states.
-    (At most 30 arguments: beyond that CPython passes them as a tuple, which numba's inliner
-    does not take.)"""
+    ``acc`` = (g_ts, g_tl, cv_ts, cv_tl): the loss and capacitance-variation coefficients.
+    ``exact`` (a constant where inlined): libm's ``tanh(v / v_eps)``, else
+    :func:`_tanh_poly` of ``v * (1 / v_eps)``. (At most 30 arguments: beyond that CPython
+    passes them as a tuple, which numba's inliner does not take.)"""
+    gts, gtl, cvts, cvtl = acc
     k = K[K_K, j]
     ra = K[K_RA, j]
     la = K[K_LA, j]
@@ -307,6 +415,7 @@ def _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0,
     cda = K[K_CDA, j]
     rho = K[K_RHO, j]
     veps = K[K_VEPS, j]
+    inv_veps = K[K_INVVEPS, j]
     road = K[K_ROAD, j] > 0.5
     inv_jeq = K[K_INVJEQ, j]
     s = _fmin(_fmax(soc, 0.0), 1.0)
@@ -324,9 +433,12 @@ def _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0,
     p_pack = vm * im + p_conv
     # battery.pack_current_for_power as selects
     disc = e_th * e_th - 4.0 * r_s * p_pack
-    ip = 2.0 * p_pack / (e_th + math.sqrt(abs(disc)))  # abs: lets LLVM vectorize sqrt
-    ip_mpp = e_th / (2.0 * r_s)
-    ip = ip_mpp if disc < 0.0 else ip
+    # 2 p / (e_th + sqrt(disc)), or e_th / (2 r_s) (the maximum-power current) where
+    # disc < 0: the arms' numerators and denominators selected first, one division
+    neg = disc < 0.0
+    num = e_th if neg else 2.0 * p_pack
+    den = 2.0 * r_s if neg else e_th + math.sqrt(abs(disc))  # abs: lets LLVM vectorize sqrt
+    ip = num / den
     ip = ip if e_th > 0.0 else 0.0
     ip = i_hi if ip > i_hi else (i_lo if ip < i_lo else ip)
     v_t = e_th - r_s * ip
@@ -334,7 +446,7 @@ def _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0,
     v = omega * r_g
     f_grav = mass * g * sin_a
     # the plant calls tanh only under ``road or fbm > 0``: computed always here and selected
-    th = _tanh(v / veps)
+    th = _tanh(v / veps) if exact else _tanh_poly(v * inv_veps)
     f_res_r = crr * mass * g * cos_a * th + 0.5 * rho * cda * v * abs(v)
     f_res = f_res_r if road else 0.0
     f_brake_b = fbm * th
@@ -344,17 +456,21 @@ def _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0,
     dvtl = a_tl * ip - b_tl * vtl
     domega = (k * im - tau_load) * inv_jeq
     # the plant's E_BATT and E_CVAR rates: not carried, but the plant stops a step whose
-    # increment of either is not finite (an RC voltage blowing up next to an empty battery)
-    e_batt = r_s * ip * ip + vts * vts * gts + vtl * vtl * gtl
-    e_cvar = dsoc * (cvts * vts * vts + cvtl * vtl * vtl)
+    # increment of either is not finite (an RC voltage blowing up next to an empty battery).
+    # The fast tiles leave them out (0): that happens at SOC ~0.005, where run_kernels redoes
+    # the configuration with the exact tiles anyway (metrics.ill_conditioned)
+    e_batt = r_s * ip * ip + vts * vts * gts + vtl * vtl * gtl if exact else 0.0
+    e_cvar = dsoc * (cvts * vts * vts + cvtl * vtl * vtl) if exact else 0.0
     return (dsoc, dvts, dvtl, di, domega, v, v_t * ip, ra * im * im, p_conv, f_brake * v,
             f_res * v, voc * ip, e_batt, e_cvar)
 
 
 @njit(inline="always")
-def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4):
+def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4, exact):
     """One RK4 substep of lane ``j`` (rk4_substep with prepare), in place when the lane is
-    alive and the increment finite; returns whether it was finite."""
+    alive and the increment finite; returns whether it was finite. ``exact``: the plant's
+    divisions; else reciprocals (one division for the five of the cell, ``gear / radius``
+    per configuration) and :func:`_stage`'s series tanh (docs/sweep.md, tolerance)."""
     ns = K[K_NS, j]
     limits = K[K_LIM, j] > 0.5
     soc = T[T_SOC, j]
@@ -364,11 +480,12 @@ def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4)
     s = _fmin(_fmax(soc, 0.0), 1.0)
     # battery.cell_params_cached (the refresh pass made d = 0 where it re-evaluated)
     d = s - E[E_REF, j]
+    # (fast: the cache reaches 4x as far, FAST_CACHE_REACH; R_tl's series then has degree 8)
     e_voc = E[E_VOC, j] * _exp_small(-35.0 * d)
     e_rs = E[E_RS, j] * _exp_small(-24.37 * d)
     e_rts = E[E_RTS, j] * _exp_small(-29.14 * d)
     e_cts = E[E_CTS, j] * _exp_small(-13.51 * d)
-    e_rtl = E[E_RTL, j] * _exp_small(-155.2 * d)
+    e_rtl = E[E_RTL, j] * (_exp_small(-155.2 * d) if exact else _exp_8(-155.2 * d))
     e_ctl = E[E_CTL, j] * _exp_small(-27.12 * d)
     # s**2 and s**3 as numba computes them (int_power: s*s and s*(s*s)) but without its
     # loop, which would be a loop inside the lane loop and stop vectorization
@@ -388,10 +505,21 @@ def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4)
     dctl = 27.12 * 6056.0 * e_ctl
     # model._pack_coeffs
     sr = K[K_SR, j]  # ns / npar, as _pack_coeffs computes it
-    g_ts = 1.0 / rts
-    g_tl = 1.0 / rtl
-    e_ts = 1.0 / cts
-    e_tl = 1.0 / ctl
+    inv_sr = K[K_INVSR, j]
+    # the five reciprocals 1/R_ts, 1/R_tl, 1/C_ts, 1/C_tl, 1/(sr R_s): the plant's five
+    # divisions (exact), or one division of their product and eleven multiplications
+    # (each within a few ulps; the product stays within 1e-3..1e8 on SOC in [0, 1])
+    pa = rts * rtl
+    pb = cts * ctl
+    pc = pa * pb
+    q = 1.0 / (pc * rs)
+    qc = q * rs  # 1 / (R_ts R_tl C_ts C_tl)
+    qa = qc * pb  # 1 / (R_ts R_tl)
+    qb = qc * pa  # 1 / (C_ts C_tl)
+    g_ts = 1.0 / rts if exact else qa * rtl
+    g_tl = 1.0 / rtl if exact else qa * rts
+    e_ts = 1.0 / cts if exact else qb * ctl
+    e_tl = 1.0 / ctl if exact else qb * cts
     c_voc = ns * voc
     c_dvoc = ns * dvoc
     c_rs = sr * rs
@@ -407,13 +535,12 @@ def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4)
     c_btl = b
     c_dbtl = -(drtl * ctl + rtl * dctl) * (b * b)
     # prepare: the loss and capacitance-variation accounts' coefficients
-    inv_sr = K[K_INVSR, j]
     q_gts = inv_sr * g_ts
     q_gtl = inv_sr * g_tl
     q_cvts = 0.5 * dcts * inv_sr
     q_cvtl = 0.5 * dctl * inv_sr
     # 1. pack current window
-    inv_rs = 1.0 / c_rs
+    inv_rs = 1.0 / c_rs if exact else (q * pc) * inv_sr
     e_th = c_voc - vts - vtl
     i_hi = 0.5 * e_th * inv_rs
     i_lo = -math.inf
@@ -454,9 +581,11 @@ def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4)
     B = kw + cb
     C = ca - p_hi
     sd = math.sqrt(abs(B * B - 4.0 * A * C))  # >= 0 where used: C < 0 < A
-    im_hi_a = -2.0 * C / (B + sd)
-    im_hi_b = (-B + sd) / (2.0 * A)
-    im_hi = im_hi_a if B >= 0.0 else im_hi_b
+    # -2 C / (B + sd) where B >= 0, else (-B + sd) / (2 A): arms selected, one division
+    pos = B >= 0.0
+    num = -2.0 * C if pos else -B + sd
+    den = B + sd if pos else 2.0 * A
+    im_hi = num / den
     im_hi = 0.0 if C >= 0.0 else im_hi
     im_hi = INF if abs(p_hi) > BIG else im_hi
     B = kw - cb
@@ -478,33 +607,35 @@ def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4)
     i_ref = m_hi if i_unsat > m_hi else (m_lo if i_unsat < m_lo else i_unsat)
     # 4. friction brake
     short_nm = torque - k * i_ref
-    fbm = _fmin(-short_nm * K[K_GEAR, j] / K[K_RADIUS, j], K[K_BRAKEMAX, j])
+    f_short = -short_nm * K[K_GEAR, j] / K[K_RADIUS, j] if exact else -short_nm * K[K_GR, j]
+    fbm = _fmin(f_short, K[K_BRAKEMAX, j])
     fbm = fbm if ((blend > 0.5) & (short_nm < 0.0)) else 0.0
 
     im_x = T[T_IM, j]
     im = i_ref if qs else im_x
     q0 = T[T_POS, j]
     hh = 0.5 * hs
+    acc = (q_gts, q_gtl, q_cvts, q_cvtl)
     (a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, a11, a12, a13,
      a14) = _stage(
         soc, vts, vtl, im, omega, s, c_voc, c_dvoc, c_rs, c_drs, c_ats, c_dats, c_bts,
-        c_dbts, c_atl, c_datl, c_btl, c_dbtl, i_ref, i_lo, i_hi, fbm, K, j, sa1, ca1, q_gts,
-        q_gtl, q_cvts, q_cvtl)
+        c_dbts, c_atl, c_datl, c_btl, c_dbtl, i_ref, i_lo, i_hi, fbm, K, j, sa1, ca1, acc,
+        exact)
     (b1, b2, b3, b4, b5, b6, b7, b8, b9, b10, b11, b12, b13,
      b14) = _stage(
         soc + hh * a1, vts + hh * a2, vtl + hh * a3, im + hh * a4, omega + hh * a5, s, c_voc,
         c_dvoc, c_rs, c_drs, c_ats, c_dats, c_bts, c_dbts, c_atl, c_datl, c_btl, c_dbtl,
-        i_ref, i_lo, i_hi, fbm, K, j, sa2, ca2, q_gts, q_gtl, q_cvts, q_cvtl)
+        i_ref, i_lo, i_hi, fbm, K, j, sa2, ca2, acc, exact)
     (c1, c2, c3, c4, c5, c6, c7, c8, c9, c10, c11, c12, c13,
      c14) = _stage(
         soc + hh * b1, vts + hh * b2, vtl + hh * b3, im + hh * b4, omega + hh * b5, s, c_voc,
         c_dvoc, c_rs, c_drs, c_ats, c_dats, c_bts, c_dbts, c_atl, c_datl, c_btl, c_dbtl,
-        i_ref, i_lo, i_hi, fbm, K, j, sa2, ca2, q_gts, q_gtl, q_cvts, q_cvtl)
+        i_ref, i_lo, i_hi, fbm, K, j, sa2, ca2, acc, exact)
     (d1, d2, d3, d4, d5, d6, d7, d8, d9, d10, d11, d12, d13,
      d14) = _stage(
         soc + hs * c1, vts + hs * c2, vtl + hs * c3, im + hs * c4, omega + hs * c5, s, c_voc,
         c_dvoc, c_rs, c_drs, c_ats, c_dats, c_bts, c_dbts, c_atl, c_datl, c_btl, c_dbtl,
-        i_ref, i_lo, i_hi, fbm, K, j, sa4, ca4, q_gts, q_gtl, q_cvts, q_cvtl)
+        i_ref, i_lo, i_hi, fbm, K, j, sa4, ca4, acc, exact)
     n1 = a1 + 2.0 * b1 + 2.0 * c1 + d1
     n2 = a2 + 2.0 * b2 + 2.0 * c2 + d2
     n3 = a3 + 2.0 * b3 + 2.0 * c3 + d3
@@ -576,13 +707,44 @@ def _shared_grade(ts, hs, gx, gy, cg, const_grade):
     return sa1, math.cos(a1), sa2, math.cos(a2), sa4, math.cos(a4)
 
 
+@njit
+def _grade_table(nsteps, nsub, h, gx, gy, const_grade):
+    """(sin, cos) of the grade at the three stage times of every substep of a run (row
+    ``step * nsub + sub``), by :func:`_shared_grade` in the order a tile calls it: the same
+    calls, so the same values, once for all tiles instead of once a tile (the libm sin and
+    cos were 6-11% of a tile's time)."""
+    SG = np.empty((nsteps * nsub, 6))
+    cg = np.zeros(NC)
+    hs = h / nsub
+    for step in range(nsteps):
+        t = step * h
+        for sub in range(nsub):
+            ts = t + sub * hs
+            sa1, ca1, sa2, ca2, sa4, ca4 = _shared_grade(ts, hs, gx, gy, cg, const_grade)
+            r = step * nsub + sub
+            SG[r, 0] = sa1
+            SG[r, 1] = ca1
+            SG[r, 2] = sa2
+            SG[r, 3] = ca2
+            SG[r, 4] = sa4
+            SG[r, 5] = ca4
+    return SG
+
+
+@njit
+def _flat_table(nsub, h):
+    """:func:`_grade_table` of one step on flat ground (the full-torque run): every row."""
+    flat = np.zeros(1)
+    return _grade_table(1, nsub, h, flat, flat, 0.0)
+
+
 @njit(inline="always")
-def _lane_substep(T, K, E, M, j, step, hs, qs, sa1, ca1, sa2, ca2, sa4, ca4):
+def _lane_substep(T, K, E, M, j, step, hs, qs, sa1, ca1, sa2, ca2, sa4, ca4, exact):
     """:func:`_substep` of lane ``j`` and its bookkeeping (a lane whose increment was not
     finite dies at ``step``). (Calling it for lanes ``j`` and ``j + W/2`` in one iteration,
     two dependency chains per vector iteration, measured no better than 8-wide vectors.)"""
     ok = _substep(T, K, E, M, j, hs, K[K_TORQUE, j], K[K_BLEND, j], qs, sa1, ca1,
-                  sa2, ca2, sa4, ca4)
+                  sa2, ca2, sa4, ca4, exact)
     alive = M[M_ALIVE, j]
     done = M[M_DONE, j]
     dead = (not ok) & (alive > 0.5)
@@ -591,20 +753,21 @@ def _lane_substep(T, K, E, M, j, step, hs, qs, sa1, ca1, sa2, ca2, sa4, ca4):
 
 
 @njit(inline="always")
-def _step(T, K, E, M, B, R, step, t, h, nsub, qs, gx, gy, cg, const_grade):
-    """One plant step of every lane: ``nsub`` RK4 substeps, roll-back of lanes whose
-    increment was not finite (``M_DONE`` = ``step``, lane dead), SOC clamp."""
+def _step(T, K, E, M, B, R, step, h, nsub, qs, SG, base, exact):
+    """One plant step of every lane: ``nsub`` RK4 substeps (the grade's sin and cos from
+    rows ``base + sub`` of :func:`_grade_table`), roll-back of lanes whose increment was not
+    finite (``M_DONE`` = ``step``, lane dead), SOC clamp."""
     if nsub > 1:
         for r in range(NT):
             for j in range(W):
                 B[r, j] = T[r, j]
     hs = h / nsub
     for sub in range(nsub):
-        ts = t + sub * hs
-        sa1, ca1, sa2, ca2, sa4, ca4 = _shared_grade(ts, hs, gx, gy, cg, const_grade)
-        _refresh_exps(T, E, R)
+        r = base + sub
+        sa1, ca1, sa2, ca2, sa4, ca4 = SG[r, 0], SG[r, 1], SG[r, 2], SG[r, 3], SG[r, 4], SG[r, 5]
+        _refresh_exps(T, E, R, exact)
         for j in range(W):
-            _lane_substep(T, K, E, M, j, step, hs, qs, sa1, ca1, sa2, ca2, sa4, ca4)
+            _lane_substep(T, K, E, M, j, step, hs, qs, sa1, ca1, sa2, ca2, sa4, ca4, exact)
     any_dead_now = False
     for j in range(W):
         any_dead_now |= M[M_DONE, j] == step and M[M_ALIVE, j] < 0.5
@@ -617,10 +780,11 @@ def _step(T, K, E, M, B, R, step, t, h, nsub, qs, gx, gy, cg, const_grade):
                     T[r, j] = B[r, j]
 
 
-@njit
-def _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs,
-                CY):
-    """batch.cycle_one for configurations lo..lo+cnt-1 advanced together."""
+@njit(inline="always")
+def _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, qs, CY,
+                exact):
+    """batch.cycle_one for configurations lo..lo+cnt-1 advanced together (``exact``: a
+    constant, see :func:`_cycle_tile_fast`)."""
     _prefer_512_bit()
     T = np.empty((NT, W))
     K = np.empty((NK, W))
@@ -628,7 +792,6 @@ def _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_e
     M = np.empty((NM, W))
     B = np.empty((NT, W))
     R = np.empty(W, np.int64)
-    cg = np.zeros(NC)
     _load_tile(lo, cnt, X0, P, np.zeros(X0.shape[0]), BLEND, T, K, E, M)
     for j in range(W):
         g = G[lo + min(j, cnt - 1)]
@@ -665,7 +828,7 @@ def _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_e
                 M[M_INT, j] += dt * (M[M_KI, j] * e + M[M_KAW, j] * (u - u_unsat))
                 K[K_TORQUE, j] = u
                 K[K_IUNSAT, j] = u / K[K_K, j]
-        _step(T, K, E, M, B, R, step, t, h, nsub, qs, gx, gy, cg, np.nan)
+        _step(T, K, E, M, B, R, step, h, nsub, qs, SG, step * nsub, exact)
         if step % 64 == 63:
             n_alive = 0.0
             for j in range(W):
@@ -687,8 +850,8 @@ def _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_e
         cy[CY_E_CONV] = T[T_ECONV, j]
 
 
-@njit
-def _accel_tile(lo, cnt, X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC):
+@njit(inline="always")
+def _accel_tile(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, qs, targets, TA, AC, exact):
     """batch.accel_one for configurations lo..lo+cnt-1 advanced together (flat, torque mode
     at ``TORQUE``, no brake blending); a lane stops once it reached the last target."""
     _prefer_512_bit()
@@ -698,8 +861,6 @@ def _accel_tile(lo, cnt, X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC)
     M = np.empty((NM, W))
     B = np.empty((NT, W))
     R = np.empty(W, np.int64)
-    cg = np.zeros(NC)
-    flat = np.zeros(1)  # no terrain table: the grade is 0 (const_grade)
     _load_tile(lo, cnt, X0, P, TORQUE, np.zeros(X0.shape[0]), T, K, E, M)
     m = targets.shape[0]
     ta = np.full((m, W), np.nan)
@@ -707,7 +868,7 @@ def _accel_tile(lo, cnt, X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC)
         M[M_DONE, j] = max_steps
         M[M_VPREV, j] = T[T_OMEGA, j] * K[K_RG, j]
     for step in range(max_steps):
-        _step(T, K, E, M, B, R, step, step * h, h, nsub, qs, flat, flat, cg, 0.0)
+        _step(T, K, E, M, B, R, step, h, nsub, qs, SG, 0, exact)
         for k in range(m):
             tk = targets[k]
             for j in range(W):
@@ -741,41 +902,124 @@ def _accel_tile(lo, cnt, X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC)
         AC[lo + j, AC_V_END] = T[T_OMEGA, j] * K[K_RG, j]
 
 
-# ---- drivers over tiles: prange (the CLI) or serial (a Dask task owns one core) ----------
+# ---- one compiled copy per arithmetic: ``exact`` is a constant in each, so LLVM folds the
+# selects on it before it vectorizes (the flag costs nothing in the loop) -----------------
+
+@njit(fastmath={"contract"})
+def _cycle_tile_fast(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, qs,
+                     CY):
+    """:func:`_cycle_tile` with reciprocals, the series tanh and fused multiply-adds (numba's
+    ``fastmath={"contract"}``: ``a * b + c`` may round once; nothing reordered, no finite-math
+    assumption, so the finiteness checks hold): within docs/sweep.md's tolerance of the
+    plant."""
+    _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, qs, CY,
+                False)
+
+
+@njit
+def _cycle_tile_exact(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, qs,
+                      CY):
+    """:func:`_cycle_tile` with the plant's arithmetic (bit for bit the rows)."""
+    _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, qs, CY,
+                True)
+
+
+@njit(fastmath={"contract"})
+def _accel_tile_fast(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, qs, targets, TA, AC):
+    """:func:`_accel_tile` in :func:`_cycle_tile_fast`'s arithmetic."""
+    _accel_tile(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, qs, targets, TA, AC,
+                False)
+
+
+@njit
+def _accel_tile_exact(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, qs, targets, TA,
+                      AC):
+    """:func:`_accel_tile` with the plant's arithmetic (bit for bit the rows)."""
+    _accel_tile(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, qs, targets, TA, AC,
+                True)
+
+
+# ---- drivers over tiles: prange (the CLI) or serial (a Dask task owns one core); the
+# ``_exact`` ones bit for bit the rows --------------------------------------------------
 
 @njit(parallel=True)
 def cycle_parallel(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs, CY):
     """:func:`_cycle_tile` over every tile of the rows of ``P``; one ``nsub`` for all."""
     n = P.shape[0]
+    SG = _grade_table(nsteps, nsub, h, gx, gy, np.nan)
     for b in prange((n + W - 1) // W):
         lo = b * W
-        _cycle_tile(lo, min(W, n - lo), X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps,
-                    drv_every, qs, CY)
+        _cycle_tile_fast(lo, min(W, n - lo), X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps,
+                         drv_every, qs, CY)
 
 
 @njit
 def cycle_serial(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs, CY):
     n = P.shape[0]
+    SG = _grade_table(nsteps, nsub, h, gx, gy, np.nan)
     for b in range((n + W - 1) // W):
         lo = b * W
-        _cycle_tile(lo, min(W, n - lo), X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps,
-                    drv_every, qs, CY)
+        _cycle_tile_fast(lo, min(W, n - lo), X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps,
+                         drv_every, qs, CY)
+
+
+@njit(parallel=True)
+def cycle_parallel_exact(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs,
+                         CY):
+    n = P.shape[0]
+    SG = _grade_table(nsteps, nsub, h, gx, gy, np.nan)
+    for b in prange((n + W - 1) // W):
+        lo = b * W
+        _cycle_tile_exact(lo, min(W, n - lo), X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps,
+                          drv_every, qs, CY)
+
+
+@njit
+def cycle_serial_exact(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs, CY):
+    n = P.shape[0]
+    SG = _grade_table(nsteps, nsub, h, gx, gy, np.nan)
+    for b in range((n + W - 1) // W):
+        lo = b * W
+        _cycle_tile_exact(lo, min(W, n - lo), X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps,
+                          drv_every, qs, CY)
 
 
 @njit(parallel=True)
 def accel_parallel(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC):
     """:func:`_accel_tile` over every tile of the rows of ``P``; one ``nsub`` for all."""
     n = P.shape[0]
+    SG = _flat_table(nsub, h)
     for b in prange((n + W - 1) // W):
         lo = b * W
-        _accel_tile(lo, min(W, n - lo), X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA,
-                    AC)
+        _accel_tile_fast(lo, min(W, n - lo), X0, P, TORQUE, nsub, SG, h, max_steps, qs,
+                         targets, TA, AC)
 
 
 @njit
 def accel_serial(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC):
     n = P.shape[0]
+    SG = _flat_table(nsub, h)
     for b in range((n + W - 1) // W):
         lo = b * W
-        _accel_tile(lo, min(W, n - lo), X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA,
-                    AC)
+        _accel_tile_fast(lo, min(W, n - lo), X0, P, TORQUE, nsub, SG, h, max_steps, qs,
+                         targets, TA, AC)
+
+
+@njit(parallel=True)
+def accel_parallel_exact(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC):
+    n = P.shape[0]
+    SG = _flat_table(nsub, h)
+    for b in prange((n + W - 1) // W):
+        lo = b * W
+        _accel_tile_exact(lo, min(W, n - lo), X0, P, TORQUE, nsub, SG, h, max_steps, qs,
+                          targets, TA, AC)
+
+
+@njit
+def accel_serial_exact(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC):
+    n = P.shape[0]
+    SG = _flat_table(nsub, h)
+    for b in range((n + W - 1) // W):
+        lo = b * W
+        _accel_tile_exact(lo, min(W, n - lo), X0, P, TORQUE, nsub, SG, h, max_steps, qs,
+                          targets, TA, AC)
