@@ -200,7 +200,7 @@ def ill_conditioned(b: BatchInputs, cy: np.ndarray) -> np.ndarray:
     bad = (cy[:, bk.CY_STEPS] < b.nsteps) | ~(lo >= EXACT_SOC_BELOW)  # NaN: bad
     bad |= lim & (lo < b.P[:, ix.P_SOC_MIN] + EXACT_SOC_MARGIN)
     bad |= lim & (hi > b.P[:, ix.P_SOC_MAX] - EXACT_SOC_MARGIN)
-    return bad
+    return np.asarray(bad, dtype=bool)
 
 
 def run_kernels(b: BatchInputs, parallel: bool = True,
@@ -244,7 +244,8 @@ def run_kernels(b: BatchInputs, parallel: bool = True,
         cyc(g.X0, g.P, g.G, g.BLEND, int(nsub), g.cycle.grade_x, g.cycle.grade_rad, g.cycle.t,
             g.cycle.v, g.h, g.nsteps, g.drv_every, g.qs, cy)
         acc(g.X0, g.P, g.TORQUE, int(nsub), g.h, g.accel_steps, g.qs, g.targets, ta, ac)
-        redo = np.flatnonzero(ill_conditioned(g, cy)) if kernel == "lanes" else []
+        redo = (np.flatnonzero(ill_conditioned(g, cy)) if kernel == "lanes"
+                else np.zeros(0, dtype=np.intp))
         if len(redo):
             e = g.take(redo)
             cyx = lanes.cycle_parallel_exact if parallel else lanes.cycle_serial_exact
