@@ -344,3 +344,37 @@ def test_a_manual_clock_keeps_the_cycle_inline():
         assert loop.bridges == [] and not loop.raw
     finally:
         bus.shutdown()
+
+
+def test_a_full_pair_keeps_the_frames_and_the_receive_thread_alive():
+    """The loop's end stops reading (a loop seconds behind): the pair fills, the receive
+    thread waits for room instead of dying or dropping, and every frame arrives once the
+    loop reads again."""
+    import socket
+
+    ch = _channel()
+    bus = can.Bus(interface="virtual", channel=ch)
+    ecu = can.Bus(interface="virtual", channel=ch)
+    br = PythonCanBridge(bus, "main", LoopResult())
+    end = br.loop_end.sock
+    for s in (end, br._sock):  # a small pair: full after a few dozen records
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4096)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    br.start()
+    n = 400
+    try:
+        for i in range(n):
+            ecu.send(can.Message(arbitration_id=0x100, data=i.to_bytes(2, "little")))
+        deadline = time.monotonic() + 10.0
+        while br.rx_waits == 0 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert br.rx_waits > 0, "the pair never filled"
+        end.setblocking(True)
+        end.settimeout(2.0)
+        got = [int.from_bytes(rawio.unpack_frame(end.recv(rawio.CANFD_MTU + 1))[3], "little")
+               for _ in range(n)]
+    finally:
+        br.stop()
+        ecu.shutdown()
+        bus.shutdown()
+    assert got == list(range(n)) and br.rx_frames == n

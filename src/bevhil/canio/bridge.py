@@ -119,6 +119,8 @@ class PythonCanBridge:
         self.tx_frames = 0
         #: classic frames with more than 8 data bytes (not handed to the loop)
         self.rx_invalid = 0
+        #: times a received frame waited POLL_S for room in the pair (the loop behind)
+        self.rx_waits = 0
         #: records from the loop that were not a frame record (16 or 72 bytes); 0 unless a
         #: third party writes into the pair
         self.tx_invalid = 0
@@ -225,16 +227,29 @@ class PythonCanBridge:
                 n = self._pack(msg, rec)
                 if n == 0:
                     continue
-                try:
-                    sock.send(view[:n])
-                except OSError as exc:  # the loop's end closed: the run is over
-                    if not stop.is_set():
-                        log.error("bus %s bridge: hand-over to the loop failed: %s", self.name,
-                                  exc)
+                if not self._hand_over(sock, view[:n]):
                     return
                 self.rx_frames += 1
         finally:
             self.cpu_s["rx"] = time.thread_time()
+
+    def _hand_over(self, sock: socket.socket, rec: memoryview) -> bool:
+        """One record into the pair; False when the run is over (the loop's end closed).
+        A full pair (the loop more than seconds behind) keeps the frame and waits: the
+        send times out every POLL_S (the send thread's timeout is the socket's) and is
+        tried again until it goes or the bridge stops."""
+        while True:
+            try:
+                sock.send(rec)
+                return True
+            except TimeoutError:
+                self.rx_waits += 1
+                if self._stop.is_set():
+                    return False
+            except OSError as exc:
+                if not self._stop.is_set():
+                    log.error("bus %s bridge: hand-over to the loop failed: %s", self.name, exc)
+                return False
 
     def _pack(self, msg: can.Message, rec: bytearray) -> int:
         """*msg* as a frame record in *rec*; its size, 0 when it cannot be one."""

@@ -792,7 +792,7 @@ class HilLoop:
             br.finish(now)
             res.bridge[br.name] = {"rx_frames": br.rx_frames, "tx_frames": br.tx_frames,
                                    "rx_invalid": br.rx_invalid, "tx_invalid": br.tx_invalid,
-                                   "tx_failed": br.tx_failed,
+                                   "tx_failed": br.tx_failed, "rx_waits": br.rx_waits,
                                    "rx_thread_cpu_s": br.cpu_s["rx"],
                                    "tx_thread_cpu_s": br.cpu_s["tx"]}
 
