@@ -98,7 +98,6 @@ class PythonCanBridge:
     def __init__(self, bus: can.BusABC, name: str, result, *, reopen: Callable | None = None,
                  describe_loss: Callable[[], str] = lambda: "",
                  on_new_bus: Callable | None = None, after_back: str = "", recorder=None):
-        self.bus = bus
         self.name = name
         self.recorder = recorder
         a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
@@ -107,9 +106,10 @@ class PythonCanBridge:
         #: the loop's end (the compiled loop receives from and sends to it)
         self.loop_end = RawSocket.from_socket(a, name)
         self._sock = b
-        self._on_new_bus = on_new_bus
+        #: the bus's loss, recovery and counters; ``link.bus`` is the bus in use (a new one
+        #: after a reopen)
         self.link = BusLink(bus, reopen, result, name=str(getattr(bus, "channel_info", "") or name),
-                            on_new_bus=self._new_bus, describe_loss=describe_loss)
+                            on_new_bus=on_new_bus, describe_loss=describe_loss)
         self.link.after_back = after_back
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -180,10 +180,10 @@ class PythonCanBridge:
         """Frames the bus refused (all runs)."""
         return sum(r[1] for r in self.tx_failed_runs)
 
-    def _new_bus(self, new) -> None:
-        self.bus = new
-        if self._on_new_bus is not None:
-            self._on_new_bus(new)
+    @property
+    def bus(self) -> can.BusABC:
+        """The python-can bus the threads use now (the link's: a new one after a reopen)."""
+        return self.link.bus
 
     def _scheduling(self) -> None:
         if self.recorder is not None:  # this thread's log lines are run events too
