@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import collections
 import json
+import queue
 
 import can
 
@@ -62,6 +63,21 @@ class MemBus(can.BusABC):
         self._is_shutdown = True
 
 
+def _command_messages(dbc: str) -> list[can.Message]:
+    """The 16 MotorCommands (20 N*m, torque mode, enabled), one per AliveCounter value."""
+    enc = Codec.from_file(dbc).encoder("MotorCommand")
+    return [can.Message(arbitration_id=enc.frame_id, is_extended_id=False,
+                        data=enc.encode([20.0, 0.0, 1, 1, c])) for c in range(16)]
+
+
+def _catch_up_config() -> Config:
+    """The wall-clock runs: catch-up, no spin (back to back under valgrind, none dropped)."""
+    from bevhil.config.load import with_overrides
+
+    return with_overrides(Config(), loop={"overrun_policy": "catch-up", "spin_s": 0.0,
+                                          "command_timeout_s": 1.0})
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cycles", type=int, default=2000)
@@ -75,9 +91,7 @@ def main() -> None:
     if args.bridge:
         return main_bridge(args)
     codec = Codec.from_file(args.dbc)
-    enc = codec.encoder("MotorCommand")
-    cmds = [can.Message(arbitration_id=enc.frame_id, is_extended_id=False,
-                        data=enc.encode([20.0, 0.0, 1, 1, c])) for c in range(16)]
+    cmds = _command_messages(args.dbc)
     bus = MemBus()
     queued = [0]
 
@@ -104,12 +118,9 @@ def main() -> None:
 def main_raw(args) -> None:
     import socket
 
-    from bevhil.config.load import with_overrides
     from bevhil.rt import rawio
 
-    codec = Codec.from_file(args.dbc)
-    enc = codec.encoder("MotorCommand")
-    cmds = [rawio.pack_frame(enc.frame_id, enc.encode([20.0, 0.0, 1, 1, c])) for c in range(16)]
+    cmds = [rawio.pack_frame(m.arbitration_id, bytes(m.data)) for m in _command_messages(args.dbc)]
     a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
     b.setblocking(False)
     got = [0, 0]
@@ -124,9 +135,7 @@ def main_raw(args) -> None:
         b.send(cmds[got[1] % 16])
         got[1] += 1
 
-    cfg = with_overrides(Config(), loop={"overrun_policy": "catch-up", "spin_s": 0.0,
-                                         "command_timeout_s": 1.0})
-    loop = HilLoop(cfg, rawio.RawSocket.from_socket(a, "pair0"),
+    loop = HilLoop(_catch_up_config(), rawio.RawSocket.from_socket(a, "pair0"),
                    duration_s=max(args.cycles, 1) / 1000.0, on_cycle=on_cycle,
                    realtime=RealtimeRequest(freeze_gc=False, switch_interval_s=None))
     loop.prepare()
@@ -141,40 +150,24 @@ def main_raw(args) -> None:
     print(json.dumps(out))
 
 
-class QueueBus(can.BusABC):
-    """In memory, with python-can's receive semantics: blocks up to *timeout* when empty."""
+class QueueBus(MemBus):
+    """:class:`MemBus` with python-can's receive semantics: blocks up to *timeout* when
+    empty (the bridge's receive thread waits in it)."""
 
     def __init__(self):
-        import queue
-
+        super().__init__()
         self.rx = queue.SimpleQueue()
-        self._empty = queue.Empty
-        self.sent = 0
         self.channel_info = "queue"
-        self._periodic_tasks = []
-        self._filters = None
-        self._is_shutdown = False
 
     def _recv_internal(self, timeout):
         try:
             return self.rx.get(timeout=timeout), True
-        except self._empty:
+        except queue.Empty:
             return None, True
-
-    def send(self, msg, timeout=None):
-        self.sent += 1
-
-    def shutdown(self):
-        self._is_shutdown = True
 
 
 def main_bridge(args) -> None:
-    from bevhil.config.load import with_overrides
-
-    codec = Codec.from_file(args.dbc)
-    enc = codec.encoder("MotorCommand")
-    cmds = [can.Message(arbitration_id=enc.frame_id, is_extended_id=False,
-                        data=enc.encode([20.0, 0.0, 1, 1, c])) for c in range(16)]
+    cmds = _command_messages(args.dbc)
     bus = QueueBus()
     queued = [0]
 
@@ -182,9 +175,7 @@ def main_bridge(args) -> None:
         bus.rx.put(cmds[queued[0] % 16])
         queued[0] += 1
 
-    cfg = with_overrides(Config(), loop={"overrun_policy": "catch-up", "spin_s": 0.0,
-                                         "command_timeout_s": 1.0})
-    loop = HilLoop(cfg, bus, duration_s=max(args.cycles, 1) / 1000.0, on_cycle=on_cycle,
+    loop = HilLoop(_catch_up_config(), bus, duration_s=max(args.cycles, 1) / 1000.0, on_cycle=on_cycle,
                    realtime=RealtimeRequest(freeze_gc=False, switch_interval_s=None))
     loop.prepare()
     out = {"bevhil": bevhil.__file__, "bridged": bool(loop.bridges), "cycles": 0}
