@@ -15,7 +15,6 @@ import time
 import can
 import cantools
 import pytest
-from crccheck.crc import Crc8SaeJ1850
 
 from bevhil.canio.bridge import PythonCanBridge
 from bevhil.config import Config
@@ -27,6 +26,7 @@ from bevhil.rt.clock import ManualClock
 from bevhil.rt.loop import HilLoop, LoopResult
 from bevhil.rt.recorder import Recorder
 from tests.rt.conftest import DBC_PATH
+from tests.rt.test_frame_kinds import FRAME_KINDS, _command
 
 DB = cantools.database.load_file(DBC_PATH)
 _channels = itertools.count()
@@ -36,14 +36,6 @@ def _channel() -> str:
     return f"bridge-test-{next(_channels)}-{time.monotonic_ns()}"
 
 
-def _command(counter: int, torque: float = 40.0) -> bytes:
-    data = bytearray(DB.encode_message("MotorCommand", {
-        "TorqueRequest": torque, "SpeedRequest": 0, "ControlMode": 1, "Enable": 1,
-        "AliveCounter": counter % 16, "Checksum": 0}))
-    data[7] = Crc8SaeJ1850.calc(bytes(data[:7]))
-    return bytes(data)
-
-
 def _loop(bus, tmp_path, duration_s, **cfg_loop) -> HilLoop:
     cfg = with_overrides(Config(), loop=cfg_loop) if cfg_loop else Config()
     loop = HilLoop(cfg, bus, recorder=Recorder(tmp_path / "run"), duration_s=duration_s)
@@ -51,14 +43,7 @@ def _loop(bus, tmp_path, duration_s, **cfg_loop) -> HilLoop:
     return loop
 
 
-@pytest.mark.parametrize("kind, frame, reason, other", [
-    ("valid", dict(), "OK", 0),
-    ("extended id 0x100", dict(is_extended_id=True), None, 1),
-    ("remote frame", dict(is_remote_frame=True), "WRONG_FORMAT", 0),
-    ("CAN FD frame", dict(is_fd=True), "WRONG_FORMAT", 0),
-    ("error frame", dict(is_error_frame=True), None, 0),
-    ("short frame", dict(dlc=7), "WRONG_LENGTH", 0),
-])
+@pytest.mark.parametrize("kind, frame, reason, other", FRAME_KINDS)
 def test_each_frame_kind_reaches_the_compiled_loop_as_on_the_inline_path(
         tmp_path, kind, frame, reason, other):
     ch = _channel()
@@ -68,7 +53,7 @@ def test_each_frame_kind_reaches_the_compiled_loop_as_on_the_inline_path(
         loop = _loop(bus, tmp_path, 0.05)
         assert loop.raw and len(loop.bridges) == 1
         frame = dict(frame)
-        data = _command(3)
+        data = _command(3, **frame.pop("data_patch", {}))
         dlc = frame.pop("dlc", len(data))
         ecu.send(can.Message(arbitration_id=0x100, data=data[:dlc], dlc=dlc, check=False,
                              is_extended_id=frame.pop("is_extended_id", False), **frame))
@@ -99,7 +84,7 @@ def test_closed_loop_over_the_bridge_every_frame_on_the_bus_and_in_the_log(tmp_p
         due = time.monotonic()
         while not stop.is_set():
             if sent[0] < 40:
-                ecu.send(can.Message(arbitration_id=0x100, data=_command(sent[0]),
+                ecu.send(can.Message(arbitration_id=0x100, data=_command(sent[0] % 16),
                                      is_extended_id=False))
                 sent[0] += 1
             due += 0.01

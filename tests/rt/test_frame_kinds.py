@@ -27,7 +27,9 @@ def _command(counter: int, torque: float = 40.0, **raw) -> bytes:
     return bytes(data)
 
 
-@pytest.mark.parametrize("kind, frame, reason, other", [
+#: (kind, Message keywords (``dlc`` cuts the data, ``data_patch`` sets bytes), the reason
+#: it gets, counted as another id); tests/rt/test_bridge.py sends the same through the bridge
+FRAME_KINDS = [
     ("valid", dict(), "OK", 0),
     ("extended id 0x100", dict(is_extended_id=True), None, 1),
     ("remote frame", dict(is_remote_frame=True), "WRONG_FORMAT", 0),
@@ -36,7 +38,10 @@ def _command(counter: int, torque: float = 40.0, **raw) -> bytes:
     ("short frame", dict(dlc=7), "WRONG_LENGTH", 0),
     ("reserved bit 37 set", dict(data_patch={"b4": 0x20 | 0x01}), "RESERVED_BITS", 0),
     ("reserved byte 5 set", dict(data_patch={"b5": 0x01}), "RESERVED_BITS", 0),
-])
+]
+
+
+@pytest.mark.parametrize("kind, frame, reason, other", FRAME_KINDS)
 def test_each_frame_kind_on_the_command_id(make_loop, kind, frame, reason, other):
     frame = dict(frame)
     patch = frame.pop("data_patch", {})
