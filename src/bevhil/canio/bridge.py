@@ -183,7 +183,8 @@ class PythonCanBridge:
     @property
     def bus(self) -> can.BusABC:
         """The python-can bus the threads use now (the link's: a new one after a reopen)."""
-        return self.link.bus
+        bus: can.BusABC = self.link.bus  # BusLink holds any bus kind; here a python-can one
+        return bus
 
     def _scheduling(self) -> None:
         if self.recorder is not None:  # this thread's log lines are run events too
