@@ -195,19 +195,34 @@ def test_drop_every_third(bench):
 
 
 def test_burst_loses_exactly_n_frames(bench):
+    batt = bench.h.loop.tables.index("BatteryStatus")
+    node = bench.h.loop.node
+
+    def sent_and_got() -> tuple[int, int]:
+        """(BatteryStatus frames the node sent, frames the tap got), read while a ``stop``
+        fault holds BatteryStatus back and every frame in flight has arrived: a live stream
+        always has frames in flight, so the two are only comparable then."""
+        stop = bench.h.fault("stop", message="BatteryStatus")
+        bench.hold(0.1)
+        with bench.tap.lock:
+            got = sum(m.arbitration_id == BATT for _, m in bench.tap.frames)
+        sent = int(node.ms[batt, 2])
+        stop.clear()
+        return sent, got
+
     bench.hold(0.1)
-    n0 = bench.h.loop.node.ms[bench.h.loop.tables.index("BatteryStatus"), 2]
-    t0 = time.monotonic()
+    sent0, got0 = sent_and_got()
+    bench.hold(0.05)
+    dropped0 = int(node.n[kn.N_FX_DROPPED])  # no fault is active now
     f = bench.h.fault("burst", message="BatteryStatus", frames=5)
     bench.hold(0.3)
     assert f.ended  # it ends by itself
-    t1 = time.monotonic()
-    got = len([t for t, m in bench.tap.frames if t0 <= t <= t1 and m.arbitration_id == BATT])
-    sent = bench.h.loop.node.ms[bench.h.loop.tables.index("BatteryStatus"), 2] - n0
-    assert bench.h.loop.node.n[kn.N_FX_DROPPED] >= 5
-    assert sent - got == 0  # sent counts frames that left the node: the 5 never did
-    ps = bench.h.loop.faults.summary()[-1]
-    assert ps["kind"] == "burst" and ps["end"] == "ended"
+    assert int(node.n[kn.N_FX_DROPPED]) - dropped0 == 5
+    sent1, got1 = sent_and_got()
+    # sent counts frames that left the node (the 5 never did), and each of them arrived
+    assert sent1 - sent0 >= 20 and got1 - got0 == sent1 - sent0
+    ps = [s for s in bench.h.loop.faults.summary() if s["kind"] == "burst"][-1]
+    assert ps["end"] == "ended"
 
 
 def test_delay(bench):
