@@ -1,6 +1,10 @@
 """bevhil's pytest plugin: fixtures, marker, and the harness on vcan."""
 
+import os
+
 import pytest
+
+from bevhil import _jit
 
 pytest_plugins = ["pytester"]
 
@@ -9,7 +13,11 @@ def test_plugin_is_registered_through_its_entry_point(pytestconfig):
     assert pytestconfig.pluginmanager.has_plugin("bevhil")
 
 
-def test_marker_and_options_reach_the_fixture(pytester):
+def test_marker_and_options_reach_the_fixture(pytester, monkeypatch):
+    if not os.environ.get("NUMBA_CACHE_DIR"):
+        # pytester points HOME at its tmp folder, so the inner run would compile every kernel
+        # again (~45 s on a fresh machine) into ~/.cache there; keep this session's cache
+        monkeypatch.setenv("XDG_CACHE_HOME", str(_jit.CACHE_DIR.parents[1]))
     pytester.makepyfile("""
         import pytest
 
