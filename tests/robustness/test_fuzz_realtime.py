@@ -47,6 +47,7 @@ class Ecu(threading.Thread):
         self.bus = can.Bus(interface="virtual", channel=channel)
         self.stop = threading.Event()
         self.sent = 0
+        self.frames: set[tuple[int, bytes]] = set()
 
     def run(self):
         due, ctr = time.monotonic(), 0
@@ -56,6 +57,7 @@ class Ecu(threading.Thread):
                                              "ControlMode": 1, "Enable": 1,
                                              "AliveCounter": ctr, "Checksum": 0}))
                 data[7] = Crc8SaeJ1850.calc(data[:7])
+                self.frames.add((CMD.frame_id, bytes(data)))
                 self.bus.send(can.Message(arbitration_id=CMD.frame_id, data=bytes(data),
                                           is_extended_id=False))
                 ctr, self.sent = (ctr + 1) % 16, self.sent + 1
@@ -75,6 +77,7 @@ class Fuzzer(threading.Thread):
         self.rate, self.burst = rate, burst
         self.stop = threading.Event()
         self.sent = 0
+        self.frames: list[tuple[int, bytes]] = []  # in the order sent
 
     def run(self):
         r = self.rng
@@ -85,9 +88,10 @@ class Fuzzer(threading.Thread):
                     u = r.random()
                     fid = 0x100 if u < 0.4 else 0x180 if u < 0.5 else int(r.integers(0, 0x800))
                     dlc = int(r.integers(0, 9))
+                    data = r.integers(0, 256, dlc, dtype=np.uint8).tobytes()
+                    self.frames.append((fid, data))
                     self.bus.send(can.Message(arbitration_id=fid, is_extended_id=False,
-                                              data=r.integers(0, 256, dlc, dtype=np.uint8)
-                                              .tobytes(), dlc=dlc, check=False))
+                                              data=data, dlc=dlc, check=False))
                     self.sent += 1
                 due += self.burst / self.rate
                 self.stop.wait(max(0.0, due - time.monotonic()))
@@ -120,8 +124,12 @@ def one_run(run_dir: Path, seconds: float, fuzz_rate: float, seed: int) -> dict:
             fz.join(5)
         bus.shutdown()
     meta = json.loads((run_dir / "meta.json").read_text())
+    logged = list(can.LogReader(str(run_dir / "can.blf")))
+    # the frames the plant received that the ECU did not send, in the order received
+    fuzz_rx = [(m.arbitration_id, bytes(m.data)) for m in logged if m.is_rx
+               and (m.arbitration_id, bytes(m.data)) not in ecu.frames]
     return {"res": res, "meta": meta, "fuzz_sent": fz.sent if fz else 0, "ecu_sent": ecu.sent,
-            "logged": sum(1 for _ in can.LogReader(str(run_dir / "can.blf")))}
+            "logged": len(logged), "fuzz_rx": fuzz_rx, "fuzz_frames": fz.frames if fz else []}
 
 
 @pytest.mark.slow
@@ -143,7 +151,13 @@ def test_deadlines_under_fuzz_on_the_virtual_bus(tmp_path):
         assert r["logged"] == rec["frames_logged"] == res.rx_frames + res.tx_frames
     n = fuzz["res"].cycles + fuzz["res"].skipped
     assert fuzz["fuzz_sent"] > 0.5 * FUZZ_RATE * seconds  # the fuzzer did run
-    assert fuzz["res"].rx_frames >= fuzz["fuzz_sent"] * 0.9
+    # the fuzz frames arrive, none lost or reordered in between: those the plant received are
+    # the first ones the fuzzer sent (the fuzzer starts before the loop and stops after it, so
+    # its last frames go out when nothing reads the bus any more; how many depends on the load)
+    got = fuzz["fuzz_rx"]
+    print(f"fuzz frames: sent {fuzz['fuzz_sent']}, received {len(got)} (the first ones)")
+    assert len(got) > 0.5 * FUZZ_RATE * seconds
+    assert got == fuzz["fuzz_frames"][:len(got)]
     # Overrun counts are wall-clock figures: on a shared machine they swing by several
     # percent between two quiet runs, so the test records them and bench/bench_fuzz.py
     # compares them (docs/reliability.md); it asserts only what the fuzz must never do.
