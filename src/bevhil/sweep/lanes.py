@@ -272,6 +272,24 @@ def _prefer_512_bit(typingctx):
 
 
 @intrinsic
+def _inline_here(typingctx):
+    """Give the function being compiled LLVM's ``alwaysinline``: its callers get its body
+    from LLVM's first (``-O0``) pass, before the loop vectorizer sees the loop, the same
+    code as numba's ``inline="always"`` gives but without numba's IR inlining, which
+    re-runs the callee's untyped pipeline at every call site and rebuilds the caller's
+    definitions after each one: that pass was 47 of the 57 s that compiling one tile took
+    (docs/performance.md, "Compile time"). Used for the small helpers with many call sites
+    and for :func:`_step_fast` / :func:`_step_exact`, compiled once for the cycle and the
+    acceleration tiles. Each keeps its own ``fastmath`` flags, so a helper that computes
+    has a fast and an exact copy."""
+    def codegen(context, builder, sig, args):
+        builder.function.attributes.add("alwaysinline")
+        return context.get_dummy_value()
+
+    return types.none(), codegen
+
+
+@intrinsic
 def _tanh(typingctx, x):
     """libm's ``tanh`` (what numba's ``math.tanh`` calls) as the LLVM intrinsic
     ``llvm.tanh.f64``: the loop vectorizer takes an intrinsic (and the backend splits the
@@ -339,7 +357,7 @@ _A7, _A8, _A9 = 2.4801587301587302e-05, 2.7557319223985893e-06, 2.75573192239858
 _A10, _A11, _A12 = 2.5052108385441720e-08, 2.0876756987868100e-09, 1.6059043836821613e-10
 
 
-@njit(inline="always")
+@njit(fastmath={"contract"})
 def _tanh_poly(x):
     """tanh(x) in straight-line arithmetic that vectorizes fully (no call): ``-m / (2 + m)``
     with ``m = expm1(-2|x|)``; ``expm1`` by Cody-Waite reduction (fdlibm's split of ln 2), a
@@ -347,7 +365,9 @@ def _tanh_poly(x):
     latency is what the substep waits on: 5 levels instead of 13 multiply-add pairs), and
     ``(2^k - 1) + 2^k q`` so that small |x| keep full relative accuracy. Within 4 ulps of
     libm's ``tanh`` (tests/sweep/test_lanes.py); |x| >= 20 gives +-1 exactly as libm does,
-    NaN gives NaN."""
+    NaN gives NaN. Compiled with the fast tiles' ``fastmath={"contract"}`` (the only
+    arithmetic that uses it) and inlined by LLVM (:func:`_inline_here`)."""
+    _inline_here()
     ax = abs(x)
     y = -2.0 * (20.0 if 20.0 < ax else ax)  # tanh(20) is 1.0 in double; NaN stays NaN
     yc = y if y == y else 0.0  # NaN: the exponent from a number (r stays NaN)
@@ -369,25 +389,52 @@ def _tanh_poly(x):
     return math.copysign(t, x)  # llvm.copysign: tanh(-0.0) is -0.0
 
 
-@njit(inline="always")
+@njit(fastmath={"contract"})
 def _exp_8(z):
-    """exp(z) by its degree-8 Taylor series: truncation below 7e-20 for |z| <= 2^-5."""
+    """exp(z) by its degree-8 Taylor series: truncation below 7e-20 for |z| <= 2^-5 (the fast
+    tiles' arithmetic, inlined by LLVM)."""
+    _inline_here()
     return 1.0 + z * (1.0 + z * (0.5 + z * (0.16666666666666666 + z * (
         0.041666666666666664 + z * (0.008333333333333333 + z * (0.001388888888888889 + z * (
             0.0001984126984126984 + z * 2.48015873015873e-05)))))))
 
 
-@njit(inline="always")
+@njit(fastmath={"contract"})
+def _exp_small_fast(z):
+    """battery._exp_small under the fast tiles' ``fastmath={"contract"}``."""
+    _inline_here()
+    return _exp_small(z)
+
+
+@njit
+def _exp_small_exact(z):
+    """battery._exp_small with the plant's arithmetic."""
+    _inline_here()
+    return _exp_small(z)
+
+
+@njit
+def _exp_cached(z, exact):
+    """battery._exp_small in the tile's arithmetic (``exact`` a constant once inlined)."""
+    _inline_here()
+    return _exp_small_exact(z) if exact else _exp_small_fast(z)
+
+
+@njit
 def _fmin(a, b):
     """min(a, b) exactly as numba's builtin computes it (``b if b < a else a``), written out:
     the builtin is a call to a separately compiled overload, and those calls are what stopped
-    the loop vectorizer on the substep loop ("call instruction cannot be vectorized")."""
+    the loop vectorizer on the substep loop ("call instruction cannot be vectorized").
+    Inlined by LLVM before the vectorizer runs (:func:`_inline_here`); a compare and a
+    select, so the same bits under either arithmetic's flags."""
+    _inline_here()
     return b if b < a else a
 
 
-@njit(inline="always")
+@njit
 def _fmax(a, b):
     """max(a, b) as numba's builtin: ``b if b > a else a`` (see :func:`_fmin`)."""
+    _inline_here()
     return b if b > a else a
 
 
@@ -465,6 +512,37 @@ def _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0,
             f_res * v, voc * ip, e_batt, e_cvar)
 
 
+@njit(fastmath={"contract"})
+def _stage_fast(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0, dbts, atl0,
+           datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j, sin_a, cos_a, acc):
+    """:func:`_stage` in the fast arithmetic: one compiled copy for the four stages of
+    every fast substep, inlined by LLVM."""
+    _inline_here()
+    return _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0, dbts, atl0,
+                  datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j, sin_a, cos_a, acc, False)
+
+
+@njit
+def _stage_exact(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0, dbts, atl0,
+           datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j, sin_a, cos_a, acc):
+    """:func:`_stage` with the plant's arithmetic."""
+    _inline_here()
+    return _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0, dbts, atl0,
+                  datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j, sin_a, cos_a, acc, True)
+
+
+@njit
+def _stage_tile(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0, dbts, atl0,
+           datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j, sin_a, cos_a, acc, exact):
+    """:func:`_stage_exact` or :func:`_stage_fast` (``exact`` a constant once inlined)."""
+    _inline_here()
+    if exact:
+        return _stage_exact(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0, dbts, atl0,
+                  datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j, sin_a, cos_a, acc)
+    return _stage_fast(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0, dbts, atl0,
+                  datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j, sin_a, cos_a, acc)
+
+
 @njit(inline="always")
 def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4, exact):
     """One RK4 substep of lane ``j`` (rk4_substep with prepare), in place when the lane is
@@ -481,12 +559,12 @@ def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4,
     # battery.cell_params_cached (the refresh pass made d = 0 where it re-evaluated)
     d = s - E[E_REF, j]
     # (fast: the cache reaches 4x as far, FAST_CACHE_REACH; R_tl's series then has degree 8)
-    e_voc = E[E_VOC, j] * _exp_small(-35.0 * d)
-    e_rs = E[E_RS, j] * _exp_small(-24.37 * d)
-    e_rts = E[E_RTS, j] * _exp_small(-29.14 * d)
-    e_cts = E[E_CTS, j] * _exp_small(-13.51 * d)
-    e_rtl = E[E_RTL, j] * (_exp_small(-155.2 * d) if exact else _exp_8(-155.2 * d))
-    e_ctl = E[E_CTL, j] * _exp_small(-27.12 * d)
+    e_voc = E[E_VOC, j] * _exp_cached(-35.0 * d, exact)
+    e_rs = E[E_RS, j] * _exp_cached(-24.37 * d, exact)
+    e_rts = E[E_RTS, j] * _exp_cached(-29.14 * d, exact)
+    e_cts = E[E_CTS, j] * _exp_cached(-13.51 * d, exact)
+    e_rtl = E[E_RTL, j] * (_exp_small_exact(-155.2 * d) if exact else _exp_8(-155.2 * d))
+    e_ctl = E[E_CTL, j] * _exp_cached(-27.12 * d, exact)
     # s**2 and s**3 as numba computes them (int_power: s*s and s*(s*s)) but without its
     # loop, which would be a loop inside the lane loop and stop vectorization
     s2 = s * s
@@ -617,22 +695,22 @@ def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4,
     hh = 0.5 * hs
     acc = (q_gts, q_gtl, q_cvts, q_cvtl)
     (a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, a11, a12, a13,
-     a14) = _stage(
+     a14) = _stage_tile(
         soc, vts, vtl, im, omega, s, c_voc, c_dvoc, c_rs, c_drs, c_ats, c_dats, c_bts,
         c_dbts, c_atl, c_datl, c_btl, c_dbtl, i_ref, i_lo, i_hi, fbm, K, j, sa1, ca1, acc,
         exact)
     (b1, b2, b3, b4, b5, b6, b7, b8, b9, b10, b11, b12, b13,
-     b14) = _stage(
+     b14) = _stage_tile(
         soc + hh * a1, vts + hh * a2, vtl + hh * a3, im + hh * a4, omega + hh * a5, s, c_voc,
         c_dvoc, c_rs, c_drs, c_ats, c_dats, c_bts, c_dbts, c_atl, c_datl, c_btl, c_dbtl,
         i_ref, i_lo, i_hi, fbm, K, j, sa2, ca2, acc, exact)
     (c1, c2, c3, c4, c5, c6, c7, c8, c9, c10, c11, c12, c13,
-     c14) = _stage(
+     c14) = _stage_tile(
         soc + hh * b1, vts + hh * b2, vtl + hh * b3, im + hh * b4, omega + hh * b5, s, c_voc,
         c_dvoc, c_rs, c_drs, c_ats, c_dats, c_bts, c_dbts, c_atl, c_datl, c_btl, c_dbtl,
         i_ref, i_lo, i_hi, fbm, K, j, sa2, ca2, acc, exact)
     (d1, d2, d3, d4, d5, d6, d7, d8, d9, d10, d11, d12, d13,
-     d14) = _stage(
+     d14) = _stage_tile(
         soc + hs * c1, vts + hs * c2, vtl + hs * c3, im + hs * c4, omega + hs * c5, s, c_voc,
         c_dvoc, c_rs, c_drs, c_ats, c_dats, c_bts, c_dbts, c_atl, c_datl, c_btl, c_dbtl,
         i_ref, i_lo, i_hi, fbm, K, j, sa4, ca4, acc, exact)
@@ -780,6 +858,31 @@ def _step(T, K, E, M, B, R, step, h, nsub, qs, SG, base, exact):
                     T[r, j] = B[r, j]
 
 
+@njit(fastmath={"contract"})
+def _step_fast(T, K, E, M, B, R, step, h, nsub, qs, SG, base):
+    """:func:`_step` in the fast arithmetic (see :func:`_cycle_tile_fast`): one compiled copy
+    for the cycle and the acceleration tiles, inlined into both by LLVM."""
+    _inline_here()
+    _step(T, K, E, M, B, R, step, h, nsub, qs, SG, base, False)
+
+
+@njit
+def _step_exact(T, K, E, M, B, R, step, h, nsub, qs, SG, base):
+    """:func:`_step` with the plant's arithmetic."""
+    _inline_here()
+    _step(T, K, E, M, B, R, step, h, nsub, qs, SG, base, True)
+
+
+@njit
+def _step_tile(T, K, E, M, B, R, step, h, nsub, qs, SG, base, exact):
+    """:func:`_step_exact` or :func:`_step_fast` (``exact`` a constant once inlined)."""
+    _inline_here()
+    if exact:
+        _step_exact(T, K, E, M, B, R, step, h, nsub, qs, SG, base)
+    else:
+        _step_fast(T, K, E, M, B, R, step, h, nsub, qs, SG, base)
+
+
 @njit(inline="always")
 def _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, qs, CY,
                 exact):
@@ -828,7 +931,7 @@ def _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every
                 M[M_INT, j] += dt * (M[M_KI, j] * e + M[M_KAW, j] * (u - u_unsat))
                 K[K_TORQUE, j] = u
                 K[K_IUNSAT, j] = u / K[K_K, j]
-        _step(T, K, E, M, B, R, step, h, nsub, qs, SG, step * nsub, exact)
+        _step_tile(T, K, E, M, B, R, step, h, nsub, qs, SG, step * nsub, exact)
         if step % 64 == 63:
             n_alive = 0.0
             for j in range(W):
@@ -868,7 +971,7 @@ def _accel_tile(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, qs, targets, TA,
         M[M_DONE, j] = max_steps
         M[M_VPREV, j] = T[T_OMEGA, j] * K[K_RG, j]
     for step in range(max_steps):
-        _step(T, K, E, M, B, R, step, h, nsub, qs, SG, 0, exact)
+        _step_tile(T, K, E, M, B, R, step, h, nsub, qs, SG, step * 0, exact)
         for k in range(m):
             tk = targets[k]
             for j in range(W):
