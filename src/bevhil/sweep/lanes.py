@@ -131,6 +131,10 @@ from bevhil.sweep.batch import (
 )
 
 W = 32  # lanes per tile (4 AVX-512 or 8 AVX2 vectors)
+#: the exact tiles advance only the first ``VEC * ceil(cnt / VEC)`` lanes of a tile of
+#: ``cnt`` configurations (one AVX-512 vector of doubles, two AVX2 ones): a redo of a few
+#: configurations costs its own lanes, not a whole tile (docs/sweep.md, "Tolerance")
+VEC = 8
 
 # ---- tile rows: state T ----
 T_SOC, T_VTS, T_VTL, T_IM, T_OMEGA, T_POS = 0, 1, 2, 3, 4, 5
@@ -831,8 +835,8 @@ def _lane_substep(T, K, E, M, j, step, hs, qs, sa1, ca1, sa2, ca2, sa4, ca4, exa
 
 
 @njit(inline="always")
-def _step(T, K, E, M, B, R, step, h, nsub, qs, SG, base, exact):
-    """One plant step of every lane: ``nsub`` RK4 substeps (the grade's sin and cos from
+def _step(T, K, E, M, B, R, step, h, nsub, qs, SG, base, nl, exact):
+    """One plant step of the first ``nl`` lanes: ``nsub`` RK4 substeps (the grade's sin and cos from
     rows ``base + sub`` of :func:`_grade_table`), roll-back of lanes whose increment was not
     finite (``M_DONE`` = ``step``, lane dead), SOC clamp."""
     if nsub > 1:
@@ -844,7 +848,7 @@ def _step(T, K, E, M, B, R, step, h, nsub, qs, SG, base, exact):
         r = base + sub
         sa1, ca1, sa2, ca2, sa4, ca4 = SG[r, 0], SG[r, 1], SG[r, 2], SG[r, 3], SG[r, 4], SG[r, 5]
         _refresh_exps(T, E, R, exact)
-        for j in range(W):
+        for j in range(nl):
             _lane_substep(T, K, E, M, j, step, hs, qs, sa1, ca1, sa2, ca2, sa4, ca4, exact)
     any_dead_now = False
     for j in range(W):
@@ -858,36 +862,41 @@ def _step(T, K, E, M, B, R, step, h, nsub, qs, SG, base, exact):
                     T[r, j] = B[r, j]
 
 
+@njit(inline="always")
+def _live_lanes(cnt, M, exact):
+    """How many lanes a tile advances: all ``W`` (fast), or ``cnt`` rounded up to ``VEC``
+    (exact); the lanes past that are marked dead so that a tile stops when its own
+    configurations are done."""
+    nl = VEC * ((cnt + VEC - 1) // VEC) if exact else W + 0 * cnt
+    for j in range(nl, W):
+        M[M_ALIVE, j] = 0.0
+    return nl
+
+
 @njit(fastmath={"contract"})
-def _step_fast(T, K, E, M, B, R, step, h, nsub, qs, SG, base):
-    """:func:`_step` in the fast arithmetic (see :func:`_cycle_tile_fast`): one compiled copy
-    for the cycle and the acceleration tiles, inlined into both by LLVM."""
+def _step_fast(T, K, E, M, B, R, step, h, nsub, qs, SG, base, nl):
+    """:func:`_step` in the fast arithmetic (see :func:`_cycle_tile_fast`) on all ``W``
+    lanes (a constant trip count: which lane a configuration takes cannot change how LLVM
+    contracts its arithmetic; ``nl`` is not used): one compiled copy for the cycle and the
+    acceleration tiles, inlined into both by LLVM."""
     _inline_here()
-    _step(T, K, E, M, B, R, step, h, nsub, qs, SG, base, False)
+    _step(T, K, E, M, B, R, step, h, nsub, qs, SG, base, W, False)
 
 
 @njit
-def _step_exact(T, K, E, M, B, R, step, h, nsub, qs, SG, base):
-    """:func:`_step` with the plant's arithmetic."""
+def _step_exact(T, K, E, M, B, R, step, h, nsub, qs, SG, base, nl):
+    """:func:`_step` with the plant's arithmetic on the first ``nl`` lanes (IEEE operations
+    only, so the same bits in a vector lane or in scalar code)."""
     _inline_here()
-    _step(T, K, E, M, B, R, step, h, nsub, qs, SG, base, True)
-
-
-@njit
-def _step_tile(T, K, E, M, B, R, step, h, nsub, qs, SG, base, exact):
-    """:func:`_step_exact` or :func:`_step_fast` (``exact`` a constant once inlined)."""
-    _inline_here()
-    if exact:
-        _step_exact(T, K, E, M, B, R, step, h, nsub, qs, SG, base)
-    else:
-        _step_fast(T, K, E, M, B, R, step, h, nsub, qs, SG, base)
+    _step(T, K, E, M, B, R, step, h, nsub, qs, SG, base, nl, True)
 
 
 @njit(inline="always")
 def _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, qs, CY,
-                exact):
+                step_fn, exact):
     """batch.cycle_one for configurations lo..lo+cnt-1 advanced together (``exact``: a
-    constant, see :func:`_cycle_tile_fast`)."""
+    constant, see :func:`_cycle_tile_fast`; ``step_fn``: :func:`_step_exact` or
+    :func:`_step_fast` to match, passed in so that each tile compiles only its own)."""
     _prefer_512_bit()
     T = np.empty((NT, W))
     K = np.empty((NK, W))
@@ -896,6 +905,7 @@ def _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every
     B = np.empty((NT, W))
     R = np.empty(W, np.int64)
     _load_tile(lo, cnt, X0, P, np.zeros(X0.shape[0]), BLEND, T, K, E, M)
+    nl = _live_lanes(cnt, M, exact)
     for j in range(W):
         g = G[lo + min(j, cnt - 1)]
         M[M_KP, j] = g[D_KP]
@@ -931,7 +941,7 @@ def _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every
                 M[M_INT, j] += dt * (M[M_KI, j] * e + M[M_KAW, j] * (u - u_unsat))
                 K[K_TORQUE, j] = u
                 K[K_IUNSAT, j] = u / K[K_K, j]
-        _step_tile(T, K, E, M, B, R, step, h, nsub, qs, SG, step * nsub, exact)
+        step_fn(T, K, E, M, B, R, step, h, nsub, qs, SG, step * nsub, nl)
         if step % 64 == 63:
             n_alive = 0.0
             for j in range(W):
@@ -954,7 +964,8 @@ def _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every
 
 
 @njit(inline="always")
-def _accel_tile(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, qs, targets, TA, AC, exact):
+def _accel_tile(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, qs, targets, TA, AC,
+                step_fn, exact):
     """batch.accel_one for configurations lo..lo+cnt-1 advanced together (flat, torque mode
     at ``TORQUE``, no brake blending); a lane stops once it reached the last target."""
     _prefer_512_bit()
@@ -965,13 +976,14 @@ def _accel_tile(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, qs, targets, TA,
     B = np.empty((NT, W))
     R = np.empty(W, np.int64)
     _load_tile(lo, cnt, X0, P, TORQUE, np.zeros(X0.shape[0]), T, K, E, M)
+    nl = _live_lanes(cnt, M, exact)
     m = targets.shape[0]
     ta = np.full((m, W), np.nan)
     for j in range(W):
         M[M_DONE, j] = max_steps
         M[M_VPREV, j] = T[T_OMEGA, j] * K[K_RG, j]
     for step in range(max_steps):
-        _step_tile(T, K, E, M, B, R, step, h, nsub, qs, SG, step * 0, exact)
+        step_fn(T, K, E, M, B, R, step, h, nsub, qs, SG, step * 0, nl)
         for k in range(m):
             tk = targets[k]
             for j in range(W):
@@ -1016,7 +1028,7 @@ def _cycle_tile_fast(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_
     assumption, so the finiteness checks hold): within docs/sweep.md's tolerance of the
     plant."""
     _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, qs, CY,
-                False)
+                _step_fast, False)
 
 
 @njit
@@ -1024,14 +1036,14 @@ def _cycle_tile_exact(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv
                       CY):
     """:func:`_cycle_tile` with the plant's arithmetic (bit for bit the rows)."""
     _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, qs, CY,
-                True)
+                _step_exact, True)
 
 
 @njit(fastmath={"contract"})
 def _accel_tile_fast(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, qs, targets, TA, AC):
     """:func:`_accel_tile` in :func:`_cycle_tile_fast`'s arithmetic."""
     _accel_tile(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, qs, targets, TA, AC,
-                False)
+                _step_fast, False)
 
 
 @njit
@@ -1039,7 +1051,7 @@ def _accel_tile_exact(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, qs, target
                       AC):
     """:func:`_accel_tile` with the plant's arithmetic (bit for bit the rows)."""
     _accel_tile(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, qs, targets, TA, AC,
-                True)
+                _step_exact, True)
 
 
 # ---- drivers over tiles: prange (the CLI) or serial (a Dask task owns one core); the
@@ -1068,22 +1080,25 @@ def cycle_serial(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs
 
 @njit(parallel=True)
 def cycle_parallel_exact(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs,
-                         CY):
+                         CY, width):
+    """:func:`_cycle_tile_exact` over tiles of ``width`` <= W configurations (W, or fewer to
+    spread a few configurations over the threads: each tile advances its own lanes only)."""
     n = P.shape[0]
     SG = _grade_table(nsteps, nsub, h, gx, gy, np.nan)
-    for b in prange((n + W - 1) // W):
-        lo = b * W
-        _cycle_tile_exact(lo, min(W, n - lo), X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps,
+    for b in prange((n + width - 1) // width):
+        lo = b * width
+        _cycle_tile_exact(lo, min(width, n - lo), X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps,
                           drv_every, qs, CY)
 
 
 @njit
-def cycle_serial_exact(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs, CY):
+def cycle_serial_exact(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs, CY,
+                       width):
     n = P.shape[0]
     SG = _grade_table(nsteps, nsub, h, gx, gy, np.nan)
-    for b in range((n + W - 1) // W):
-        lo = b * W
-        _cycle_tile_exact(lo, min(W, n - lo), X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps,
+    for b in range((n + width - 1) // width):
+        lo = b * width
+        _cycle_tile_exact(lo, min(width, n - lo), X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps,
                           drv_every, qs, CY)
 
 
@@ -1109,20 +1124,21 @@ def accel_serial(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC):
 
 
 @njit(parallel=True)
-def accel_parallel_exact(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC):
+def accel_parallel_exact(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC, width):
+    """:func:`_accel_tile_exact` over tiles of ``width`` <= W configurations."""
     n = P.shape[0]
     SG = _flat_table(nsub, h)
-    for b in prange((n + W - 1) // W):
-        lo = b * W
-        _accel_tile_exact(lo, min(W, n - lo), X0, P, TORQUE, nsub, SG, h, max_steps, qs,
+    for b in prange((n + width - 1) // width):
+        lo = b * width
+        _accel_tile_exact(lo, min(width, n - lo), X0, P, TORQUE, nsub, SG, h, max_steps, qs,
                           targets, TA, AC)
 
 
 @njit
-def accel_serial_exact(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC):
+def accel_serial_exact(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC, width):
     n = P.shape[0]
     SG = _flat_table(nsub, h)
-    for b in range((n + W - 1) // W):
-        lo = b * W
-        _accel_tile_exact(lo, min(W, n - lo), X0, P, TORQUE, nsub, SG, h, max_steps, qs,
+    for b in range((n + width - 1) // width):
+        lo = b * width
+        _accel_tile_exact(lo, min(width, n - lo), X0, P, TORQUE, nsub, SG, h, max_steps, qs,
                           targets, TA, AC)
