@@ -48,7 +48,17 @@ How both differ from the plant in how, not what, they compute:
 
 So an exact lane equals the row kernels bit for bit (tests/sweep/test_lanes.py), and through
 them ``simulate()`` for the full plant; a configuration's result does not depend on its
-tile.
+tile. An exact tile advances only its first ``VEC * ceil(cnt / VEC)`` lanes (IEEE operations
+only, so the same bits in a vector lane or in scalar code), so a few configurations cost
+their own lanes; the fast tiles always advance all ``W`` (a constant trip count: where a
+configuration sits cannot change how LLVM contracts its arithmetic).
+
+Compile time (docs/performance.md, "Compile time"): the helpers with many call sites
+(:func:`_fmin`, the cell-exponential series, :func:`_tanh_poly`), the RK4 stage and the
+plant step are njit functions of their own that LLVM inlines (:func:`_inline_here`), one
+compiled copy per arithmetic shared by the four stages and by the cycle and acceleration
+tiles; numba's IR inlining (``inline="always"``) is kept only for bodies with one call site
+per copy. Nested IR inlining had cost 57-78 s a tile.
 
 Units: SI throughout (s, m/s, rad/s, rad, N*m, J).
 """
