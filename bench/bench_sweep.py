@@ -1,7 +1,8 @@
 """Sweep throughput: the lane tiles against the row kernels, the loop and FASTSim, in one run.
 
     .venv/bin/python bench/bench_sweep.py [--n 2048] [--loop 20] [--udds-n 256]
-        [--vector-variants] [--compile-times] [--config configs/paper-2010.toml]
+        [--vector-variants] [--compile-times] [--udds-only --repeat 5]
+        [--config configs/paper-2010.toml]
 
 Prints, for the paper's "hard" cycle (30 s) at 10 ms steps, full drive-cycle simulations per
 second:
@@ -25,6 +26,10 @@ processes with a fresh numba cache each: as built (the tiles ask LLVM for 512-bi
 ``NUMBA_CPU_NAME=generic`` (x86-64 baseline, SSE2: 2 doubles a vector); the host without
 AVX-512 (``NUMBA_CPU_FEATURES=<host>,-avx512f``: AVX2, 4 doubles). Each compiles for a
 minute or two.
+
+``--udds-only`` skips the hard cycle; ``--repeat K`` times each UDDS figure K times,
+the kernels interleaved (lanes-exact, lanes, lanes-exact, ...), and prints the best and the
+median: on this shared VM a neighbour's job moves single runs by 30%.
 
 ``--compile-times`` (alone: no throughput run) times, in a child process with a fresh
 numba cache, the first call of every sweep kernel in the order their callees compile
@@ -197,6 +202,8 @@ def main() -> int:
     ap.add_argument("--config", default="configs/paper-2010.toml")
     ap.add_argument("--vector-variants", action="store_true")
     ap.add_argument("--compile-times", action="store_true")
+    ap.add_argument("--udds-only", action="store_true", help="skip the hard cycle")
+    ap.add_argument("--repeat", type=int, default=1, help="UDDS timings per kernel")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--child-compile", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
@@ -215,14 +222,17 @@ def main() -> int:
     cfgs = configs(base, a.n)
     print(f"{a.config}, {os.cpu_count()} CPUs, numba threads {numba.get_num_threads()}, "
           f"load average {os.getloadavg()[0]:.1f} at the start")
-    print("hard cycle (30 s), 10 ms steps, full 30 s simulations per second:")
-    simulate(cfgs[0], "hard", step_s=0.01)  # warm-up
-    t0 = time.perf_counter()
-    for cfg in cfgs[:a.loop]:
-        simulate(cfg, "hard", step_s=0.01)
-    loop = a.loop / (time.perf_counter() - t0)
-    print(f"  {'looped simulate() (full plant, 1 core)':44s}{loop:10.1f} sims/s")
-    for plant in ("full", "quasi-static"):
+    hard_plants = () if a.udds_only else ("full", "quasi-static")
+    if hard_plants:
+        print("hard cycle (30 s), 10 ms steps, full 30 s simulations per second:")
+    if hard_plants:
+        simulate(cfgs[0], "hard", step_s=0.01)  # warm-up
+        t0 = time.perf_counter()
+        for cfg in cfgs[:a.loop]:
+            simulate(cfg, "hard", step_s=0.01)
+        loop = a.loop / (time.perf_counter() - t0)
+        print(f"  {'looped simulate() (full plant, 1 core)':44s}{loop:10.1f} sims/s")
+    for plant in hard_plants:
         b = prepare_batch(cfgs, MetricOptions(cycle="hard", step_s=0.01, plant=plant))
         ref = None
         def exact_lanes(b, parallel):
@@ -255,19 +265,27 @@ def main() -> int:
         print(f"  skipped: {exc}")
         ub = None
     if ub is not None:
-        for kernel in ("lanes-exact", "lanes"):
+        kernels = ("lanes-exact", "lanes")
+        for kernel in kernels:
             run_kernels(ub.rows(0, 4), False, kernel)
             run_kernels(ub.rows(0, 4), True, kernel)
-            t0 = time.perf_counter()
-            run_kernels(ub, False, kernel)
-            u1 = ub.n / (time.perf_counter() - t0)
-            t0 = time.perf_counter()
-            run_kernels(ub, True, kernel)
-            u2 = ub.n / (time.perf_counter() - t0)
-            print(f"  {'bevhil ' + kernel + ', 0.1 s steps, serial (1 core)':44s}{u1:10.1f}"
-                  " configs/s")
-            print(f"  {'bevhil ' + kernel + ', 0.1 s steps, prange (all cores)':44s}"
-                  f"{u2:10.1f} configs/s")
+        rates: dict[tuple[str, bool], list[float]] = {}
+        for _ in range(a.repeat):
+            for kernel in kernels:
+                for parallel in (False, True):
+                    t0 = time.perf_counter()
+                    run_kernels(ub, parallel, kernel)
+                    rates.setdefault((kernel, parallel), []).append(
+                        ub.n / (time.perf_counter() - t0))
+        for kernel in kernels:
+            for parallel in (False, True):
+                r = rates[(kernel, parallel)]
+                label = (f"bevhil {kernel}, 0.1 s steps, "
+                         f"{'prange (all cores)' if parallel else 'serial (1 core)'}")
+                extra = (f"   (best of {a.repeat}; median {float(np.median(r)):.1f})"
+                         if a.repeat > 1 else "")
+                print(f"  {label:44s}{max(r):10.1f} configs/s{extra}")
+        u1 = max(rates[("lanes", False)])
         fs, why = fastsim_udds(a.fastsim_runs)
         if fs is None:
             print(f"  FASTSim skipped: {why}")
