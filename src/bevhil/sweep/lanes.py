@@ -527,34 +527,37 @@ def _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0,
 
 
 @njit(fastmath={"contract"})
-def _stage_fast(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0, dbts, atl0,
-           datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j, sin_a, cos_a, acc):
+def _stage_fast(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0, dbts,
+                atl0, datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j, sin_a, cos_a, acc):
     """:func:`_stage` in the fast arithmetic: one compiled copy for the four stages of
     every fast substep, inlined by LLVM."""
     _inline_here()
-    return _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0, dbts, atl0,
-                  datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j, sin_a, cos_a, acc, False)
+    return _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0, dbts,
+                  atl0, datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j, sin_a, cos_a, acc, False)
 
 
 @njit
-def _stage_exact(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0, dbts, atl0,
-           datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j, sin_a, cos_a, acc):
+def _stage_exact(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0, dbts,
+                 atl0, datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j, sin_a, cos_a, acc):
     """:func:`_stage` with the plant's arithmetic."""
     _inline_here()
-    return _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0, dbts, atl0,
-                  datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j, sin_a, cos_a, acc, True)
+    return _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0, dbts,
+                  atl0, datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j, sin_a, cos_a, acc, True)
 
 
 @njit
-def _stage_tile(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0, dbts, atl0,
-           datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j, sin_a, cos_a, acc, exact):
-    """:func:`_stage_exact` or :func:`_stage_fast` (``exact`` a constant once inlined)."""
+def _stage_tile(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0, dbts,
+                atl0, datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j, sin_a, cos_a, acc, exact):
+    """:func:`_stage_exact` or :func:`_stage_fast` (``exact`` a literal here: numba compiles
+    one copy of this for each, and LLVM drops the other branch once inlined)."""
     _inline_here()
     if exact:
-        return _stage_exact(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0, dbts, atl0,
-                  datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j, sin_a, cos_a, acc)
-    return _stage_fast(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0, dbts, atl0,
-                  datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j, sin_a, cos_a, acc)
+        return _stage_exact(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats,
+                            bts0, dbts, atl0, datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j,
+                            sin_a, cos_a, acc)
+    return _stage_fast(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0,
+                       dbts, atl0, datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j, sin_a, cos_a,
+                       acc)
 
 
 @njit(inline="always")
@@ -846,9 +849,9 @@ def _lane_substep(T, K, E, M, j, step, hs, qs, sa1, ca1, sa2, ca2, sa4, ca4, exa
 
 @njit(inline="always")
 def _step(T, K, E, M, B, R, step, h, nsub, qs, SG, base, nl, exact):
-    """One plant step of the first ``nl`` lanes: ``nsub`` RK4 substeps (the grade's sin and cos from
-    rows ``base + sub`` of :func:`_grade_table`), roll-back of lanes whose increment was not
-    finite (``M_DONE`` = ``step``, lane dead), SOC clamp."""
+    """One plant step of the first ``nl`` lanes: ``nsub`` RK4 substeps (the grade's sin and
+    cos from rows ``base + sub`` of :func:`_grade_table`), roll-back of lanes whose increment
+    was not finite (``M_DONE`` = ``step``, lane dead), SOC clamp."""
     if nsub > 1:
         for r in range(NT):
             for j in range(W):
