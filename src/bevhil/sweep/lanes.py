@@ -833,13 +833,38 @@ def _flat_table(nsub, h):
     return _grade_table(1, nsub, h, flat, flat, 0.0)
 
 
+@njit(fastmath={"contract"})
+def _substep_fast(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4):
+    """:func:`_substep` in the fast arithmetic, inlined by LLVM (one compiled copy)."""
+    _inline_here()
+    return _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4, False)
+
+
+@njit
+def _substep_exact(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4):
+    """:func:`_substep` with the plant's arithmetic, inlined by LLVM."""
+    _inline_here()
+    return _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4, True)
+
+
+@njit
+def _substep_tile(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4, exact):
+    """:func:`_substep_exact` or :func:`_substep_fast` (``exact`` a literal, as in
+    :func:`_stage_tile`)."""
+    _inline_here()
+    if exact:
+        return _substep_exact(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4,
+                              ca4)
+    return _substep_fast(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4)
+
+
 @njit(inline="always")
 def _lane_substep(T, K, E, M, j, step, hs, qs, sa1, ca1, sa2, ca2, sa4, ca4, exact):
     """:func:`_substep` of lane ``j`` and its bookkeeping (a lane whose increment was not
     finite dies at ``step``). (Calling it for lanes ``j`` and ``j + W/2`` in one iteration,
     two dependency chains per vector iteration, measured no better than 8-wide vectors.)"""
-    ok = _substep(T, K, E, M, j, hs, K[K_TORQUE, j], K[K_BLEND, j], qs, sa1, ca1,
-                  sa2, ca2, sa4, ca4, exact)
+    ok = _substep_tile(T, K, E, M, j, hs, K[K_TORQUE, j], K[K_BLEND, j], qs, sa1, ca1,
+                       sa2, ca2, sa4, ca4, exact)
     alive = M[M_ALIVE, j]
     done = M[M_DONE, j]
     dead = (not ok) & (alive > 0.5)
