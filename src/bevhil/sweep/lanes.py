@@ -54,11 +54,11 @@ their own lanes; the fast tiles always advance all ``W`` (a constant trip count:
 configuration sits cannot change how LLVM contracts its arithmetic).
 
 Compile time (docs/performance.md, "Compile time"): the helpers with many call sites
-(:func:`_fmin`, the cell-exponential series, :func:`_tanh_poly`), the RK4 stage and the
-plant step are njit functions of their own that LLVM inlines (:func:`_inline_here`), one
-compiled copy per arithmetic shared by the four stages and by the cycle and acceleration
-tiles; numba's IR inlining (``inline="always"``) is kept only for bodies with one call site
-per copy. Nested IR inlining had cost 57-78 s a tile.
+(:func:`_fmin`, the cell-exponential series, :func:`_tanh_poly`), the RK4 stage, the substep
+and the plant step are njit functions of their own that LLVM inlines
+(:func:`_inline_here`), one compiled copy per arithmetic shared by the four stages and by
+the cycle and acceleration tiles; numba's IR inlining (``inline="always"``) is kept only
+for bodies with one call site per copy. Nested IR inlining had cost 53-78 s a tile.
 
 Units: SI throughout (s, m/s, rad/s, rad, N*m, J).
 """
@@ -293,7 +293,8 @@ def _inline_here(typingctx):
     re-runs the callee's untyped pipeline at every call site and rebuilds the caller's
     definitions after each one: that pass was 47 of the 57 s that compiling one tile took
     (docs/performance.md, "Compile time"). Used for the small helpers with many call sites
-    and for :func:`_step_fast` / :func:`_step_exact`, compiled once for the cycle and the
+    and for the stage, substep and step copies (:func:`_stage_fast`, :func:`_substep_fast`,
+    :func:`_step_fast` and their exact twins), compiled once for the cycle and the
     acceleration tiles. Each keeps its own ``fastmath`` flags, so a helper that computes
     has a fast and an exact copy."""
     def codegen(context, builder, sig, args):
