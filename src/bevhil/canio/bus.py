@@ -38,6 +38,7 @@ from typing import Any
 
 import can
 
+from bevhil.config.schema import Bus as BusConfig
 from bevhil.errors import BusError
 
 log = logging.getLogger(__name__)
@@ -67,7 +68,7 @@ class BusSettings:
                 "sources": dict(self.sources)}
 
 
-def _bitrate(value, where: str) -> int:
+def _bitrate(value: object, where: str) -> int:
     try:
         b = int(str(value).strip(), 10)
     except ValueError:
@@ -77,7 +78,8 @@ def _bitrate(value, where: str) -> int:
     return b
 
 
-def resolve_bus_settings(cli: Mapping[str, object] | None = None, cfg_bus=None,
+def resolve_bus_settings(cli: Mapping[str, object] | None = None,
+                         cfg_bus: BusConfig | None = None,
                          environ: Mapping[str, str] | None = None,
                          file_config: Mapping[str, str] | None = None) -> BusSettings:
     """Merge the four layers (see the module docstring). ``file_config=None`` reads
@@ -115,8 +117,8 @@ def resolve_bus_settings(cli: Mapping[str, object] | None = None, cfg_bus=None,
                        _bitrate(out["bitrate"], where), tuple(sorted(src.items())))
 
 
-def bus_kwargs(settings: BusSettings, rx_ids: Iterable[int] = (), filters=None,
-               fd: bool = False) -> dict:
+def bus_kwargs(settings: BusSettings, rx_ids: Iterable[int] = (),
+               filters: Iterable[Mapping[str, Any]] | None = None, fd: bool = False) -> dict:
     """Keyword arguments for ``can.Bus`` (kernel filters on socketcan only).
 
     *rx_ids* are standard ids; *filters* (python-can ``can_filters`` dicts, e.g.
@@ -137,8 +139,8 @@ def bus_kwargs(settings: BusSettings, rx_ids: Iterable[int] = (), filters=None,
     return kw
 
 
-def open_bus(settings: BusSettings, rx_ids: Iterable[int] = (), *, filters=None,
-             fd: bool = False) -> can.BusABC:
+def open_bus(settings: BusSettings, rx_ids: Iterable[int] = (), *,
+             filters: Iterable[Mapping[str, Any]] | None = None, fd: bool = False) -> can.BusABC:
     """Open the bus; :class:`BusError` names interface and channel on failure."""
     rx_ids = tuple(rx_ids)
     filters = None if filters is None else tuple(dict(f) for f in filters)
@@ -173,7 +175,8 @@ def reopener(bus: can.BusABC) -> Callable[[], can.BusABC] | None:
     return functools.partial(_reopen, *recipe)
 
 
-def _reopen(settings: BusSettings, rx_ids: tuple, filters=None, fd: bool = False) -> can.BusABC:
+def _reopen(settings: BusSettings, rx_ids: tuple[int, ...],
+            filters: Iterable[Mapping[str, Any]] | None = None, fd: bool = False) -> can.BusABC:
     if settings.interface == "socketcan":
         # python-can logs an ERROR of its own for a missing device: ask the kernel first,
         # so retrying every half second while the interface is gone stays quiet

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import cantools
+from cantools.database.can import Database, Message, Signal
 
 from bevhil.errors import DbcError
 
@@ -157,7 +158,7 @@ def _one_line(text: object) -> str:
                    for ch in " ".join(str(text).split()))
 
 
-def load_dbc(path: str | os.PathLike[str]) -> cantools.database.can.Database:
+def load_dbc(path: str | os.PathLike[str]) -> Database:
     """Load ``path`` as a DBC with ``strict=True`` (overlaps and overflows are errors).
 
     Raises :class:`DbcError` ``<path>: expected a valid DBC file, but got <reason>`` for any
@@ -173,12 +174,12 @@ def load_dbc(path: str | os.PathLike[str]) -> cantools.database.can.Database:
         reason = getattr(exc, "e_dbc", None) or exc
         raise DbcError(f"{name}: expected a valid DBC file, but got "
                        f"{_one_line(reason)}") from exc
-    if not isinstance(db, cantools.database.can.Database):
+    if not isinstance(db, Database):
         raise DbcError(f"{name}: expected a CAN database, but got {type(db).__name__}")
     return db
 
 
-def signal_range(sig) -> tuple[float, float]:
+def signal_range(sig: Signal) -> tuple[float, float]:
     """Physical interval a cantools signal can carry: DBC [min|max] within the raw range."""
     if sig.is_signed:
         raw_lo, raw_hi = -(1 << (sig.length - 1)), (1 << (sig.length - 1)) - 1
@@ -198,7 +199,7 @@ def _fmt(x: float) -> str:
     return f"{x:g}"
 
 
-def _check_signal(name: str, msg, sig, spec: SignalSpec, msg_name: str) -> None:
+def _check_signal(name: str, msg: Message, sig: Signal, spec: SignalSpec, msg_name: str) -> None:
     where = f'{name}: signal "{sig.name}" in message "{msg_name}"'
     if sig.byte_order != "little_endian":
         raise DbcError(f"{where}: expected little_endian byte order, but got {sig.byte_order}")
@@ -241,7 +242,7 @@ def _check_signal(name: str, msg, sig, spec: SignalSpec, msg_name: str) -> None:
                                f'but got "{table[value]}"')
 
 
-def check_signal_map(db, path: str | os.PathLike[str],
+def check_signal_map(db: Database, path: str | os.PathLike[str],
                      signal_map: dict[str, MessageSpec] | None = None,
                      plant_node: str = PLANT_NODE) -> dict[str, int]:
     """Check ``db`` against ``signal_map`` (default :data:`SIGNAL_MAP`).
@@ -294,7 +295,7 @@ def check_signal_map(db, path: str | os.PathLike[str],
     return cycle_times_ms(db)
 
 
-def cycle_times_ms(db) -> dict[str, int]:
+def cycle_times_ms(db: Database) -> dict[str, int]:
     """``{message name: GenMsgCycleTime in ms}`` for every message with a cycle time > 0."""
     out: dict[str, int] = {}
     for msg in db.messages:
@@ -305,7 +306,7 @@ def cycle_times_ms(db) -> dict[str, int]:
 
 
 def load_and_check(path: str | os.PathLike[str],
-                   signal_map: dict[str, MessageSpec] | None = None):
+                   signal_map: dict[str, MessageSpec] | None = None) -> tuple[Database, dict[str, int]]:
     """:func:`load_dbc` then :func:`check_signal_map`; returns ``(db, cycle_times_ms)``."""
     db = load_dbc(path)
     cycles = check_signal_map(db, path, signal_map)

@@ -108,40 +108,40 @@ def _num(x: float) -> str:
     return str(int(x)) if float(x).is_integer() else repr(float(x))
 
 
-def num(default: float, lo=None, hi=None, lo_open=False, hi_open=False, allow_inf=False,
-        doc: str = ""):
+def num(default: float, lo: float | None = None, hi: float | None = None, lo_open: bool = False,
+        hi_open: bool = False, allow_inf: bool = False, doc: str = "") -> Any:
     """A float field."""
     return field(default=default, metadata={"check": Check("number", lo, hi, lo_open, hi_open,
                                                             allow_inf=allow_inf), "doc": doc})
 
 
-def pos(default: float, doc: str = "", allow_inf: bool = False):
+def pos(default: float, doc: str = "", allow_inf: bool = False) -> Any:
     """A float field > 0."""
     return num(default, lo=0.0, lo_open=True, allow_inf=allow_inf, doc=doc)
 
 
-def nonneg(default: float, doc: str = "", allow_inf: bool = False):
+def nonneg(default: float, doc: str = "", allow_inf: bool = False) -> Any:
     """A float field >= 0."""
     return num(default, lo=0.0, allow_inf=allow_inf, doc=doc)
 
 
-def integer(default: int, lo=None, hi=None, doc: str = ""):
+def integer(default: int, lo: int | None = None, hi: int | None = None, doc: str = "") -> Any:
     return field(default=default, metadata={"check": Check("integer", lo, hi), "doc": doc})
 
 
-def boolean(default: bool, doc: str = ""):
+def boolean(default: bool, doc: str = "") -> Any:
     return field(default=default, metadata={"check": Check("bool"), "doc": doc})
 
 
-def string(default: str | None, doc: str = ""):
+def string(default: str | None, doc: str = "") -> Any:
     return field(default=default, metadata={"check": Check("string"), "doc": doc})
 
 
-def choice(default: str, choices: tuple[str, ...], doc: str = ""):
+def choice(default: str, choices: tuple[str, ...], doc: str = "") -> Any:
     return field(default=default, metadata={"check": Check("choice", choices=choices), "doc": doc})
 
 
-def int_list(default: tuple[int, ...] = (), doc: str = ""):
+def int_list(default: tuple[int, ...] = (), doc: str = "") -> Any:
     return field(default=default, metadata={"check": Check("int_list"), "doc": doc})
 
 

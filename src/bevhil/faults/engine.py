@@ -18,9 +18,9 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from collections.abc import Mapping as AbcMapping
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -38,6 +38,12 @@ log = logging.getLogger("bevhil.faults")
 __all__ = ["FaultEngine", "FaultHandle", "FaultSpecError"]
 
 _PLANT_EXCLUSIVE = "plant"
+
+
+class EventSink(Protocol):
+    """Where each fault's start and end is written (the run's recorder: events.jsonl)."""
+
+    def event(self, message: str, *, source: str = ..., t: float | None = ..., **fields: Any) -> None: ...
 
 
 @dataclasses.dataclass
@@ -114,7 +120,7 @@ class FaultHandle:
     def __enter__(self) -> FaultHandle:
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         if self._rec.k_off is None:
             self.clear()
 
@@ -126,7 +132,7 @@ class FaultEngine:
     """The faults of one node (*table*: its ``flt`` array, *buf*: its plant buffer)."""
 
     def __init__(self, table: np.ndarray, tables: NodeTables, mapping: Mapping, period_s: float,
-                 *, recorder=None, external_plant: bool = False):
+                 *, recorder: EventSink | None = None, external_plant: bool = False):
         self.table = table
         self.tables = tables
         self.mapping = mapping
@@ -161,7 +167,7 @@ class FaultEngine:
         return self._choices_cache[key]
 
     # ---- applying ----
-    def apply(self, spec: AbcMapping | FaultDef, **overrides) -> FaultHandle:
+    def apply(self, spec: AbcMapping | FaultDef, **overrides: Any) -> FaultHandle:
         """Apply one fault: at once (the next cycle), or at ``at`` s since the loop began."""
         if not isinstance(spec, FaultDef):
             spec = self.define({**spec, **overrides})
@@ -303,7 +309,7 @@ class FaultEngine:
         """Every fault of the run: kind, target, parameters, start and end (s)."""
         return [r.as_dict(self.period_s) for r in self.records()]
 
-    def wait(self, pred, timeout_s: float, what: str) -> None:
+    def wait(self, pred: Callable[[], bool], timeout_s: float, what: str) -> None:
         end = time.monotonic() + timeout_s
         while True:
             self.service()

@@ -16,12 +16,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from collections.abc import Mapping as AbcMapping
 from typing import Any
 
 from bevhil.errors import ConfigError
 from bevhil.node import fault_kernels as fk
-from bevhil.node.mapping import Mapping
+from bevhil.node.mapping import Binding, Mapping, MessageMap
 from bevhil.node.tables import ROLE_TX, NodeTables
 
 __all__ = ["KINDS", "Kind", "FaultDef", "FaultSpecError", "resolve", "TIMING_KEYS"]
@@ -50,7 +51,12 @@ class Kind:
     params: tuple[Param, ...] = ()
 
 
-def _p(name, doc, default=None, lo=-math.inf, hi=math.inf, integer=False) -> Param:
+#: ``(message, signal) -> {value-table name: raw value}`` (the DBC's choices of a signal)
+ChoicesOf = Callable[[str, str], AbcMapping[str, int]]
+
+
+def _p(name: str, doc: str, default: float | None = None, lo: float = -math.inf, hi: float = math.inf,
+       integer: bool = False) -> Param:
     return Param(name, doc, default, lo, hi, integer)
 
 
@@ -173,7 +179,8 @@ def _time(where: str, key: str, v: Any, lo_open: bool) -> float:
 
 
 def resolve(spec: AbcMapping, tables: NodeTables, mapping: Mapping, period_s: float, *,
-            where: str = "fault", external_plant: bool = False, choices=None) -> FaultDef:
+            where: str = "fault", external_plant: bool = False,
+            choices: ChoicesOf | None = None) -> FaultDef:
     """Check *spec* and resolve its target against *tables* (the node's) and *mapping*.
 
     *choices*: a callable ``(message, signal) -> {name: raw}`` for value-table names (the
@@ -253,14 +260,14 @@ def _message(where: str, mname: Any, tables: NodeTables, target: str) -> int:
     return m
 
 
-def _message_map(mapping: Mapping, mname: str):
+def _message_map(mapping: Mapping, mname: str) -> MessageMap:
     for mm in (mapping.command, mapping.control, *mapping.tx):
         if mm is not None and mm.name == mname:
             return mm
     raise AssertionError(mname)  # pragma: no cover - _message checked it
 
 
-def _binding(where: str, mm, sname: str):
+def _binding(where: str, mm: MessageMap, sname: str) -> tuple[int, Binding]:
     for i, bd in enumerate(mm.bindings):
         if bd.field.name == sname:
             if bd.kind in ("counter", "checksum", "multiplexer"):
@@ -273,7 +280,8 @@ def _binding(where: str, mm, sname: str):
                          f"({', '.join(names)}), but got {sname!r}")
 
 
-def _signal_args(where, kind, vals, spec, bd, mname, sname, choices) -> tuple[float, float]:
+def _signal_args(where: str, kind: Kind, vals: dict[str, float], spec: AbcMapping, bd: Binding, mname: str,
+                 sname: str, choices: ChoicesOf | None) -> tuple[float, float]:
     f = bd.field
     name = kind.name
     if name in ("sna", "raw", "value"):
@@ -290,7 +298,7 @@ def _signal_args(where, kind, vals, spec, bd, mname, sname, choices) -> tuple[fl
             if not table:
                 raise FaultSpecError(f"{where}: {mname}.{sname} has no value table in the DBC: "
                                      f"expected a signal with one (or use raw)")
-            if vname not in table:
+            if not isinstance(vname, str) or vname not in table:
                 raise FaultSpecError(f"{where}: name: expected one of {', '.join(table)} "
                                      f"({mname}.{sname}'s value table), but got {vname!r}")
             raw = int(table[vname])
@@ -318,7 +326,8 @@ def _signal_args(where, kind, vals, spec, bd, mname, sname, choices) -> tuple[fl
     return 0.0, 0.0  # hold
 
 
-def _message_args(where, kind, vals, mm, period_s, tables, m) -> tuple[float, float]:
+def _message_args(where: str, kind: Kind, vals: dict[str, float], mm: MessageMap, period_s: float,
+                  tables: NodeTables, m: int) -> tuple[float, float]:
     name = kind.name
     if name == "delay":
         cycles = round(vals["delay_ms"] * 1e-3 / period_s)
@@ -355,7 +364,7 @@ def _message_args(where, kind, vals, mm, period_s, tables, m) -> tuple[float, fl
     return 0.0, 0.0
 
 
-def _plant_args(kind, vals) -> tuple[float, float]:
+def _plant_args(kind: Kind, vals: dict[str, float]) -> tuple[float, float]:
     name = kind.name
     if name == "weak_string":
         # a fraction f of the parallel strings at capacity c and resistance r times a healthy

@@ -16,10 +16,13 @@ from collections.abc import Mapping as MappingABC
 from pathlib import Path
 from typing import Any
 
+from cantools.database.can import Database, Message, Signal
+
 from bevhil.canio.dbc import load_and_check, load_dbc
 from bevhil.canio.dbcpath import resolve_dbc_path
 from bevhil.config.fields import show
 from bevhil.config.load import read_toml
+from bevhil.config.schema import Config
 from bevhil.errors import ConfigError
 from bevhil.node import e2e as e2e_mod
 from bevhil.node import quantities as q
@@ -147,7 +150,7 @@ def _number(ctx: _Ctx, value: Any, where: str) -> float:
     return float(value)
 
 
-def _field(ctx: _Ctx, msg, sig, where: str) -> Field:
+def _field(ctx: _Ctx, msg: Message, sig: Signal, where: str) -> Field:
     if sig.is_float:
         raise ctx.err(where, "an integer signal (IEEE float signals are not supported)", f"<float signal {sig.name}>")
     lo_raw = -(1 << (sig.length - 1)) if sig.is_signed else 0
@@ -178,7 +181,7 @@ def _bit_positions(f: Field) -> list[int]:
     return out
 
 
-def _choice_raw(ctx: _Ctx, sig, value: Any, where: str) -> int:
+def _choice_raw(ctx: _Ctx, sig: Signal, value: Any, where: str) -> int:
     """A raw value given as an integer or as a name of the signal's value table."""
     if isinstance(value, str):
         for raw, name in (sig.choices or {}).items():
@@ -199,7 +202,7 @@ def _check_raw(ctx: _Ctx, f: Field, raw: int, where: str) -> None:
 # ---------------------------------------------------------------- bindings
 
 
-def _binding(ctx: _Ctx, msg, sig, spec: Any, role: str, where: str, name_is_signal: bool) -> Binding:
+def _binding(ctx: _Ctx, msg: Message, sig: Signal, spec: Any, role: str, where: str, name_is_signal: bool) -> Binding:
     """One entry of a message's ``signals`` table."""
     if isinstance(spec, str):
         spec = {"output": spec} if role == "tx" else {"signal": spec}
@@ -296,7 +299,7 @@ def _binding(ctx: _Ctx, msg, sig, spec: Any, role: str, where: str, name_is_sign
     return Binding(f, "quantity", quantity=qty, conv=conv, factor=factor * sign, add=add, enum=enum, sna=sna)
 
 
-def _message(ctx: _Ctx, db, spec: Any, role: str, where: str, buses: dict) -> MessageMap:
+def _message(ctx: _Ctx, db: Database, spec: Any, role: str, where: str, buses: dict) -> MessageMap:
     spec = _table(ctx, spec, where)
     allowed = {"message", "bus", "signals", "counter", "checksum", "brs"}
     allowed |= {"timeout_s"} if role == "command" else set()
@@ -526,7 +529,7 @@ def load_mapping(path: str | os.PathLike[str], dbc: str | os.PathLike[str] | Non
     return mapping_from_dict(data, str(path), path.parent)
 
 
-def mapping_for(cfg) -> Mapping:
+def mapping_for(cfg: Config) -> Mapping:
     """The mapping a configuration uses: ``bus.mapping`` (relative to the config's folder,
     else the working directory), else bevhil's own mapping over ``bus.dbc``."""
 
