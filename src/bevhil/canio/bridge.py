@@ -45,7 +45,8 @@ import socket
 import struct
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
+from typing import TYPE_CHECKING
 
 import can
 
@@ -61,6 +62,10 @@ from bevhil.rt.rawio import (
     CANFD_MTU,
     RawSocket,
 )
+
+if TYPE_CHECKING:  # annotations only: the loop imports this module
+    from bevhil.rt.loop import LoopResult
+    from bevhil.rt.recorder import Recorder
 
 log = logging.getLogger(__name__)
 
@@ -95,9 +100,11 @@ class PythonCanBridge:
     threads, :meth:`stop` sends what the loop left in the pair and joins them.
     """
 
-    def __init__(self, bus: can.BusABC, name: str, result, *, reopen: Callable | None = None,
+    def __init__(self, bus: can.BusABC, name: str, result: LoopResult, *,
+                 reopen: Callable[[], can.BusABC] | None = None,
                  describe_loss: Callable[[], str] = lambda: "",
-                 on_new_bus: Callable | None = None, after_back: str = "", recorder=None):
+                 on_new_bus: Callable[[can.BusABC], object] | None = None, after_back: str = "",
+                 recorder: Recorder | None = None):
         self.name = name
         self.recorder = recorder
         a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
@@ -108,8 +115,9 @@ class PythonCanBridge:
         self._sock = b
         #: the bus's loss, recovery and counters; ``link.bus`` is the bus in use (a new one
         #: after a reopen)
-        self.link = BusLink(bus, reopen, result, name=str(getattr(bus, "channel_info", "") or name),
-                            on_new_bus=on_new_bus, describe_loss=describe_loss)
+        self.link: BusLink[can.BusABC] = BusLink(
+            bus, reopen, result, name=str(getattr(bus, "channel_info", "") or name),
+            on_new_bus=on_new_bus, describe_loss=describe_loss)
         self.link.after_back = after_back
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -134,7 +142,7 @@ class PythonCanBridge:
         self.cpus: tuple[int, ...] = ()
 
     # ---- lifecycle ----
-    def start(self, *, fifo_priority: int = 0, cpus=()) -> PythonCanBridge:
+    def start(self, *, fifo_priority: int = 0, cpus: Iterable[int] = ()) -> PythonCanBridge:
         """Start the receive and send threads; with *fifo_priority* > 0 they run
         SCHED_FIFO at that priority (below the loop's), on *cpus* if given."""
         self.fifo_priority = int(fifo_priority)
@@ -183,8 +191,7 @@ class PythonCanBridge:
     @property
     def bus(self) -> can.BusABC:
         """The python-can bus the threads use now (the link's: a new one after a reopen)."""
-        bus: can.BusABC = self.link.bus  # BusLink holds any bus kind; here a python-can one
-        return bus
+        return self.link.bus
 
     def _scheduling(self) -> None:
         if self.recorder is not None:  # this thread's log lines are run events too

@@ -19,9 +19,10 @@ expected and what came.
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from bevhil.config import Config
 from bevhil.config.fields import show
@@ -33,6 +34,24 @@ from bevhil.fmi import variables as fv
 REQUIRED_OUTPUTS = ("soc", "vehicle_speed_m_s")
 #: At least one of these inputs must be mapped.
 COMMAND_INPUTS = ("torque_request_nm", "speed_request_rad_s")
+
+
+class ScalarVariable(Protocol):
+    """What is read of one of fmpy's ``ScalarVariable`` objects (fmpy has no type stubs)."""
+
+    name: str
+    type: str  # Real, Integer, Boolean, String, Enumeration
+    causality: str
+    valueReference: int
+
+
+class ModelDescription(Protocol):
+    """What is read of fmpy's ``ModelDescription`` here."""
+
+    @property
+    def modelVariables(self) -> Sequence[ScalarVariable]: ...
+
+
 _TYPES = {"Real": "real", "Integer": "integer", "Boolean": "boolean", "String": "string",
           "Enumeration": "integer"}
 
@@ -49,7 +68,7 @@ class FmuMapping:
     parameters: list[tuple[int, str, Any]] = field(default_factory=list)
 
 
-def read_model_description(path: str | os.PathLike):
+def read_model_description(path: str | os.PathLike) -> Any:
     """fmpy's model description of the FMU at ``path``, checked: FMI 2.0, co-simulation."""
     from fmpy import read_model_description as rmd  # noqa: PLC0415 (optional dependency: the fmi extra)
 
@@ -94,11 +113,11 @@ def resolve_near_config(name: str, config_source: str, key: str) -> Path:
                       f"not in {', '.join(str(c.parent) for c in tried)}")
 
 
-def _variables(md) -> dict[str, Any]:
+def _variables(md: ModelDescription) -> dict[str, ScalarVariable]:
     return {v.name: v for v in md.modelVariables}
 
 
-def _check(src: str, key: str, var, want_causality: tuple[str, ...],
+def _check(src: str, key: str, var: ScalarVariable, want_causality: tuple[str, ...],
            slot: fv.Slot) -> tuple[int, str]:
     kind = _TYPES.get(var.type, var.type)
     if var.causality not in want_causality:
@@ -112,7 +131,7 @@ def _check(src: str, key: str, var, want_causality: tuple[str, ...],
     return int(var.valueReference), kind
 
 
-def mapping_from_dict(data: dict, md, src: str) -> FmuMapping:
+def mapping_from_dict(data: dict, md: ModelDescription, src: str) -> FmuMapping:
     """Validate a parsed mapping TOML against the model description ``md``."""
     tables = {"inputs": fv.INPUT, "outputs": fv.OUTPUT, "parameters": None}
     for t in data:
@@ -157,7 +176,7 @@ def mapping_from_dict(data: dict, md, src: str) -> FmuMapping:
     return m
 
 
-def mapping_by_name(md, src: str) -> FmuMapping:
+def mapping_by_name(md: ModelDescription, src: str) -> FmuMapping:
     """Every slot whose name is a variable of the FMU with the right causality."""
     mv = _variables(md)
     data = {"inputs": {s: s for s in fv.INPUT if s in mv and mv[s].causality == "input"},

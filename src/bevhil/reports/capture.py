@@ -33,6 +33,7 @@ from bevhil._jit import njit
 from bevhil.errors import BevhilError, ConfigError, DbcError
 from bevhil.reports.periods import PeriodAnalyzer
 from bevhil.rundir import records as rc
+from bevhil.rundir.frames import FrameChunk
 
 log = logging.getLogger(__name__)
 
@@ -510,7 +511,7 @@ def _mf4_chunks(path: Path, state: _ReadState, chunk: int) -> Iterator[_Frames]:
         ) from exc
 
 
-def _frames_of_chunks(chunks, state: _ReadState) -> Iterator[_Frames]:
+def _frames_of_chunks(chunks: Iterable[FrameChunk], state: _ReadState) -> Iterator[_Frames]:
     """bevhil.rundir FrameChunks -> the analysis's data-frame chunks (error and remote
     frames counted, not analysed; times relative to the first frame)."""
 
@@ -541,7 +542,7 @@ class ChunkAnalysis:
         self.analyzer = PeriodAnalyzer(self.dbc.periods if self.dbc else None, origin=0.0)
         self.state = _ReadState()
 
-    def add(self, chunk) -> None:
+    def add(self, chunk: FrameChunk) -> None:
         for fr in _frames_of_chunks([chunk], self.state):
             self.analyzer.add_chunk(fr.ids, fr.ts, extended=fr.extended, tx=fr.tx)
 
@@ -680,7 +681,8 @@ def analyze_capture(
     }
 
 
-def _token_seen(tok, dbc, seen_numbers, seen_exact) -> bool:
+def _token_seen(tok: int | str, dbc: DbcTiming | None, seen_numbers: set[int],
+                seen_exact: set[tuple[int, bool]]) -> bool:
     text = str(tok).strip()
     if dbc is not None and not isinstance(tok, int) and text in dbc.by_name:
         return dbc.by_name[text] in seen_exact

@@ -9,10 +9,16 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from bevhil.rt.timing import TC
+
+if TYPE_CHECKING:  # annotations only: matplotlib is imported when a figure is drawn
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
+    from matplotlib.gridspec import GridSpec
 
 #: Per-message lateness histograms drawn (messages the DBC names first).
 MAX_MESSAGE_PANELS = 12
@@ -47,7 +53,7 @@ def _cyclic(report: dict) -> list[dict]:
     return sorted(msgs, key=lambda m: (m.get("name") is None, m["id"], m["direction"]))
 
 
-def _keep_off_the_frame(ax, hi: float) -> None:
+def _keep_off_the_frame(ax: Axes, hi: float) -> None:
     """x from a little below 0 to a little past ``hi``: the bars at 0 µs and at the maximum
     stand clear of the axes' frame instead of merging into it; five ticks at most, so the
     labels of wide ranges (µs up to 10^5) do not run into each other."""
@@ -57,15 +63,15 @@ def _keep_off_the_frame(ax, hi: float) -> None:
     ax.xaxis.set_major_locator(MaxNLocator(nbins=5, min_n_ticks=3))
 
 
-def _loop_panels(fig, gs, rows: np.ndarray, loop: dict) -> None:
+def _loop_panels(fig: Figure, gs: GridSpec, rows: np.ndarray, loop: dict) -> None:
     late_us = rows[:, TC["late_s"]] * 1e6
     comp_us = rows[:, TC["compute_s"]] * 1e6
     ax = fig.add_subplot(gs[0, 0])
     if late_us.size:
         hi = max(10.0, float(late_us.max()), float(comp_us.max()))
         bins = np.linspace(0.0, hi * 1.02, 101)
-        ax.hist(late_us, bins=bins, log=True, color="tab:blue", label="wake lateness")
-        ax.hist(comp_us, bins=bins, log=True, color="tab:orange", alpha=0.5, label="compute")
+        ax.hist(late_us, bins=bins.tolist(), log=True, color="tab:blue", label="wake lateness")
+        ax.hist(comp_us, bins=bins.tolist(), log=True, color="tab:orange", alpha=0.5, label="compute")
         ax.legend(fontsize=8)
         _keep_off_the_frame(ax, bins[-1])
     ax.set(xlabel="µs", ylabel="cycles (log)", title="Loop: lateness and compute time")
@@ -93,7 +99,7 @@ def _loop_panels(fig, gs, rows: np.ndarray, loop: dict) -> None:
               frameon=False, borderaxespad=0.2)
 
 
-def _missed_panel(ax, msgs: list[dict], duration_s: float) -> None:
+def _missed_panel(ax: Axes, msgs: list[dict], duration_s: float) -> None:
     """One row per message; a red bar over every run of missed slots."""
     total = sum(m["missed"]["count"] for m in msgs)
     labels = []
@@ -123,7 +129,7 @@ def _missed_panel(ax, msgs: list[dict], duration_s: float) -> None:
                 transform=ax.transAxes, color="0.4")
 
 
-def _faults_panel(ax, faults: list[dict], duration_s: float) -> None:
+def _faults_panel(ax: Axes, faults: list[dict], duration_s: float) -> None:
     """One row per fault, under the missed frames on the same time axis: a bar from its
     start to its end (to the run's end while it was still active), labelled with what it
     changed."""
@@ -142,7 +148,7 @@ def _faults_panel(ax, faults: list[dict], duration_s: float) -> None:
     ax.set_title(f"Injected faults: {len(faults)}", loc="left")
 
 
-def _message_panel(ax, m: dict) -> None:
+def _message_panel(ax: Axes, m: dict) -> None:
     lat = m.get("lateness_us")
     mi = m["missed"]
     T = m["nominal_period_s"]
@@ -159,7 +165,7 @@ def _message_panel(ax, m: dict) -> None:
     hi = max(float(lat["max"]), 1.0)
     nbins = int(min(80, math.ceil(hi) + 1))
     edges = np.linspace(0.0, math.ceil(hi) + 1.0, nbins + 1)
-    ax.hist(us, bins=edges, weights=cnt, log=True, color="tab:green")
+    ax.hist(us, bins=edges.tolist(), weights=cnt, log=True, color="tab:green")
     ax.axvline(lat["p99"], color="k", ls="--", lw=0.8)
     right = lat["p99"] > 0.75 * edges[-1]
     ax.text(lat["p99"], 0.97, f" p99 {lat['p99']:.0f} " if right else f" p99 {lat['p99']:.0f}",

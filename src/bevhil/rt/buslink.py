@@ -18,6 +18,10 @@ import errno
 import logging
 import math
 from collections.abc import Callable
+from typing import TYPE_CHECKING, Generic, Protocol, TypeVar
+
+if TYPE_CHECKING:  # annotations only: the loop imports this module
+    from bevhil.rt.loop import LoopResult
 
 log = logging.getLogger(__name__)
 
@@ -29,6 +33,15 @@ BUS_RETRY_S = 0.5
 BUS_OK_SENDS = 10
 #: errno values of a send that mean the interface is gone (down, deleted, socket closed).
 LOST_ERRNOS = frozenset((errno.ENETDOWN, errno.ENODEV, errno.ENXIO, errno.EBADF))
+
+
+class ClosableBus(Protocol):
+    """A bus of either kind a link holds (python-can's ``BusABC``, ``rawio.RawSocket``)."""
+
+    def shutdown(self) -> None: ...
+
+
+B = TypeVar("B", bound=ClosableBus)
 
 
 def errno_of(exc: BaseException) -> int | None:
@@ -46,15 +59,16 @@ def errno_name(code: int | None) -> str:
     return errno.errorcode.get(code, f"errno {code}")
 
 
-class BusLink:
+class BusLink(Generic[B]):
     """The state of one bus: *bus* (python-can or :class:`bevhil.rt.rawio.RawSocket`),
     *reopen* (a zero-argument callable opening it again, or None: wait for the same bus),
     *result* (the loop's :class:`~bevhil.rt.loop.LoopResult`, whose counters it keeps),
     *on_new_bus* (called with the new bus after a reopen), *describe_loss* (the text after
     "bus lost at t = ... s": what the plant does meanwhile)."""
 
-    def __init__(self, bus, reopen: Callable | None, result, *, name: str | None = None,
-                 on_new_bus: Callable | None = None, describe_loss: Callable[[], str] = lambda: ""):
+    def __init__(self, bus: B, reopen: Callable[[], B] | None, result: LoopResult, *,
+                 name: str | None = None, on_new_bus: Callable[[B], object] | None = None,
+                 describe_loss: Callable[[], str] = lambda: ""):
         self.bus = bus
         self.given = bus
         self.reopen = reopen
