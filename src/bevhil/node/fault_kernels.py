@@ -205,7 +205,8 @@ def active_on(f, kind, m):
     return False
 
 
-def arm_row(row, *, kind, msg, bind, a, b, fault_id, k0, k1, dur) -> None:
+def arm_row(row: np.ndarray, *, kind: float, msg: float, bind: float, a: float, b: float,
+            fault_id: float, k0: float, k1: float, dur: float) -> None:
     """Fill a free fault-table *row* and arm it: ``FT_STATE`` is written last (the cycle
     takes the row from there; see the module's ownership rules)."""
     row[:] = 0.0

@@ -37,6 +37,7 @@ from bevhil.rt.timing import TC
 from bevhil.rundir import Run, RunDirError, fsync_dir, open_run, write_atomic
 from bevhil.rundir import records as rc
 from bevhil.rundir.atomic import tmp_name
+from bevhil.rundir.frames import FrameChunk
 
 SCHEMA_ID = "bevhil.report/2"
 MAX_EVENTS = 1000  # times listed per event kind (the counts are complete)
@@ -189,7 +190,7 @@ class _Latency:
         self.f_echo = _Field(st.get_signal_by_name("CommandCounterEcho"))
         self.st_period = cycles.get("MotorStatus", 10) / 1000.0
 
-    def add(self, fr) -> None:
+    def add(self, fr: FrameChunk) -> None:
         if not self.ok or not len(fr):
             return
 

@@ -26,6 +26,7 @@ import select
 import signal
 import sys
 import time
+from collections.abc import Callable
 
 from bevhil.rundir.records import (  # noqa: F401
     CHANNEL,
@@ -60,7 +61,8 @@ from bevhil.rundir.writer import RunFiles
 READ_BYTES = 1 << 20
 
 
-def serve(fd: int, files, flush_interval_s: float, report=None) -> bool:
+def serve(fd: int, files: RunFiles, flush_interval_s: float,
+          report: Callable[[], object] | None = None) -> bool:
     """Read records from ``fd`` until STOP (True) or end of file (False); flush at least
     every interval, and call ``report()`` after each flush."""
     buf = bytearray()

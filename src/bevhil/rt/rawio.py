@@ -24,6 +24,8 @@ import errno as _errno
 import math
 import socket
 import struct
+from collections.abc import Iterable, Mapping
+from typing import Any
 
 import numpy as np
 from llvmlite import ir
@@ -50,7 +52,7 @@ from bevhil.sim.trace import NCOL, fill_trace_row
 
 __all__ = ["RawSocket", "raw_run", "hand_over", "new_ring_sets", "FRAME_RING", "TIMING_COLS"]
 
-def _extern(name: str, restype, *argtypes):
+def _extern(name: str, restype: types.Type, *argtypes: types.Type) -> Any:
     """An intrinsic that calls the C function *name* of this process (libc) directly.
 
     The call is a plain external symbol in the compiled code, resolved when it is loaded,
@@ -507,7 +509,7 @@ def raw_run(node_args, fds, nfds, hdr_addr, rxbuf, ctl_buf, txbuf, t0, period, s
             return EXIT_EVENT
 
 
-def new_ring_sets(max_rx: int):
+def new_ring_sets(max_rx: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(frames, fdata, fts, timing, trace) ring arrays, two sets each (leading axis)."""
     return (np.zeros((NSETS, FRAME_RING, FRC), dtype=np.int64),
             np.zeros((NSETS, FRAME_RING, 64), dtype=np.uint8), np.zeros((NSETS, FRAME_RING)),
@@ -544,7 +546,8 @@ class RawSocket:
     connected record socket (the AF_UNIX pair of the benchmark and host tests).
     """
 
-    def __init__(self, sock: socket.socket, channel: str, filters=(), fd: bool = False):
+    def __init__(self, sock: socket.socket, channel: str, filters: Iterable[Mapping[str, Any]] = (),
+                 fd: bool = False):
         self.sock = sock
         self.channel = channel
         self.filters = tuple(dict(f) for f in filters)
@@ -566,7 +569,8 @@ class RawSocket:
         return self.sock.fileno()
 
     @classmethod
-    def open_can(cls, channel: str, filters=(), fd: bool = False, rcvbuf: int = 1 << 20) -> RawSocket:
+    def open_can(cls, channel: str, filters: Iterable[Mapping[str, Any]] = (), fd: bool = False,
+                 rcvbuf: int = 1 << 20) -> RawSocket:
         if not hasattr(socket, "AF_CAN"):
             raise BusError("bus socketcan: expected a Python with socket.AF_CAN, but this one has none")
         try:

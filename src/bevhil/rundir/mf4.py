@@ -25,7 +25,7 @@ import os
 from collections.abc import Iterable, Iterator, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Literal, cast
 
 import numpy as np
 from can.io.mf4 import ERR_DTYPE, RTR_DTYPE, STD_DTYPE
@@ -35,6 +35,14 @@ from bevhil.rundir import records as rc
 from bevhil.rundir.atomic import fsync_dir, tmp_name
 from bevhil.rundir.frames import CHUNK, FrameChunk, chunks_from_spool
 from bevhil.sim.trace import TRACE_COLUMNS
+
+if TYPE_CHECKING:  # annotations only: asammdf is the optional mf4 extra, imported on use
+    from asammdf import MDF, Signal
+    from asammdf.blocks import mdf_v4
+
+#: asammdf's compression of the data blocks (0: none, 1: deflate, 2: transposed deflate,
+#: 3: zstd, 4: transposed zstd, 5: lz4)
+Compression = Literal[0, 1, 2, 3, 4, 5]
 
 __all__ = ["unit_of", "write_mf4", "mf4_from_spool", "chunks_from_mf4", "read_mf4_trace",
            "TRACE_GROUP"]
@@ -66,7 +74,7 @@ def _len2dlc(n: np.ndarray) -> np.ndarray:
     return table[np.minimum(n.astype(np.int64), 64)]
 
 
-def _new_mdf(start: float):
+def _new_mdf(start: float) -> MDF:
     from asammdf import MDF, Signal  # noqa: PLC0415 (optional dependency: the mf4 extra)
     from asammdf.blocks.v4_blocks import SourceInformation  # noqa: PLC0415 (optional dependency: the mf4 extra)
     from asammdf.blocks.v4_constants import BUS_TYPE_CAN, SOURCE_BUS  # noqa: PLC0415 (optional dependency: the mf4 extra)
@@ -88,7 +96,7 @@ def _channel_numbers(names: list) -> np.ndarray:
     return out
 
 
-def _extend(mdf, fr: FrameChunk, start: float) -> None:
+def _extend(mdf: MDF, fr: FrameChunk, start: float) -> None:
     std_dt, err_dt, rtr_dt = _dtypes()
     chan = _channel_numbers(fr.channels)[fr.channel.astype(np.int64)]
     rel = fr.ts - start
@@ -124,7 +132,7 @@ def _extend(mdf, fr: FrameChunk, start: float) -> None:
 def write_mf4(out: str | os.PathLike, frames: Iterable[FrameChunk],
               trace: np.ndarray | list | None = None, trace_columns: Iterable[str] = (),
               start: float | None = None, trace_t0: float | None = None,
-              compression: int = 2) -> dict:
+              compression: Compression = 2) -> dict:
     """Write an MF4 at ``out`` (temporary file, fsync, rename): the frames as bus events,
     the trace rows (``rows x columns``, plant time first; or a list of such arrays, read
     once the frames are written) as a channel group. ``start``:
@@ -179,7 +187,7 @@ def write_mf4(out: str | os.PathLike, frames: Iterable[FrameChunk],
 
 def mf4_from_spool(spool: str | os.PathLike, out: str | os.PathLike | None = None, *,
                    trace_columns: Iterable[str] | None = None, start: float | None = None,
-                   compression: int = 2, remove: bool = True) -> dict:
+                   compression: Compression = 2, remove: bool = True) -> dict:
     """Turn the spool of an MF4 run (``can.mf4.part``) into the MF4 (``can.mf4``)."""
 
     spool = Path(spool)
@@ -197,7 +205,7 @@ def mf4_from_spool(spool: str | os.PathLike, out: str | os.PathLike | None = Non
     return res
 
 
-def _spool_clock(spool: Path):
+def _spool_clock(spool: Path) -> tuple[Any, ...] | None:
     with open(spool, "rb") as fh:
         head = fh.read(4096)
     o = 0
@@ -210,11 +218,13 @@ def _spool_clock(spool: Path):
 
 
 # ---- reading ----
-def _groups(mdf) -> dict[str, list[int]]:
+def _groups(mdf: MDF) -> dict[str, list[int]]:
     from asammdf.blocks.v4_constants import FLAG_CG_BUS_EVENT  # noqa: PLC0415 (optional dependency: the mf4 extra)
 
     found: dict[str, list[int]] = {}
-    for i, g in enumerate(mdf.groups):
+    # a CAN log is MDF 4 (MDF 3 has no bus events, nor the flags read here)
+    groups = cast("list[mdf_v4.Group]", mdf.groups)
+    for i, g in enumerate(groups):
         if not g.channel_group.flags & FLAG_CG_BUS_EVENT or not g.channel_group.cycles_nr:
             continue
         names = {c.name for c in g.channels}
@@ -224,7 +234,7 @@ def _groups(mdf) -> dict[str, list[int]]:
     return found
 
 
-def _to_chunk(kind: str, sig, start: float) -> FrameChunk:
+def _to_chunk(kind: str, sig: Signal, start: float) -> FrameChunk:
     s = sig.samples
     n = s.shape[0]
     names = s.dtype.names
