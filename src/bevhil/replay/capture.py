@@ -74,6 +74,7 @@ def config_toml(cfg: Config) -> str:
 def write_start(loop: HilLoop) -> None:
     """The copies, ``initial.npz`` and ``record.json`` of *loop*'s run (see the module)."""
     rec = loop.recorder
+    assert rec is not None  # the loop calls this only when it records
     d = Path(rec.dir) / rr.REPLAY_DIR
     d.mkdir(exist_ok=True)
     cfg = loop.cfg

@@ -58,8 +58,11 @@ import platform
 import sys
 import threading
 import time
+from collections.abc import Callable
+from collections.abc import Mapping as AbcMapping
 from dataclasses import asdict, dataclass, field
 from importlib.metadata import version
+from typing import TYPE_CHECKING, Any, cast
 
 import can
 import cantools
@@ -84,13 +87,16 @@ from bevhil.node.tables import FL_BRS, FL_ERR, FL_EXT, FL_FD, FL_RTR, build_tabl
 from bevhil.plant import indices as ix
 from bevhil.rt import rawio
 from bevhil.rt.buslink import BUS_OK_SENDS, BUS_RETRY_S, BusLink, errno_name, errno_of  # noqa: F401 (re-exported)
-from bevhil.rt.clock import MonotonicClock
+from bevhil.rt.clock import Clock, MonotonicClock
 from bevhil.rt.realtime import RealtimeRequest, RealtimeResult, apply_realtime, restore
 from bevhil.rt.schedule import Scheduler
 from bevhil.rt.sdnotify import LoopStatus, Notifier, WatchdogPinger
 from bevhil.rt.timing import TC
 from bevhil.sim.plant import Plant
 from bevhil.sim.trace import NCOL, fill_trace_row
+
+if TYPE_CHECKING:  # annotations only
+    from bevhil.rt.recorder import Recorder
 
 log = logging.getLogger(__name__)
 
@@ -221,14 +227,18 @@ class HilLoop:
     :class:`~bevhil.rt.clock.MonotonicClock`).
     """
 
-    def __init__(self, cfg: Config, bus: can.BusABC, *, clock=None, codec: object | None = None,
-                 mapping: Mapping | None = None, plant: Plant | None = None, buses=None,
-                 recorder=None, notifier: Notifier | None = None,
+    def __init__(self, cfg: Config, bus: can.BusABC | rawio.RawSocket, *, clock: Clock | None = None,
+                 codec: object | None = None, mapping: Mapping | None = None,
+                 plant: Plant | None = None,
+                 buses: AbcMapping[str, can.BusABC | rawio.RawSocket] | None = None,
+                 recorder: Recorder | None = None, notifier: Notifier | None = None,
                  realtime: RealtimeRequest | None = None, rate_hz: float | None = None,
-                 duration_s: float | None = None, on_cycle=None, meta: dict | None = None,
-                 reopen=None):
+                 duration_s: float | None = None, on_cycle: Callable[[HilLoop], object] | None = None,
+                 meta: dict | None = None,
+                 reopen: Callable[[], can.BusABC | rawio.RawSocket] | None = None):
         self.cfg = cfg
-        self.bus = bus
+        #: the bus in use (a new one after a reopen): python-can's, or a RawSocket
+        self.bus: can.BusABC | rawio.RawSocket = bus
         self._bus_given = bus
         if reopen is None:
             reopen = bus.reopen if isinstance(bus, rawio.RawSocket) else reopener(bus)
@@ -248,8 +258,10 @@ class HilLoop:
         if missing:
             raise ConfigError(f"{self.mapping.source}: buses: expected an open bus for "
                               f"{', '.join(missing)}, but none was given")
-        #: the buses in the mapping's order (index = the frame records' bus column)
-        self.bus_list = [bus] + [extra[n] for n in names[1:]]
+        #: the buses in the mapping's order (index = the frame records' bus column): the
+        #: python-can buses on the inline path, RawSockets on the compiled loop (the raw
+        #: path's, or the bridges' ends of their pairs)
+        self.bus_list: list[Any] = [bus] + [extra[n] for n in names[1:]]
         self._own_plant = plant is None
         self.plant = plant if plant is not None else _default_plant(cfg, self.period)
         #: a plant stepped from Python (an FMU plant, docs/fmi.md): the node's phases run
@@ -292,9 +304,12 @@ class HilLoop:
         #: empty on the raw path and on the inline python-can path
         self.bridges: list[PythonCanBridge] = []
         if self._bridged(lp.python_can_path):
-            for i, b in enumerate(self.bus_list):
+            # _bridged: python-can buses only, so reopen (theirs or the caller's) opens one
+            pycan = cast("list[can.BusABC]", self.bus_list)
+            reopen_main = cast("Callable[[], can.BusABC] | None", reopen)
+            for i, b in enumerate(pycan):
                 self.bridges.append(PythonCanBridge(
-                    b, names[i], self.result, reopen=reopen if i == 0 else reopener(b),
+                    b, names[i], self.result, reopen=reopen_main if i == 0 else reopener(b),
                     describe_loss=self._loss_text, after_back=after_back,
                     on_new_bus=self._bridged_new_bus if i == 0 else None, recorder=recorder))
             self.bus_list = [br.loop_end for br in self.bridges]
@@ -355,7 +370,7 @@ class HilLoop:
         """The link of each bus (loss, recovery, counters): the bridges' behind a bridge."""
         return [br.link for br in self.bridges] if self.bridges else [self.link]
 
-    def _bridged_new_bus(self, new) -> None:
+    def _bridged_new_bus(self, new: can.BusABC) -> None:
         self.bus = new
 
     def _load_scenario(self, name: str) -> None:
@@ -390,10 +405,10 @@ class HilLoop:
         #: CPU time of the shell thread per drained set (s; None: not kept; benchmarks)
         self.shell_cpu: list | None = None
 
-    def _new_bus(self, new) -> None:
+    def _new_bus(self, new: can.BusABC | rawio.RawSocket) -> None:
         self.bus = new
         self.bus_list[0] = new
-        if self.raw:
+        if self.raw and isinstance(new, rawio.RawSocket):  # the raw path reopens RawSockets
             new.attach(self._rxbuf[0], self._ctlbuf[0])
             self._fds[0] = new.fileno()
             self._hdrs[0] = new.hdr_addr
@@ -572,6 +587,7 @@ class HilLoop:
         late = sched.wait()
         rec = self.recorder
         if self._row_open:  # the wait's findings belong to the previous cycle's row
+            assert rec is not None  # a row is open only while recording
             tb = rec.timing
             row = tb.cur
             n = tb.n
@@ -940,7 +956,7 @@ class HilLoop:
             name = errno_name(code)
             self.result.bus_errors[name] = self.result.bus_errors.get(name, 0) + 1
 
-    def _raw_tx_results(self, frames, start: int, nf: int, now: float) -> None:
+    def _raw_tx_results(self, frames: np.ndarray, start: int, nf: int, now: float) -> None:
         """Send results of frames ``[start, nf)``, in order: failures counted, successes end
         a loss."""
         self._ctl[rawio.C_TXERR] = 0

@@ -22,6 +22,7 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any, TypedDict, Unpack
 
 import can
 import numpy as np
@@ -54,11 +55,21 @@ _channel_ids = itertools.count()
 PAIR = "pair"
 
 
+class CommandFields(TypedDict, total=False):
+    """The keyword arguments of :meth:`PlantHarness.send_command` after the torque (also
+    those of :meth:`~PlantHarness.hold_command` and :meth:`~PlantHarness.run_controller`)."""
+
+    speed_rpm: float
+    mode: str
+    enable: bool
+    counter: int | None
+
+
 class HarnessError(BevhilError):
     """The harness's plant did not start, stopped with an error, or a wait timed out."""
 
 
-def _big_send_buffer(sock, size: int) -> None:
+def _big_send_buffer(sock: socket.socket, size: int) -> None:
     """SO_SNDBUFFORCE (root) or SO_SNDBUF up to the system's limit."""
     try:
         sock.setsockopt(socket.SOL_SOCKET, 32, size)  # SO_SNDBUFFORCE
@@ -209,7 +220,7 @@ class PlantHarness:
     def __enter__(self) -> PlantHarness:
         return self.start()
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.stop()
 
     def _open_pair(self):
@@ -317,12 +328,13 @@ class PlantHarness:
                                   is_fd=is_fd, bitrate_switch=bool(is_fd and m is not None and m.brs),
                                   dlc=len(data) if dlc is None else dlc, check=False))
 
-    def hold_command(self, torque_nm: float = 0.0, duration_s: float = 1.0, **kw) -> None:
+    def hold_command(self, torque_nm: float = 0.0, duration_s: float = 1.0,
+                     **kw: Unpack[CommandFields]) -> None:
         """Send the command every 10 ms (absolute deadlines) for ``duration_s``."""
         self.run_controller(lambda h: torque_nm, duration_s, **kw)
 
     def run_controller(self, controller: Callable[[PlantHarness], float], duration_s: float,
-                       period_s: float = 0.010, **kw) -> None:
+                       period_s: float = 0.010, **kw: Unpack[CommandFields]) -> None:
         """Call ``controller(harness) -> torque N*m`` every ``period_s`` and send it."""
         due = time.perf_counter()
         end = due + duration_s
@@ -358,7 +370,7 @@ class PlantHarness:
                              f"but got {kind!r}")
 
     def fault(self, kind: str, *, duration_s: float | None = None, at_s: float | None = None,
-              wait_s: float = 5.0, **params) -> FaultHandle:
+              wait_s: float = 5.0, **params: Any) -> FaultHandle:
         """Apply a fault inside the plant's cycle (docs/faults.md): *kind* and its keys,
         e.g. ``fault("stuck", message="BatteryStatus", signal="SOC", value=50.0)``.
         Starts at the next cycle (or at *at_s*, s since the loop began), lasts *duration_s*
