@@ -46,6 +46,7 @@ from bevhil.rt.clock import ManualClock
 from bevhil.rt.loop import HilLoop
 from bevhil.rt.realtime import RealtimeRequest
 from bevhil.sim.plant import Plant
+from bevhil.testing.membus import MemoryBus
 
 REPO = Path(__file__).resolve().parents[2]
 DB = cantools.database.load_file(str(REPO / "dbc" / "bevhil.dbc"), strict=True)
@@ -90,22 +91,6 @@ class JitterClock(ManualClock):
         m = self.late[k] if k < len(self.late) else 0
         self.t = max(self.t, t + m * self.period / JITTER_STEPS)
         return self.t
-
-
-class Bus(can.BusABC):
-    def __init__(self):
-        self.rx = collections.deque()
-        self.channel_info = "trials"
-        self._periodic_tasks, self._filters, self._is_shutdown = [], None, False
-
-    def _recv_internal(self, timeout):
-        return (self.rx.popleft() if self.rx else None), True
-
-    def send(self, msg, timeout=None):
-        pass
-
-    def shutdown(self):
-        self._is_shutdown = True
 
 
 def frame(data: bytes) -> can.Message:
@@ -236,7 +221,7 @@ def run_trial(rng: np.random.Generator, tr: dict) -> dict:
         for data in plan.get(k, ()):
             lp.bus.rx.append(frame(data))
 
-    bus = Bus()
+    bus = MemoryBus(keep_sent=False, channel_info="trials")
     for data in plan.pop(-1, ()):
         bus.rx.append(frame(data))
     clock = JitterClock(T0, 1.0 / rate, late)

@@ -1,10 +1,9 @@
 """Fixtures of the real-time loop tests: codec (cantools on bevhil's DBC, independent of the
-node's tables), a fake bus, a scripted ECU encoder, and a loop factory under a manual
-clock."""
+node's tables), a fake bus (bevhil's MemoryBus keeping each frame's cycle), a scripted ECU
+encoder, and a loop factory under a manual clock."""
 
 from __future__ import annotations
 
-import collections
 from pathlib import Path
 
 import can
@@ -16,6 +15,7 @@ from bevhil.config import Config
 from bevhil.config.load import with_overrides
 from bevhil.rt.clock import ManualClock
 from bevhil.rt.loop import HilLoop
+from bevhil.testing.membus import MemoryBus
 
 DBC_PATH = Path(__file__).resolve().parents[2] / "dbc" / "bevhil.dbc"
 
@@ -76,33 +76,19 @@ def codec() -> Dbc:
     return Dbc(DBC_PATH)
 
 
-class FakeBus(can.BusABC):
-    """An in-memory bus: ``inject`` queues received frames; ``sent`` lists
-    ``(cycle index, Message)`` of everything the loop sent (``loop`` set by the factory)."""
+class FakeBus(MemoryBus):
+    """bevhil's in-memory bus (:class:`bevhil.testing.MemoryBus`: ``inject`` queues received
+    frames) whose ``sent`` lists ``(cycle index, Message)`` of everything the loop sent
+    (``loop`` set by the factory)."""
 
     def __init__(self):
-        self.rx = collections.deque()
+        super().__init__(channel_info="fake")
         self.sent: list[tuple[int, can.Message]] = []
         self.loop = None
-        self.channel_info = "fake"
-        self._periodic_tasks = []
-        self._filters = None
-        self._is_shutdown = False
-
-    def inject(self, arbitration_id: int, data: bytes, dlc: int | None = None, **kw):
-        self.rx.append(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False,
-                                   dlc=len(data) if dlc is None else dlc, check=False, **kw))
-
-    def _recv_internal(self, timeout):
-        if self.rx:
-            return self.rx.popleft(), True
-        return None, True
 
     def send(self, msg, timeout=None):
+        self.sent_count += 1
         self.sent.append((self.loop.sched.k if self.loop else -1, msg))
-
-    def shutdown(self):
-        self._is_shutdown = True
 
     def ids_at(self, frame_id: int) -> list[int]:
         return [k for k, m in self.sent if m.arbitration_id == frame_id]

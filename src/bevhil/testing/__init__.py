@@ -16,8 +16,12 @@ Fixtures (available in any project that installs bevhil):
 
 ``bevhil_harness_factory``
     a function that builds further (unstarted) harnesses; all are stopped after the test.
+
+:class:`MemoryBus` is an in-memory python-can bus: a ``HilLoop`` on it under a
+``ManualClock`` runs without an interface and deterministically.
 """
 
 from bevhil.testing.harness import HarnessError, PlantHarness
+from bevhil.testing.membus import MemoryBus
 
-__all__ = ["HarnessError", "PlantHarness"]
+__all__ = ["HarnessError", "PlantHarness", "MemoryBus"]
