@@ -28,8 +28,8 @@ from pathlib import Path
 
 import can
 import numpy as np
+from ecu_side import motor_commands
 
-from bevhil.canio.codec import Codec
 from bevhil.config import load_config
 from bevhil.fmi.export import build_fmu
 from bevhil.fmi.plant import FmuPlant, prepare_python_slave
@@ -114,12 +114,10 @@ def step_costs(fmu: Path, tmp: Path) -> list[tuple[str, np.ndarray]]:
 
 
 class Ecu(threading.Thread):
-    def __init__(self, channel: str, codec: Codec):
+    def __init__(self, channel: str):
         super().__init__(name="ecu", daemon=True)
         self.bus = can.Bus(interface="virtual", channel=channel)
-        enc = codec.encoder("MotorCommand")
-        self.cmd_id = enc.frame_id
-        self.cmds = [enc.encode([40.0, 0.0, 1, 1, c]) for c in range(16)]
+        self.cmd_id, self.cmds = motor_commands(40.0, REPO / "dbc" / "bevhil.dbc")
         self.stop = threading.Event()
         self.sent = 0
 
@@ -137,14 +135,13 @@ class Ecu(threading.Thread):
 
 def loop_cpu(plant, seconds: float) -> dict:
     cfg = load_config(PAPER)
-    codec = Codec.from_file(REPO / "dbc" / "bevhil.dbc")
     channel = f"bench-fmi-{uuid.uuid4().hex}"
     bus = can.Bus(interface="virtual", channel=channel)
-    loop = HilLoop(cfg, bus, codec=codec, plant=plant, duration_s=seconds,
+    loop = HilLoop(cfg, bus, plant=plant, duration_s=seconds,
                    realtime=RealtimeRequest(freeze_gc=True))
     loop.cycle_cpu = []
     loop.prepare()
-    ecu = Ecu(channel, codec)
+    ecu = Ecu(channel)
     ecu.start()
     try:
         res = loop.run()

@@ -49,9 +49,8 @@ from pathlib import Path
 
 import can
 import numpy as np
+from ecu_side import motor_commands, signal_reader
 
-from bevhil.canio.codec import Codec
-from bevhil.canio.dbcpath import resolve_dbc_path
 from bevhil.config import Config
 from bevhil.config.load import with_overrides
 from bevhil.rt.loop import HilLoop
@@ -126,12 +125,14 @@ def open_bench_bus(kind: str, channel: str) -> can.BusABC:
 
 
 class Ecu(threading.Thread):
-    def __init__(self, channel, codec, torque=20.0, prio=0, kind="virtual"):
+    """MotorCommand every 10 ms (frames of bench/ecu_side.py: the same for every tree under
+    test); the time from a command to its AliveCounter in MotorStatus' CommandCounterEcho."""
+
+    def __init__(self, channel, torque=20.0, prio=0, kind="virtual"):
         super().__init__(name="ecu", daemon=True)
         self.prio = prio
         self.bus = open_bench_bus(kind, channel)
-        self.enc = codec.encoder("MotorCommand")
-        self.codec = codec
+        self.cmd_id, self.cmds = motor_commands(torque)
         self.torque = torque
         self.stop = threading.Event()
         self.sent_at = {}  # counter -> time of the latest send
@@ -142,11 +143,9 @@ class Ecu(threading.Thread):
         _gil_sharer_priority(self.prio)
         counter = 0
         due = time.monotonic()
-        status_id = self.codec.encoder("MotorStatus").frame_id
-        dec = self.codec.decoder("MotorStatus", ("CommandCounterEcho",))
+        status_id, echo_of = signal_reader("MotorStatus", "CommandCounterEcho")
         while not self.stop.is_set():
-            data = self.enc.encode([self.torque, 0.0, 1, 1, counter])
-            self.bus.send(can.Message(arbitration_id=self.enc.frame_id, data=data,
+            self.bus.send(can.Message(arbitration_id=self.cmd_id, data=self.cmds[counter],
                                       is_extended_id=False))
             self.sent_at[counter] = time.monotonic()
             counter = (counter + 1) % 16
@@ -155,7 +154,7 @@ class Ecu(threading.Thread):
                 msg = self.bus.recv(left)
                 if msg is None or msg.arbitration_id != status_id:
                     continue
-                echo = dec.decode(msg.data)[0]
+                echo = echo_of(msg.data)
                 if echo != self.last_echo and echo in self.sent_at:
                     self.latencies.append(time.monotonic() - self.sent_at.pop(echo))
                 self.last_echo = echo
@@ -209,8 +208,7 @@ class Peer:
 
 def run_peer(role, seconds, prio, flood_rate, out) -> None:
     """``--role ecu|flood``: run until SIGINT (or ``seconds``), write results to ``out``."""
-    codec = Codec.from_file(resolve_dbc_path(Config().bus.dbc))
-    th = (Ecu("", codec, prio=0, kind="udp") if role == "ecu"
+    th = (Ecu("", prio=0, kind="udp") if role == "ecu"
           else Flood("", flood_rate, prio=0, kind="udp"))
     if role == "ecu" and prio > 10:  # an external ECU keeps its period: real-time too
         set_thread_fifo(threading.get_native_id(), prio - 10, "bench ECU process")
@@ -231,7 +229,7 @@ def steal_s() -> float:
     return int(f[8]) / os.sysconf("SC_CLK_TCK") if len(f) > 8 else math.nan
 
 
-def run_loop(seconds, rate, prio, cpu, flood_rate, workdir, codec, kind="virtual"):
+def run_loop(seconds, rate, prio, cpu, flood_rate, workdir, kind="virtual"):
     channel = f"bench-{uuid.uuid4().hex}"
     cfg = with_overrides(Config(), loop={"rate_hz": rate, "command_timeout_s": 1.0})
     bus = open_bench_bus(kind, channel)
@@ -242,10 +240,10 @@ def run_loop(seconds, rate, prio, cpu, flood_rate, workdir, codec, kind="virtual
                  if flood_rate else None)
         time.sleep(2.0)  # both have imported and joined the group
     else:
-        ecu = Ecu(channel, codec, prio=prio)
+        ecu = Ecu(channel, prio=prio)
         flood = Flood(channel, flood_rate, prio=prio) if flood_rate else None
     rec = Recorder(run_dir, can_log="can.blf", period_s=1.0 / rate)
-    loop = HilLoop(cfg, bus, codec=codec, recorder=rec, duration_s=seconds,
+    loop = HilLoop(cfg, bus, recorder=rec, duration_s=seconds,
                    realtime=RealtimeRequest(fifo_priority=prio,
                                             cpus=(cpu,) if cpu is not None else (),
                                             freeze_gc=True))
@@ -324,7 +322,6 @@ def main() -> None:
         argv = list(sys.argv[1:])
         raise SystemExit(in_private_netns([*argv, "--bus", "udp", "--inner"]))
     period_us = int(round(1e6 / args.rate))
-    codec = Codec.from_file(resolve_dbc_path(Config().bus.dbc))
     print(f"machine: {os.uname().release}, {os.cpu_count()} CPUs, load "
           f"{os.getloadavg()[0]:.2f}; {args.seconds:g} s per run at {args.rate:g} Hz, "
           f"SCHED_FIFO {args.fifo or 'off'}, CPU {args.cpu if args.cpu is not None else 'any'}"
@@ -335,9 +332,8 @@ def main() -> None:
     ct = cyclictest(args.seconds, period_us, args.fifo, args.cpu)
     ct["steal_s"] = steal_s() - st0
     with tempfile.TemporaryDirectory(prefix="bench-loop-") as tmp:
-        quiet = run_loop(args.seconds, args.rate, args.fifo, args.cpu, 0, tmp, codec, kind)
-        flood = run_loop(args.seconds, args.rate, args.fifo, args.cpu, args.flood, tmp, codec,
-                         kind)
+        quiet = run_loop(args.seconds, args.rate, args.fifo, args.cpu, 0, tmp, kind)
+        flood = run_loop(args.seconds, args.rate, args.fifo, args.cpu, args.flood, tmp, kind)
     print(f"scheduling obtained: {quiet['rt']['scheduler']} prio {quiet['rt']['fifo_priority']}"
           f"; errors: {quiet['rt']['errors'] or 'none'}")
     print()

@@ -88,9 +88,9 @@ ROOT = HERE.parent
 sys.path.insert(0, str(HERE))
 
 from bench_loop import Flood, _gil_sharer_priority, cyclictest, pct, steal_s
+from ecu_side import motor_commands
 from node_two_bus import write_two_bus_mapping
 
-from bevhil.canio.codec import Codec
 from bevhil.canio.dbcpath import resolve_dbc_path
 from bevhil.config import Config
 from bevhil.config.load import with_overrides
@@ -110,10 +110,10 @@ def bevhil_dbc() -> Path:
     return resolve_dbc_path(Config().bus.dbc)
 
 
-def command_frames(codec: Codec) -> tuple[int, list[bytes]]:
-    """MotorCommand (20 N*m, torque mode, enabled) for AliveCounter 0..15, checksummed."""
-    enc = codec.encoder("MotorCommand")
-    return enc.frame_id, [enc.encode([TORQUE_NM, 0.0, 1, 1, c]) for c in range(16)]
+def command_frames(dbc) -> tuple[int, list[bytes]]:
+    """MotorCommand (20 N*m, torque mode, enabled) for AliveCounter 0..15, checksummed
+    (bench/ecu_side.py: cantools and crccheck, the same for every tree under test)."""
+    return motor_commands(TORQUE_NM, dbc)
 
 
 # ---------------------------------------------------------------- the raw path's peer
@@ -133,8 +133,7 @@ def run_raw_peer(spec: dict) -> None:
     for s in socks:
         s.setblocking(False)
         s.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
-    codec = Codec.from_file(spec["dbc"])
-    cmd_id, cmds = command_frames(codec)
+    cmd_id, cmds = command_frames(spec["dbc"])
     cmd_recs = [rawio.pack_frame(cmd_id, d) for d in cmds]
     flood_recs = [rawio.pack_frame(FLOOD_BASE + i, bytes(8)) for i in range(256)]
     if spec["prio"] > 0:
@@ -224,11 +223,11 @@ class PyEcu(threading.Thread):
     timestamp of every frame received (the virtual bus stamps a frame with time.time() when
     it is sent: the plant's send instants, as the AF_UNIX stamps on the raw path)."""
 
-    def __init__(self, channel: str, codec: Codec, prio: int):
+    def __init__(self, channel: str, prio: int):
         super().__init__(name="ecu", daemon=True)
         self.prio = prio
         self.bus = can.Bus(interface="virtual", channel=channel)
-        self.cmd_id, self.cmds = command_frames(codec)
+        self.cmd_id, self.cmds = command_frames(bevhil_dbc())
         self.stop = threading.Event()
         self.rx: dict[str, list[float]] = {}
         self.sent = 0
@@ -390,14 +389,13 @@ def run_pycan(tag, rate, seconds, prio, cpu, flood, workdir: Path, spin_s=None,
     if path is not None:
         loop_cfg["python_can_path"] = path
     cfg = with_overrides(Config(), loop=loop_cfg)
-    codec = Codec.from_file(bevhil_dbc())
     channel = f"bench-node-{uuid.uuid4().hex}"
     bus = can.Bus(interface="virtual", channel=channel)
     run_dir = workdir / tag.replace(" ", "-")
-    ecu = PyEcu(channel, codec, prio)
+    ecu = PyEcu(channel, prio)
     fl = Flood(channel, flood, prio=prio) if flood else None
     rec = Recorder(run_dir, can_log="can.blf", period_s=1.0 / rate)
-    loop = HilLoop(cfg, bus, codec=codec, recorder=rec, duration_s=seconds,
+    loop = HilLoop(cfg, bus, recorder=rec, duration_s=seconds,
                    realtime=_realtime(prio, cpu))
     if warm:
         loop.sched.warm = loop.node.warm_caches  # a dry plant step in the spin window

@@ -6,7 +6,8 @@ same loop runs the same cycles and the loop thread's CPU time (``CLOCK_THREAD_CP
 is measured, which neither the machine's load nor the scheduler changes much:
 
 ``python-can`` path: ``HilLoop`` on an in-memory bus under a manual clock (deterministic:
-    every cycle does the same work; a MotorCommand every 10 ms, so the plant is Running and
+    every cycle does the same work; a MotorCommand every 10 ms, its 16 frames built once by
+    bench/ecu_side.py, so the plant is Running and
     all five status messages are sent and logged). Per cycle: ``loop.cycle_cpu`` (wake to
     the end of the cycle's work, the recorder's frame packing, trace row and tick
     included), p50/p99/p99.9 and mean; and the mean over the whole ``run()`` (everything
@@ -29,7 +30,6 @@ path by its run mean, the raw path by its shell time). Numbers go into docs/hil-
 from __future__ import annotations
 
 import argparse
-import collections
 import json
 import os
 import platform
@@ -42,8 +42,8 @@ from pathlib import Path
 
 import can
 import numpy as np
+from ecu_side import MemoryBus, motor_commands
 
-from bevhil.canio.codec import Codec
 from bevhil.canio.dbcpath import resolve_dbc_path
 from bevhil.config import Config
 from bevhil.rt.clock import ManualClock
@@ -56,49 +56,26 @@ SETUPS = (("none", None), ("blf", ("can.blf",)), ("mf4", ("can.mf4",)),
 DBC = resolve_dbc_path(Config().bus.dbc, "<defaults>")
 
 
-class MemBus(can.BusABC):
-    """In-memory bus: ``inject`` queues received frames, sends are counted."""
-
-    def __init__(self):
-        self.rx = collections.deque()
-        self.sent = 0
-        self.channel_info = "bench"
-        self._periodic_tasks = []
-        self._filters = None
-        self._is_shutdown = False
-
-    def _recv_internal(self, timeout):
-        return (self.rx.popleft() if self.rx else None), True
-
-    def send(self, msg, timeout=None):
-        self.sent += 1
-
-    def shutdown(self):
-        self._is_shutdown = True
-
-
 def _stats(us: np.ndarray) -> dict:
     return {"mean": float(us.mean()), "p50": float(np.percentile(us, 50)),
             "p99": float(np.percentile(us, 99)), "p99_9": float(np.percentile(us, 99.9))}
 
 
 def run_pycan(logs, cycles: int, workdir: Path, tag: str) -> dict:
-    codec = Codec.from_file(DBC)
-    enc = codec.encoder("MotorCommand")
-    bus = MemBus()
+    cmd_id, cmds = motor_commands(20.0, DBC)
+    bus = MemoryBus(keep_sent=False, channel_info="bench")
     counter = [0]
 
     def hook(loop):
         if loop.sched.k % 10 == 5:
             counter[0] = (counter[0] + 1) % 16
-            bus.rx.append(can.Message(timestamp=time.time(), arbitration_id=enc.frame_id,
-                                      is_extended_id=False,
-                                      data=enc.encode([20.0, 0.0, 1, 1, counter[0]])))
+            bus.put(can.Message(timestamp=time.time(), arbitration_id=cmd_id,
+                                is_extended_id=False, data=cmds[counter[0]]))
 
     rec = None
     if logs:
         rec = Recorder(workdir / tag, can_log=logs, period_s=1e-3)
-    loop = HilLoop(Config(), bus, clock=ManualClock(100.0), codec=codec, recorder=rec,
+    loop = HilLoop(Config(), bus, clock=ManualClock(100.0), recorder=rec,
                    duration_s=cycles / 1000.0, on_cycle=hook,
                    realtime=RealtimeRequest(freeze_gc=True, switch_interval_s=None))
     loop.prepare()  # starts the writer
@@ -125,19 +102,18 @@ def run_pycan(logs, cycles: int, workdir: Path, tag: str) -> dict:
 # ---- the raw path (a peer process on a socket pair) ----
 PEER = r"""
 import socket, struct, sys, time
-from bevhil.canio.codec import Codec
-fd, dbc, seconds = int(sys.argv[1]), sys.argv[2], float(sys.argv[3])
+fd, frame_id, seconds = int(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3])
+frames = [bytes.fromhex(h) for h in sys.argv[4].split(",")]
 s = socket.socket(fileno=fd)
 s.setblocking(False)
-enc = Codec.from_file(dbc).encoder("MotorCommand")
 print("ready", flush=True)
 t = time.monotonic()
 end = t + seconds
 k = 0
 while time.monotonic() < end:
-    data = enc.encode([20.0, 0.0, 1, 1, k % 16])
+    data = frames[k % 16]
     try:
-        s.send(struct.pack("=IB3x8s", enc.frame_id, 8, data))
+        s.send(struct.pack("=IB3x8s", frame_id, 8, data))
     except (BlockingIOError, BrokenPipeError, ConnectionResetError):
         pass
     k += 1
@@ -187,8 +163,10 @@ def run_raw(logs, seconds: float, workdir: Path, tag: str) -> dict:
     loop.prepare()
     box: dict = {}
     _watch_stop(rec, box)
-    peer = subprocess.Popen([sys.executable, "-c", PEER, str(b.fileno()), str(DBC),
-                             str(seconds + 2)], pass_fds=(b.fileno(),),
+    cmd_id, cmds = motor_commands(20.0, DBC)
+    peer = subprocess.Popen([sys.executable, "-c", PEER, str(b.fileno()), str(cmd_id),
+                             str(seconds + 2), ",".join(d.hex() for d in cmds)],
+                            pass_fds=(b.fileno(),),
                             stdout=subprocess.PIPE, text=True)
     b.close()
     peer.stdout.readline()

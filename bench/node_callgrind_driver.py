@@ -1,12 +1,14 @@
 """The workload bench/bench_node.py runs under valgrind's callgrind: N loop cycles.
 
-A ``HilLoop`` on an in-memory bus (python-can ``BusABC``: received frames from a deque,
-sent frames counted) under a manual clock (``bevhil.rt.clock.ManualClock``: waiting jumps
-the clock to the deadline, so no cycle sleeps or spins), no recorder, GC untouched, the
-default configuration at 1 kHz. A valid MotorCommand (20 N*m, torque mode, enabled, the
-AliveCounter advancing) is queued every 10 cycles from ``on_cycle``. The same script runs
-against any bevhil with that API (``PYTHONPATH`` picks the code: this tree, or the code
-before the plant node). With ``--cycles 0`` it stops after ``HilLoop.prepare()``: the
+A ``HilLoop`` on an in-memory bus (``bevhil.testing.membus.MemoryBus`` of this checkout,
+loaded by its path: received frames from a deque, sent frames counted) under a manual
+clock (``bevhil.rt.clock.ManualClock``: waiting jumps the clock to the deadline, so no
+cycle sleeps or spins), no recorder, GC untouched, the default configuration at 1 kHz. A
+valid MotorCommand (20 N*m, torque mode, enabled, the AliveCounter advancing; built by
+bench/ecu_side.py with cantools and crccheck, not by the code under test) is queued every
+10 cycles from ``on_cycle``. The same script runs against any bevhil with that API
+(``PYTHONPATH`` picks the code: this tree, or the code before the plant node). With
+``--cycles 0`` it stops after ``HilLoop.prepare()``: the
 start-up that bench_node.py subtracts. Prints one JSON line.
 
 ``--raw`` (code with the raw fast path only): the same on ``bevhil.rt.rawio`` over an
@@ -28,46 +30,22 @@ bench/node_callgrind_driver.py --cycles 2000 --dbc dbc/bevhil.dbc``.
 from __future__ import annotations
 
 import argparse
-import collections
 import json
-import queue
 
 import can
+from ecu_side import MemoryBus, motor_commands
 
 import bevhil
-from bevhil.canio.codec import Codec
 from bevhil.config import Config
 from bevhil.rt.clock import ManualClock
 from bevhil.rt.loop import HilLoop
 from bevhil.rt.realtime import RealtimeRequest
 
 
-class MemBus(can.BusABC):
-    def __init__(self):
-        self.rx = collections.deque()
-        self.sent = 0
-        self.channel_info = "mem"
-        self._periodic_tasks = []
-        self._filters = None
-        self._is_shutdown = False
-
-    def _recv_internal(self, timeout):
-        if self.rx:
-            return self.rx.popleft(), True
-        return None, True
-
-    def send(self, msg, timeout=None):
-        self.sent += 1
-
-    def shutdown(self):
-        self._is_shutdown = True
-
-
 def _command_messages(dbc: str) -> list[can.Message]:
     """The 16 MotorCommands (20 N*m, torque mode, enabled), one per AliveCounter value."""
-    enc = Codec.from_file(dbc).encoder("MotorCommand")
-    return [can.Message(arbitration_id=enc.frame_id, is_extended_id=False,
-                        data=enc.encode([20.0, 0.0, 1, 1, c])) for c in range(16)]
+    frame_id, frames = motor_commands(20.0, dbc)
+    return [can.Message(arbitration_id=frame_id, is_extended_id=False, data=d) for d in frames]
 
 
 def _catch_up_config() -> Config:
@@ -90,27 +68,25 @@ def main() -> None:
         return main_raw(args)
     if args.bridge:
         return main_bridge(args)
-    codec = Codec.from_file(args.dbc)
     cmds = _command_messages(args.dbc)
-    bus = MemBus()
+    bus = MemoryBus(keep_sent=False, channel_info="mem")
     queued = [0]
 
     def on_cycle(loop):
         k = loop.sched.k
         if k % 10 == 0:
-            bus.rx.append(cmds[(k // 10) % 16])
+            bus.put(cmds[(k // 10) % 16])
             queued[0] += 1
 
     rate = 1000.0
-    loop = HilLoop(Config(), bus, clock=ManualClock(100.0), codec=codec,
-                   duration_s=max(args.cycles, 1) / rate, on_cycle=on_cycle,
+    loop = HilLoop(Config(), bus, clock=ManualClock(100.0), duration_s=max(args.cycles, 1) / rate, on_cycle=on_cycle,
                    realtime=RealtimeRequest(freeze_gc=False, switch_interval_s=None))
     loop.prepare()
     out = {"bevhil": bevhil.__file__, "cycles": 0}
     if args.cycles > 0:
         res = loop.run()
         out.update(cycles=res.cycles, ok=res.command_reasons.get("OK", 0), queued=queued[0],
-                   sent=bus.sent, state=res.final_state)
+                   sent=bus.sent_count, state=res.final_state)
     bus.shutdown()
     print(json.dumps(out))
 
@@ -150,29 +126,13 @@ def main_raw(args) -> None:
     print(json.dumps(out))
 
 
-class QueueBus(MemBus):
-    """:class:`MemBus` with python-can's receive semantics: blocks up to *timeout* when
-    empty (the bridge's receive thread waits in it)."""
-
-    def __init__(self):
-        super().__init__()
-        self.rx = queue.SimpleQueue()
-        self.channel_info = "queue"
-
-    def _recv_internal(self, timeout):
-        try:
-            return self.rx.get(timeout=timeout), True
-        except queue.Empty:
-            return None, True
-
-
 def main_bridge(args) -> None:
     cmds = _command_messages(args.dbc)
-    bus = QueueBus()
+    bus = MemoryBus(blocking=True, keep_sent=False, channel_info="queue")
     queued = [0]
 
     def on_cycle(loop):  # between chunks
-        bus.rx.put(cmds[queued[0] % 16])
+        bus.put(cmds[queued[0] % 16])
         queued[0] += 1
 
     loop = HilLoop(_catch_up_config(), bus, duration_s=max(args.cycles, 1) / 1000.0, on_cycle=on_cycle,
@@ -182,7 +142,7 @@ def main_bridge(args) -> None:
     if args.cycles > 0:
         res = loop.run()
         out.update(cycles=res.cycles, ok=res.command_reasons.get("OK", 0), queued=queued[0],
-                   sent=bus.sent, state=res.final_state, overruns=res.overruns,
+                   sent=bus.sent_count, state=res.final_state, overruns=res.overruns,
                    skipped=res.skipped)
     bus.shutdown()
     print(json.dumps(out))

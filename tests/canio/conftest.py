@@ -1,4 +1,4 @@
-"""Fixtures of the canio tests: the project DBC, its database and codec."""
+"""Fixtures of the canio tests: the project DBC and its database."""
 
 from __future__ import annotations
 
@@ -6,7 +6,6 @@ from pathlib import Path
 
 import pytest
 
-from bevhil.canio.codec import Codec
 from bevhil.canio.dbc import load_and_check
 
 DBC_PATH = Path(__file__).resolve().parents[2] / "dbc" / "bevhil.dbc"
@@ -25,8 +24,3 @@ def dbc_text() -> str:
 @pytest.fixture(scope="session")
 def db():
     return load_and_check(DBC_PATH)[0]
-
-
-@pytest.fixture(scope="session")
-def codec(db) -> Codec:
-    return Codec(db)

@@ -10,7 +10,6 @@ from pathlib import Path
 import cantools
 import pytest
 
-from bevhil.canio.codec import Codec
 from bevhil.canio.dbc import SIGNAL_MAP, check_signal_map, cycle_times_ms, load_and_check, load_dbc
 from bevhil.errors import DbcError
 
@@ -156,11 +155,3 @@ def test_missing_file(tmp_path):
         load_dbc(path)
     assert str(info.value) == (f"{path}: expected a readable DBC file, but got "
                                "FileNotFoundError: No such file or directory")
-
-
-def test_codec_rejects_big_endian(tmp_path, dbc_text):
-    path = _variant(tmp_path, dbc_text, ("SOC : 32|16@1+", "SOC : 39|16@0+"))
-    with pytest.raises(DbcError) as info:
-        Codec(load_dbc(path))
-    assert str(info.value) == ('signal "SOC" in message "BatteryStatus": '
-                               "expected little_endian byte order, but got big_endian")

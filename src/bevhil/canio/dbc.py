@@ -1,7 +1,7 @@
 """Load the DBC once at start-up and check it against the plant's signal map.
 
 The loop never touches cantools objects: :func:`load_and_check` validates the file, and
-:class:`bevhil.canio.codec.Codec` turns it into flat encode/decode tables.
+the plant node's mapping (:mod:`bevhil.node.mapping`) turns it into flat tables.
 
 Every error is a :class:`~bevhil.errors.DbcError` with a one-line message of the form
 ``<file>: <thing>: expected X, but got Y`` (or ``..., but it is missing``).
@@ -68,8 +68,8 @@ class MessageSpec:
 
     ``direction`` is seen from the plant: ``"rx"`` received (ECU/tester sends it),
     ``"tx"`` sent by the plant. ``cyclic`` messages need a ``GenMsgCycleTime`` > 0;
-    ``dlc`` (if given) is the exact frame length required. ``signals`` keeps the order in
-    which :class:`~bevhil.canio.codec.Codec` encoders take their values.
+    ``dlc`` (if given) is the exact frame length required. ``signals`` lists the signals
+    checked, in the DBC's terms.
     """
 
     direction: Direction

@@ -97,7 +97,7 @@ RC = 6
 #: R_REASON of a received frame a fault hid (RX_IGNORE); -1: not a mapped message
 IGNORED = -2
 
-# ---- reasons (stable values; bevhil.canio.codec.Reason has the first eight) ----
+# ---- reasons (stable values: the names are those of meta.json and the reports) ----
 OK, WRONG_LENGTH, BAD_CHECKSUM, COUNTER_REPEAT, COUNTER_JUMP, OUT_OF_RANGE = range(6)
 NON_FINITE, WRONG_ID, WRONG_FORMAT, RESERVED_BITS = range(6, 10)
 NREASON = 10
