@@ -16,9 +16,12 @@ from __future__ import annotations
 
 import hashlib
 import os
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numba
+from numba.extending import intrinsic as _numba_intrinsic
 
 JIT_OPTIONS = dict(cache=True, fastmath=False, nogil=True, error_model="numpy")
 
@@ -45,8 +48,14 @@ CACHE_DIR = cache_dir()
 numba.config.CACHE_DIR = str(CACHE_DIR)  # type: ignore[attr-defined]  # numba.config fills itself at import
 
 
-def njit(*args, **kwargs):
+def njit(*args: Any, **kwargs: Any) -> Any:
     """``numba.njit`` with bevhil's fixed options (signature optional)."""
-    opts = dict(JIT_OPTIONS)
+    opts: dict[str, Any] = dict(JIT_OPTIONS)
     opts.update(kwargs)
     return numba.njit(*args, **opts)
+
+
+def intrinsic(fn: Callable[..., Any]) -> Any:
+    """``numba.extending.intrinsic``, typed as the compiled callers use it: numba's stubs
+    type the result as called with the typing context first, which jitted code never passes."""
+    return _numba_intrinsic(fn)

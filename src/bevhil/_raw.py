@@ -13,9 +13,8 @@ Pointers carry no length and no bounds: only kernels that index with the named c
 from __future__ import annotations
 
 from numba import types
-from numba.extending import intrinsic
 
-from bevhil._jit import njit
+from bevhil._jit import intrinsic, njit
 
 
 @intrinsic

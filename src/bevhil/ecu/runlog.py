@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import TextIO
 
 import numpy as np
 
@@ -71,7 +72,7 @@ class EcuRunLog:
             raise RunDirError(f"ECU record {self.dir}: expected a folder without an earlier "
                               f"ECU record, but got one holding {', '.join(there)} (records "
                               f"are never overwritten)")
-        self._fh = None
+        self._fh: TextIO | None = None
         self.rows = 0
 
     def _open(self):

@@ -293,7 +293,7 @@ def check_frame(msg, bind, bindf, enum, reserved, e2e_rows, m, flags, length, da
     r = msg[m, M_E2E]
     if r >= 0 and e2e.verify(e2e_rows[r], data, n, msg[m, M_ID]) != 0:
         return BAD_CHECKSUM, -1
-    counter = -1
+    counter = np.int64(-1)
     cb = msg[m, M_CTRB]
     if cb >= 0:
         counter = np.int64(get_raw(data, bind[cb, B_START], bind[cb, B_LEN], bind[cb, B_BE] != 0))
@@ -307,7 +307,7 @@ def check_frame(msg, bind, bindf, enum, reserved, e2e_rows, m, flags, length, da
             return COUNTER_REPEAT, counter
         if delta > msg[m, M_MAXDELTA]:
             return COUNTER_JUMP, counter
-    mux = -1
+    mux = np.int64(-1)
     mb = msg[m, M_MUXB]
     if mb >= 0:
         mux = np.int64(get_raw(data, bind[mb, B_START], bind[mb, B_LEN], bind[mb, B_BE] != 0))

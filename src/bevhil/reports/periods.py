@@ -216,7 +216,7 @@ def _nominal_step(s, t, fs, ist, hist, run_at, run_n, window):
         if m > 0:
             _record_missed(s, fs[s, F_ANCHOR] + (last + 1 - ka) * T, m, ist, run_at, run_n)
         else:
-            m = 0
+            m = np.int64(0)
         k = last + 1 + m
         ist[s, I_RESYNCS] += 1
         fs[s, F_ANCHOR] = t

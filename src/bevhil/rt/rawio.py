@@ -31,9 +31,8 @@ import numpy as np
 from llvmlite import ir
 from numba import types
 from numba.core import cgutils
-from numba.extending import intrinsic
 
-from bevhil._jit import njit
+from bevhil._jit import intrinsic, njit
 from bevhil.errors import BusError
 from bevhil.node import kernel as kn
 from bevhil.node.tables import FL_BRS, FL_ERR, FL_EXT, FL_FD, FL_RTR
@@ -397,9 +396,9 @@ def raw_run(node_args, fds, nfds, hdr_addr, rxbuf, ctl_buf, txbuf, t0, period, s
                     if rb[5] & CANFD_BRS:
                         flags |= FL_BRS
                     if ln > 64:
-                        ln = 64
+                        ln = np.int64(64)
                 elif ln > 8:
-                    ln = 8
+                    ln = np.int64(8)
                 rx_meta[nrx, 0] = b
                 rx_meta[nrx, 1] = fid
                 rx_meta[nrx, 2] = flags
@@ -411,8 +410,8 @@ def raw_run(node_args, fds, nfds, hdr_addr, rxbuf, ctl_buf, txbuf, t0, period, s
                 stamp = now + rt_offset
                 got_ctl = _load_u64(np.uint64(hdr_addr[b] + _CONTROLLEN))
                 if got_ctl >= 32 and cb[8] == 1 and cb[12] == 35:  # SOL_SOCKET, SCM_TIMESTAMPNS
-                    sec = 0
-                    nsec = 0
+                    sec = np.int64(0)
+                    nsec = np.int64(0)
                     for i in range(8):
                         sec |= np.int64(cb[16 + i]) << (8 * i)
                         nsec |= np.int64(cb[24 + i]) << (8 * i)

@@ -38,7 +38,7 @@ from bevhil.node.bits import field_bytes
 from bevhil.node.codec import TableCodec
 from bevhil.node.mapping import Mapping, mapping_for
 from bevhil.node.tables import build_tables
-from bevhil.rt.loop import HilLoop
+from bevhil.rt.loop import HilLoop, LoopResult
 from bevhil.rt.rawio import RawSocket
 from bevhil.rt.recorder import Recorder
 from bevhil.sim.plant import Plant
@@ -145,7 +145,7 @@ class PlantHarness:
         self._lock = threading.Lock()
         self._counter = 0
         self.loop: HilLoop | None = None
-        self.result = None
+        self.result: LoopResult | None = None
         self.bus: can.BusABC | None = None  # the test's (ECU's) bus
         self._plant_bus: can.BusABC | None = None
         self._thread: threading.Thread | None = None
@@ -174,14 +174,14 @@ class PlantHarness:
         if self.scenario:
             road = get_scenario(self.scenario, self.grade_index or self.cfg.terrain.grade_index)
             plant = Plant(self.cfg, 1.0 / rate, terrain=road)
-        self.loop = HilLoop(self.cfg, self._plant_bus, mapping=self.mapping, plant=plant,
+        self.loop = loop = HilLoop(self.cfg, self._plant_bus, mapping=self.mapping, plant=plant,
                             recorder=recorder, rate_hz=rate,
                             meta={"harness": True, "bus_settings": self.settings.to_dict(),
                                   "dbc": str(self.dbc_path)})
 
         def body():
             try:
-                self.result = self.loop.run()
+                self.result = loop.run()
             except BaseException as exc:  # reported by stop() and wait_for()
                 self._error = exc
                 log.exception("plant loop failed")
