@@ -645,21 +645,9 @@ def analyze_capture(
         analyzer.add_chunk(fr.ids, fr.ts, extended=fr.extended, tx=fr.tx)
     log.debug("%s: %d frames read", path, state.frames)
 
-    messages = []
-    seen_numbers: set[int] = set()
-    seen_exact: set[tuple[int, bool]] = set()
-    for row in analyzer.result():
-        key = (row["id"], row["extended"])
-        seen_numbers.add(row["id"])
-        seen_exact.add(key)
-        out = {
-            "id": row["id"],
-            "id_hex": _id_hex(*key),
-            "extended": row["extended"],
-            "name": dbc.names.get(key) if dbc else None,
-        }
-        out.update((k, v) for k, v in row.items() if k not in out)
-        messages.append(out)
+    messages = _message_rows(analyzer, dbc)
+    seen_numbers = {m["id"] for m in messages}
+    seen_exact = {(m["id"], m["extended"]) for m in messages}
     not_seen = [str(t) for t in (ids or ()) if not _token_seen(t, dbc, seen_numbers, seen_exact)]
     for tok in not_seen:
         log.warning("%s: no frames of --id %s", path, tok)
