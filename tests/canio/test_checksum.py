@@ -1,4 +1,4 @@
-"""CRC-8 SAE J1850 (the reference codec's table, bevhil.canio.checksum) against published
+"""CRC-8 SAE J1850 (bevhil.canio.checksum's table) against published
 reference values and against crccheck's ``Crc8SaeJ1850`` as the independent oracle.
 
 Check value 0x4B: reveng catalogue, CRC-8/SAE-J1850. The other vectors are the CRC8 (SAE
@@ -26,7 +26,7 @@ AUTOSAR_VECTORS = [
 
 
 def table_crc(data: bytes) -> int:
-    """The CRC the way bevhil.canio.codec runs it on CRC8_TABLE."""
+    """The CRC by CRC8_TABLE, a byte at a time."""
     crc = CRC8_INIT
     for b in data:
         crc = CRC8_TABLE[crc ^ b]

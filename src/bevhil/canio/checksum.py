@@ -4,9 +4,10 @@ Parameters (Rocksoft/reveng notation): width 8, poly 0x1D, init 0xFF, refin fals
 refout false, xorout 0xFF, check 0x4B (CRC of the ASCII bytes ``123456789``).
 This is AUTOSAR ``Crc_CalculateCRC8`` with ``Crc_StartValue8 = 0xFF`` on a first call.
 
-The 256-entry table the reference codec (:mod:`bevhil.canio.codec`) runs on; the plant
-node computes every checksum scheme in :mod:`bevhil.node.e2e`. Tests check both against
-``crccheck`` (installed with cantools) as the independent oracle.
+A 256-entry table of the parameters (the reference codec that ran on it is gone; only
+tests/canio/test_checksum.py still uses it); the plant node computes every checksum scheme
+in :mod:`bevhil.node.e2e`. Tests check both against ``crccheck`` (installed with cantools)
+as the independent oracle.
 
 Reference: SAE J1850 (2006) section 5.4.1; AUTOSAR SWS CRC Library (R22-11) section 7.2.1.1;
 catalogue entry CRC-8/SAE-J1850 in Greg Cook's "Catalogue of parametrised CRC algorithms".
