@@ -24,14 +24,15 @@ import errno as _errno
 import math
 import socket
 import struct
+from collections.abc import Iterable, Mapping
+from typing import Any
 
 import numpy as np
 from llvmlite import ir
 from numba import types
 from numba.core import cgutils
-from numba.extending import intrinsic
 
-from bevhil._jit import njit
+from bevhil._jit import intrinsic, njit
 from bevhil.errors import BusError
 from bevhil.node import kernel as kn
 from bevhil.node.tables import FL_BRS, FL_ERR, FL_EXT, FL_FD, FL_RTR
@@ -50,7 +51,7 @@ from bevhil.sim.trace import NCOL, fill_trace_row
 
 __all__ = ["RawSocket", "raw_run", "hand_over", "new_ring_sets", "FRAME_RING", "TIMING_COLS"]
 
-def _extern(name: str, restype, *argtypes):
+def _extern(name: str, restype: types.Type, *argtypes: types.Type) -> Any:
     """An intrinsic that calls the C function *name* of this process (libc) directly.
 
     The call is a plain external symbol in the compiled code, resolved when it is loaded,
@@ -395,9 +396,9 @@ def raw_run(node_args, fds, nfds, hdr_addr, rxbuf, ctl_buf, txbuf, t0, period, s
                     if rb[5] & CANFD_BRS:
                         flags |= FL_BRS
                     if ln > 64:
-                        ln = 64
+                        ln = np.int64(64)
                 elif ln > 8:
-                    ln = 8
+                    ln = np.int64(8)
                 rx_meta[nrx, 0] = b
                 rx_meta[nrx, 1] = fid
                 rx_meta[nrx, 2] = flags
@@ -409,8 +410,8 @@ def raw_run(node_args, fds, nfds, hdr_addr, rxbuf, ctl_buf, txbuf, t0, period, s
                 stamp = now + rt_offset
                 got_ctl = _load_u64(np.uint64(hdr_addr[b] + _CONTROLLEN))
                 if got_ctl >= 32 and cb[8] == 1 and cb[12] == 35:  # SOL_SOCKET, SCM_TIMESTAMPNS
-                    sec = 0
-                    nsec = 0
+                    sec = np.int64(0)
+                    nsec = np.int64(0)
                     for i in range(8):
                         sec |= np.int64(cb[16 + i]) << (8 * i)
                         nsec |= np.int64(cb[24 + i]) << (8 * i)
@@ -507,7 +508,7 @@ def raw_run(node_args, fds, nfds, hdr_addr, rxbuf, ctl_buf, txbuf, t0, period, s
             return EXIT_EVENT
 
 
-def new_ring_sets(max_rx: int):
+def new_ring_sets(max_rx: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(frames, fdata, fts, timing, trace) ring arrays, two sets each (leading axis)."""
     return (np.zeros((NSETS, FRAME_RING, FRC), dtype=np.int64),
             np.zeros((NSETS, FRAME_RING, 64), dtype=np.uint8), np.zeros((NSETS, FRAME_RING)),
@@ -544,7 +545,8 @@ class RawSocket:
     connected record socket (the AF_UNIX pair of the benchmark and host tests).
     """
 
-    def __init__(self, sock: socket.socket, channel: str, filters=(), fd: bool = False):
+    def __init__(self, sock: socket.socket, channel: str, filters: Iterable[Mapping[str, Any]] = (),
+                 fd: bool = False):
         self.sock = sock
         self.channel = channel
         self.filters = tuple(dict(f) for f in filters)
@@ -566,7 +568,8 @@ class RawSocket:
         return self.sock.fileno()
 
     @classmethod
-    def open_can(cls, channel: str, filters=(), fd: bool = False, rcvbuf: int = 1 << 20) -> RawSocket:
+    def open_can(cls, channel: str, filters: Iterable[Mapping[str, Any]] = (), fd: bool = False,
+                 rcvbuf: int = 1 << 20) -> RawSocket:
         if not hasattr(socket, "AF_CAN"):
             raise BusError("bus socketcan: expected a Python with socket.AF_CAN, but this one has none")
         try:
