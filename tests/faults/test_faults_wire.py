@@ -152,9 +152,12 @@ def test_ramp_drifts_at_its_rate(bench):
     g = np.array([DBC.decode_message(VEH, bytes(m.data))["Grade"] for m in frames])
     # 20 ms frames, 10 %/s: +0.2 % a frame, on the plant's clock (not the bus's): a frame
     # that went out a few cycles late after a stall carries the value of its own cycle
+    # after a stall the loop skips cycles, and the next frame is that many periods on
     step = np.diff(g)
-    assert np.sum(np.isclose(step, 0.2, atol=0.011)) >= step.size - 2
-    assert g[-1] - g[0] == pytest.approx(0.2 * step.size, abs=0.06)
+    periods = np.round(step / 0.2)
+    assert step.size >= 15 and np.all(periods >= 1) and np.mean(periods == 1) >= 0.75
+    assert np.allclose(step, 0.2 * periods, atol=0.011)
+    assert g[-1] - g[0] == pytest.approx(0.2 * periods.sum(), abs=0.06)
     assert np.all(bench.values(a, VEH, "Grade") == 0.0)
 
 
@@ -236,13 +239,22 @@ def test_delay(bench):
     assert f.ended
 
 
+def _batt_between_motor(frames):
+    seq = [m for m in frames if m.arbitration_id in (BATT, MOTOR)]
+    at = [i for i, m in enumerate(seq) if m.arbitration_id == MOTOR]
+    return [seq[i + 1:j] for i, j in zip(at, at[1:])]
+
+
 def test_duplicate(bench):
     b, d, a, _ = bench.phases("duplicate", message="BatteryStatus")
-    frames = bench.tap.between(*d, BATT)
-    n_m = len(bench.tap.between(*d, MOTOR))
-    assert len(frames) == pytest.approx(2 * n_m, abs=3)
-    pairs = sum(bytes(x.data) == bytes(y.data) for x, y in zip(frames, frames[1:]))
-    assert pairs >= n_m - 3
+    # MotorStatus has BatteryStatus's period and is not faulted: between two of them goes
+    # one cycle's BatteryStatus, now twice (counting both in a window instead depends on
+    # where a stall puts the window's edges)
+    cycles = _batt_between_motor(bench.tap.between(*d))
+    assert len(cycles) >= 20
+    assert all(len(c) == 2 and bytes(c[0].data) == bytes(c[1].data) for c in cycles), [
+        [hex(m.arbitration_id) for m in c] for c in cycles if len(c) != 2]
+    assert all(len(c) == 1 for c in _batt_between_motor(bench.tap.between(*a)))
 
 
 def test_length_and_wrong_id(bench):

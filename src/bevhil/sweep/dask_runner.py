@@ -9,10 +9,15 @@ spec order at the end. Needs the ``[dask]`` extra (``pip install "bevhil[dask]"`
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 from bevhil.errors import BevhilError
 from bevhil.sweep.results import Results
 from bevhil.sweep.runner import Progress, assemble, chunks, evaluate_chunk
 from bevhil.sweep.spec import Spec
+
+if TYPE_CHECKING:  # an optional extra: imported when a run needs it (_import)
+    from dask.distributed import Client
 
 
 class DaskUnavailableError(BevhilError):
@@ -31,7 +36,7 @@ def _import():
 
 def run_dask(spec: Spec, scheduler: str | None = None, n_workers: int | None = None,
              processes: bool = True, progress: Progress | None = None,
-             client=None) -> Results:
+             client: Client | None = None) -> Results:
     """Run ``spec`` on Dask: ``client`` if given, else ``scheduler``'s cluster, else a
     LocalCluster (loopback only) that is closed afterwards."""
     Client, LocalCluster, as_completed = _import()

@@ -71,9 +71,8 @@ import numpy as np
 from llvmlite import ir
 from numba import prange
 from numba.core import cgutils, types
-from numba.extending import intrinsic
 
-from bevhil._jit import njit
+from bevhil._jit import intrinsic, njit
 from bevhil.plant.battery import EXP_CACHE_REACH, _cell_exps, _exp_small
 from bevhil.plant.indices import (
     P_BRAKE_MAX,
