@@ -69,6 +69,19 @@ def test_preset_check_values(name):
     assert crc_after({"scheme": name}, width, CHECK) == check
 
 
+#: the CRC8 (SAE J1850) test table of the AUTOSAR SWS CRC Library (R22-11), 7.2.1.1
+AUTOSAR_J1850_VECTORS = [
+    ("00000000", 0x59), ("F20183", 0x37), ("0FAA0055", 0x79), ("00FF5511", 0xB8),
+    ("332255AABBCCDDEEFF", 0xCB), ("926B55", 0x8C), ("FFFFFFFF", 0x74),
+]
+
+
+@pytest.mark.parametrize("hexdata,crc", AUTOSAR_J1850_VECTORS)
+def test_crc8_sae_j1850_autosar_vectors(hexdata, crc):
+    data = bytes.fromhex(hexdata)
+    assert crc_after({"scheme": "crc8_sae_j1850"}, 8, data) == crc == cc.Crc8SaeJ1850.calc(data)
+
+
 _CATALOGUE = [c for c in cc.ALLCRCCLASSES if c._width <= 64]
 
 
