@@ -297,8 +297,8 @@ class EcuNode:
       main bus, not closed here (None is allowed until :meth:`run`: set ``node.bus``);
     - ``mapping``: a :class:`bevhil.node.mapping.Mapping` (default
       :func:`bevhil.node.mapping.mapping_for` ``cfg``: ``bus.mapping``, else bevhil's own
-      mapping of ``bus.dbc``); ``codec``: a :class:`TableCodec` of it (built if None; a
-      ``bevhil.canio`` Codec is accepted for old callers and not used);
+      mapping of ``bus.dbc``); ``codec``: a :class:`TableCodec` of it (built if None or of
+      another mapping);
     - ``clock``: anything with ``now()`` and ``sleep_until(t)`` in seconds
       (:mod:`bevhil.rt.clock`; default :class:`~bevhil.rt.clock.MonotonicClock`);
     - ``period_s``: command period, default the DBC ``GenMsgCycleTime`` of the command;
@@ -314,7 +314,7 @@ class EcuNode:
 
     def __init__(self, cfg: Config, scenario: Scenario | str, bus: can.BusABC | None, *,
                  clock: Clock | None = None, mapping: Mapping | None = None,
-                 codec: object = None, record_dir: str | os.PathLike | None = None,
+                 codec: TableCodec | None = None, record_dir: str | os.PathLike | None = None,
                  start_timeout_s: float = 5.0, engage_timeout_s: float = 1.0,
                  lost_timeout_s: float = 1.0, period_s: float | None = None,
                  disable_frames: int = 5):
@@ -327,8 +327,6 @@ class EcuNode:
         self.scenario = sc
         self.bus = bus
         self.clock = clock if clock is not None else _default_clock()
-        if not isinstance(codec, TableCodec):
-            codec = None  # a bevhil.canio Codec of old callers: the tables do the work
         if mapping is None:
             mapping = codec.tables.mapping if codec is not None else mapping_for(cfg)
         if codec is None or codec.tables.mapping is not mapping:

@@ -205,8 +205,7 @@ class HilLoop:
     Parameters: ``cfg`` (validated :class:`Config`); ``bus`` (an open python-can bus; not
     closed here); keyword-only: ``clock`` (default :class:`MonotonicClock`), ``mapping``
     (default :func:`bevhil.node.mapping.mapping_for` ``cfg``: ``bus.mapping``, else bevhil's
-    own mapping of ``bus.dbc``), ``codec`` (accepted for callers that still build one; the
-    node encodes through the mapping's tables), ``plant`` (default
+    own mapping of ``bus.dbc``; the node encodes and checks through its tables), ``plant`` (default
     ``Plant(cfg, 1/rate_hz)``), ``buses`` (``{name: bus}`` for the mapping's other buses),
     ``recorder`` (a :class:`bevhil.rt.recorder.Recorder`, or None for no recording),
     ``notifier`` (default disabled), ``realtime`` (:class:`RealtimeRequest`; default from
@@ -228,7 +227,7 @@ class HilLoop:
     """
 
     def __init__(self, cfg: Config, bus: can.BusABC | rawio.RawSocket, *, clock: Clock | None = None,
-                 codec: object | None = None, mapping: Mapping | None = None,
+                 mapping: Mapping | None = None,
                  plant: Plant | None = None,
                  buses: AbcMapping[str, can.BusABC | rawio.RawSocket] | None = None,
                  recorder: Recorder | None = None, notifier: Notifier | None = None,
@@ -249,7 +248,6 @@ class HilLoop:
         if not (math.isfinite(self.rate_hz) and 100.0 <= self.rate_hz <= 10000.0):
             raise ConfigError(f"loop rate: expected 100..10000 Hz, but got {self.rate_hz:g}")
         self.period = 1.0 / self.rate_hz
-        self.codec = codec
         self.mapping = mapping if mapping is not None else mapping_for(cfg)
         self.tables = build_tables(self.mapping, self.period)
         names = self.tables.bus_names
