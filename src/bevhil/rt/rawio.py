@@ -216,6 +216,19 @@ def _last_errno():
     return np.int64(_load_i32(c_errno_location()))
 
 
+@njit(inline="always")
+def _ring_frame(frames, fi, direction, b, fid, flags, ln, k):
+    """Row *fi* of the frame ring: direction (0 received, 1 sent), bus, id, flags, length,
+    errno 0 (a failed send sets it after) and the cycle."""
+    frames[fi, FR_DIR] = direction
+    frames[fi, FR_BUS] = b
+    frames[fi, FR_ID] = fid
+    frames[fi, FR_FLAGS] = flags
+    frames[fi, FR_LEN] = ln
+    frames[fi, FR_ERRNO] = 0
+    frames[fi, FR_CYCLE] = k
+
+
 @njit(nogil=True)
 def set_free(hand, si):
     """Whether ring set *si* is free (its last hand-over was drained)."""
@@ -417,13 +430,7 @@ def raw_run(node_args, fds, nfds, hdr_addr, rxbuf, ctl_buf, txbuf, t0, period, s
                         nsec |= np.int64(cb[24 + i]) << (8 * i)
                     stamp = sec + nsec * 1e-9
                 fi = ctl[C_FRAMES]
-                frames[fi, FR_DIR] = 0
-                frames[fi, FR_BUS] = b
-                frames[fi, FR_ID] = fid
-                frames[fi, FR_FLAGS] = flags
-                frames[fi, FR_LEN] = ln
-                frames[fi, FR_ERRNO] = 0
-                frames[fi, FR_CYCLE] = k
+                _ring_frame(frames, fi, 0, b, fid, flags, ln, k)
                 fts[fi] = stamp
                 for i in range(ln):
                     fdata[fi, i] = rb[8 + i]
@@ -460,13 +467,7 @@ def raw_run(node_args, fds, nfds, hdr_addr, rxbuf, ctl_buf, txbuf, t0, period, s
                 txbuf[8 + i] = 0
             rc = c_send(fds[b], txbuf.ctypes.data, np.uint64(size), MSG_DONTWAIT)
             fi = ctl[C_FRAMES]
-            frames[fi, FR_DIR] = 1
-            frames[fi, FR_BUS] = b
-            frames[fi, FR_ID] = fid
-            frames[fi, FR_FLAGS] = flags
-            frames[fi, FR_LEN] = ln
-            frames[fi, FR_ERRNO] = 0
-            frames[fi, FR_CYCLE] = k
+            _ring_frame(frames, fi, 1, b, fid, flags, ln, k)
             if rc < 0:
                 e = _last_errno()
                 frames[fi, FR_ERRNO] = e if e > 0 else 1
