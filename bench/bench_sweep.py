@@ -1,8 +1,7 @@
 """Sweep throughput: the lane tiles against the row kernels, the loop and FASTSim, in one run.
 
     .venv/bin/python bench/bench_sweep.py [--n 2048] [--loop 20] [--udds-n 256]
-        [--vector-variants] [--compile-times] [--udds-only --repeat 5]
-        [--config configs/paper-2010.toml]
+        [--vector-variants] [--config configs/paper-2010.toml]
 
 Prints, for the paper's "hard" cycle (30 s) at 10 ms steps, full drive-cycle simulations per
 second:
@@ -26,15 +25,6 @@ processes with a fresh numba cache each: as built (the tiles ask LLVM for 512-bi
 ``NUMBA_CPU_NAME=generic`` (x86-64 baseline, SSE2: 2 doubles a vector); the host without
 AVX-512 (``NUMBA_CPU_FEATURES=<host>,-avx512f``: AVX2, 4 doubles). Each compiles for a
 minute or two.
-
-``--udds-only`` skips the hard cycle; ``--repeat K`` times each UDDS figure K times,
-the kernels interleaved (lanes-exact, lanes, lanes-exact, ...), and prints the best and the
-median: on this shared VM a neighbour's job moves single runs by 30%.
-
-``--compile-times`` (alone: no throughput run) times, in a child process with a fresh
-numba cache, the first call of every sweep kernel in the order their callees compile
-(each lane tile, then the drivers over tiles, then the row kernels): what a fresh clone
-spends compiling (CI), kernel by kernel.
 
 The configurations differ (mass and gear ratio spread). Asserts nothing about time;
 compile time is excluded (one warm-up call each). Checks that lanes and rows agree (exact
@@ -79,14 +69,12 @@ def cycle_rows(b, parallel):
 
 def cycle_lanes(b, parallel, exact=False):
     CY = np.zeros((b.n, bk.NCY))
-    args = (b.X0, b.P, b.G, b.BLEND, int(b.NSUB[0]), b.cycle.grade_x, b.cycle.grade_rad,
-            b.cycle.t, b.cycle.v, b.h, b.nsteps, b.drv_every, b.qs, CY)
     if exact:
         fn = lanes.cycle_parallel_exact if parallel else lanes.cycle_serial_exact
-        fn(*args, lanes.W)
     else:
         fn = lanes.cycle_parallel if parallel else lanes.cycle_serial
-        fn(*args)
+    fn(b.X0, b.P, b.G, b.BLEND, int(b.NSUB[0]), b.cycle.grade_x, b.cycle.grade_rad, b.cycle.t,
+       b.cycle.v, b.h, b.nsteps, b.drv_every, b.qs, CY)
     return CY
 
 
@@ -124,52 +112,6 @@ def lane_rate_child(config: str, n: int) -> None:
     print(json.dumps(out))
 
 
-def compile_child(config: str) -> None:
-    """--child-compile: the first call of each sweep kernel, seconds, one line each."""
-    cfg = load_config(config)
-    b = prepare_batch([cfg] * 3, MetricOptions(cycle="hard", plant="quasi-static",
-                                               accel_time_limit_s=2.0))
-    n, nsub, ct, cv = b.n, int(b.NSUB[0]), b.cycle.t, b.cycle.v
-    CY, TA, AC = np.zeros((n, bk.NCY)), np.zeros((n, 2)), np.zeros((n, bk.NAC))
-    SGc = lanes._grade_table(b.nsteps, nsub, b.h, b.cycle.grade_x, b.cycle.grade_rad, np.nan)
-    SGa = lanes._flat_table(nsub, b.h)
-    total = 0.0
-
-    def first(name, fn, *args):
-        nonlocal total
-        t0 = time.perf_counter()
-        fn(*args)
-        dt = time.perf_counter() - t0
-        total += dt
-        print(f"    {name:40s}{dt:8.1f} s", flush=True)
-
-    for ar in ("fast", "exact"):
-        first(f"lanes._cycle_tile_{ar}", getattr(lanes, f"_cycle_tile_{ar}"), 0, n, b.X0, b.P,
-              b.G, b.BLEND, nsub, SGc, ct, cv, b.h, 5, b.drv_every, b.qs, CY)
-        first(f"lanes._accel_tile_{ar}", getattr(lanes, f"_accel_tile_{ar}"), 0, n, b.X0, b.P,
-              b.TORQUE, nsub, SGa, b.h, 5, b.qs, b.targets, TA, AC)
-    for ex in ("", "_exact"):
-        w = (lanes.W,) if ex and hasattr(lanes, "VEC") else ()  # its tile width (after 733c53f)
-        for mode in ("serial", "parallel"):
-            first(f"lanes.cycle_{mode}{ex}", getattr(lanes, f"cycle_{mode}{ex}"), b.X0, b.P,
-                  b.G, b.BLEND, nsub, b.cycle.grade_x, b.cycle.grade_rad, ct, cv, b.h, 5,
-                  b.drv_every, b.qs, CY, *w)
-            first(f"lanes.accel_{mode}{ex}", getattr(lanes, f"accel_{mode}{ex}"), b.X0, b.P,
-                  b.TORQUE, nsub, b.h, 5, b.qs, b.targets, TA, AC, *w)
-    for parallel in (False, True):
-        first(f"rows (batch.metrics_*, steady_*), {'prange' if parallel else 'serial'}",
-              run_kernels, b, parallel, "rows")
-    print(f"    {'total':40s}{total:8.1f} s")
-
-
-def compile_times(config: str) -> None:
-    with tempfile.TemporaryDirectory() as cache:
-        print(f"first call of each sweep kernel, fresh numba cache (child process), "
-              f"load average {os.getloadavg()[0]:.1f}:", flush=True)
-        subprocess.run([sys.executable, __file__, "--child-compile", "--config", config],
-                       env=dict(os.environ, NUMBA_CACHE_DIR=cache), check=True)
-
-
 def vector_variants(config: str, n: int) -> None:
     import llvmlite.binding as llb  # noqa: PLC0415
 
@@ -201,20 +143,10 @@ def main() -> int:
     ap.add_argument("--fastsim-runs", type=int, default=20)
     ap.add_argument("--config", default="configs/paper-2010.toml")
     ap.add_argument("--vector-variants", action="store_true")
-    ap.add_argument("--compile-times", action="store_true")
-    ap.add_argument("--udds-only", action="store_true", help="skip the hard cycle")
-    ap.add_argument("--repeat", type=int, default=1, help="UDDS timings per kernel")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
-    ap.add_argument("--child-compile", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.child:
         lane_rate_child(a.config, a.n)
-        return 0
-    if a.child_compile:
-        compile_child(a.config)
-        return 0
-    if a.compile_times:
-        compile_times(a.config)
         return 0
     import numba  # noqa: PLC0415
 
@@ -222,17 +154,14 @@ def main() -> int:
     cfgs = configs(base, a.n)
     print(f"{a.config}, {os.cpu_count()} CPUs, numba threads {numba.get_num_threads()}, "
           f"load average {os.getloadavg()[0]:.1f} at the start")
-    hard_plants = () if a.udds_only else ("full", "quasi-static")
-    if hard_plants:
-        print("hard cycle (30 s), 10 ms steps, full 30 s simulations per second:")
-    if hard_plants:
-        simulate(cfgs[0], "hard", step_s=0.01)  # warm-up
-        t0 = time.perf_counter()
-        for cfg in cfgs[:a.loop]:
-            simulate(cfg, "hard", step_s=0.01)
-        loop = a.loop / (time.perf_counter() - t0)
-        print(f"  {'looped simulate() (full plant, 1 core)':44s}{loop:10.1f} sims/s")
-    for plant in hard_plants:
+    print("hard cycle (30 s), 10 ms steps, full 30 s simulations per second:")
+    simulate(cfgs[0], "hard", step_s=0.01)  # warm-up
+    t0 = time.perf_counter()
+    for cfg in cfgs[:a.loop]:
+        simulate(cfg, "hard", step_s=0.01)
+    loop = a.loop / (time.perf_counter() - t0)
+    print(f"  {'looped simulate() (full plant, 1 core)':44s}{loop:10.1f} sims/s")
+    for plant in ("full", "quasi-static"):
         b = prepare_batch(cfgs, MetricOptions(cycle="hard", step_s=0.01, plant=plant))
         ref = None
         def exact_lanes(b, parallel):
@@ -265,27 +194,19 @@ def main() -> int:
         print(f"  skipped: {exc}")
         ub = None
     if ub is not None:
-        kernels = ("lanes-exact", "lanes")
-        for kernel in kernels:
+        for kernel in ("lanes-exact", "lanes"):
             run_kernels(ub.rows(0, 4), False, kernel)
             run_kernels(ub.rows(0, 4), True, kernel)
-        rates: dict[tuple[str, bool], list[float]] = {}
-        for _ in range(a.repeat):
-            for kernel in kernels:
-                for parallel in (False, True):
-                    t0 = time.perf_counter()
-                    run_kernels(ub, parallel, kernel)
-                    rates.setdefault((kernel, parallel), []).append(
-                        ub.n / (time.perf_counter() - t0))
-        for kernel in kernels:
-            for parallel in (False, True):
-                r = rates[(kernel, parallel)]
-                label = (f"bevhil {kernel}, 0.1 s steps, "
-                         f"{'prange (all cores)' if parallel else 'serial (1 core)'}")
-                extra = (f"   (best of {a.repeat}; median {float(np.median(r)):.1f})"
-                         if a.repeat > 1 else "")
-                print(f"  {label:44s}{max(r):10.1f} configs/s{extra}")
-        u1 = max(rates[("lanes", False)])
+            t0 = time.perf_counter()
+            run_kernels(ub, False, kernel)
+            u1 = ub.n / (time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            run_kernels(ub, True, kernel)
+            u2 = ub.n / (time.perf_counter() - t0)
+            print(f"  {'bevhil ' + kernel + ', 0.1 s steps, serial (1 core)':44s}{u1:10.1f}"
+                  " configs/s")
+            print(f"  {'bevhil ' + kernel + ', 0.1 s steps, prange (all cores)':44s}"
+                  f"{u2:10.1f} configs/s")
         fs, why = fastsim_udds(a.fastsim_runs)
         if fs is None:
             print(f"  FASTSim skipped: {why}")

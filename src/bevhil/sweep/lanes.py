@@ -48,17 +48,7 @@ How both differ from the plant in how, not what, they compute:
 
 So an exact lane equals the row kernels bit for bit (tests/sweep/test_lanes.py), and through
 them ``simulate()`` for the full plant; a configuration's result does not depend on its
-tile. An exact tile advances only its first ``VEC * ceil(cnt / VEC)`` lanes (IEEE operations
-only, so the same bits in a vector lane or in scalar code), so a few configurations cost
-their own lanes; the fast tiles always advance all ``W`` (a constant trip count: where a
-configuration sits cannot change how LLVM contracts its arithmetic).
-
-Compile time (docs/performance.md, "Compile time"): the helpers with many call sites
-(:func:`_fmin`, the cell-exponential series, :func:`_tanh_poly`), the RK4 stage, the substep
-and the plant step are njit functions of their own that LLVM inlines
-(:func:`_inline_here`), one compiled copy per arithmetic shared by the four stages and by
-the cycle and acceleration tiles; numba's IR inlining (``inline="always"``) is kept only
-for bodies with one call site per copy. Nested IR inlining had cost 53-78 s a tile.
+tile.
 
 Units: SI throughout (s, m/s, rad/s, rad, N*m, J).
 """
@@ -140,10 +130,6 @@ from bevhil.sweep.batch import (
 )
 
 W = 32  # lanes per tile (4 AVX-512 or 8 AVX2 vectors)
-#: the exact tiles advance only the first ``VEC * ceil(cnt / VEC)`` lanes of a tile of
-#: ``cnt`` configurations (one AVX-512 vector of doubles, two AVX2 ones): a redo of a few
-#: configurations costs its own lanes, not a whole tile (docs/sweep.md, "Tolerance")
-VEC = 8
 
 # ---- tile rows: state T ----
 T_SOC, T_VTS, T_VTL, T_IM, T_OMEGA, T_POS = 0, 1, 2, 3, 4, 5
@@ -285,25 +271,6 @@ def _prefer_512_bit(typingctx):
 
 
 @intrinsic
-def _inline_here(typingctx):
-    """Give the function being compiled LLVM's ``alwaysinline``: its callers get its body
-    from LLVM's first (``-O0``) pass, before the loop vectorizer sees the loop, the same
-    code as numba's ``inline="always"`` gives but without numba's IR inlining, which
-    re-runs the callee's untyped pipeline at every call site and rebuilds the caller's
-    definitions after each one: that pass was 47 of the 57 s that compiling one tile took
-    (docs/performance.md, "Compile time"). Used for the small helpers with many call sites
-    and for the stage, substep and step copies (:func:`_stage_fast`, :func:`_substep_fast`,
-    :func:`_step_fast` and their exact twins), compiled once for the cycle and the
-    acceleration tiles. Each keeps its own ``fastmath`` flags, so a helper that computes
-    has a fast and an exact copy."""
-    def codegen(context, builder, sig, args):
-        builder.function.attributes.add("alwaysinline")
-        return context.get_dummy_value()
-
-    return types.none(), codegen
-
-
-@intrinsic
 def _tanh(typingctx, x):
     """libm's ``tanh`` (what numba's ``math.tanh`` calls) as the LLVM intrinsic
     ``llvm.tanh.f64``: the loop vectorizer takes an intrinsic (and the backend splits the
@@ -371,7 +338,7 @@ _A7, _A8, _A9 = 2.4801587301587302e-05, 2.7557319223985893e-06, 2.75573192239858
 _A10, _A11, _A12 = 2.5052108385441720e-08, 2.0876756987868100e-09, 1.6059043836821613e-10
 
 
-@njit(fastmath={"contract"})
+@njit(inline="always")
 def _tanh_poly(x):
     """tanh(x) in straight-line arithmetic that vectorizes fully (no call): ``-m / (2 + m)``
     with ``m = expm1(-2|x|)``; ``expm1`` by Cody-Waite reduction (fdlibm's split of ln 2), a
@@ -379,9 +346,7 @@ def _tanh_poly(x):
     latency is what the substep waits on: 5 levels instead of 13 multiply-add pairs), and
     ``(2^k - 1) + 2^k q`` so that small |x| keep full relative accuracy. Within 4 ulps of
     libm's ``tanh`` (tests/sweep/test_lanes.py); |x| >= 20 gives +-1 exactly as libm does,
-    NaN gives NaN. Compiled with the fast tiles' ``fastmath={"contract"}`` (the only
-    arithmetic that uses it) and inlined by LLVM (:func:`_inline_here`)."""
-    _inline_here()
+    NaN gives NaN."""
     ax = abs(x)
     y = -2.0 * (20.0 if 20.0 < ax else ax)  # tanh(20) is 1.0 in double; NaN stays NaN
     yc = y if y == y else 0.0  # NaN: the exponent from a number (r stays NaN)
@@ -403,52 +368,25 @@ def _tanh_poly(x):
     return math.copysign(t, x)  # llvm.copysign: tanh(-0.0) is -0.0
 
 
-@njit(fastmath={"contract"})
+@njit(inline="always")
 def _exp_8(z):
-    """exp(z) by its degree-8 Taylor series: truncation below 7e-20 for |z| <= 2^-5 (the fast
-    tiles' arithmetic, inlined by LLVM)."""
-    _inline_here()
+    """exp(z) by its degree-8 Taylor series: truncation below 7e-20 for |z| <= 2^-5."""
     return 1.0 + z * (1.0 + z * (0.5 + z * (0.16666666666666666 + z * (
         0.041666666666666664 + z * (0.008333333333333333 + z * (0.001388888888888889 + z * (
             0.0001984126984126984 + z * 2.48015873015873e-05)))))))
 
 
-@njit(fastmath={"contract"})
-def _exp_small_fast(z):
-    """battery._exp_small under the fast tiles' ``fastmath={"contract"}``."""
-    _inline_here()
-    return _exp_small(z)
-
-
-@njit
-def _exp_small_exact(z):
-    """battery._exp_small with the plant's arithmetic."""
-    _inline_here()
-    return _exp_small(z)
-
-
-@njit
-def _exp_cached(z, exact):
-    """battery._exp_small in the tile's arithmetic (``exact`` a constant once inlined)."""
-    _inline_here()
-    return _exp_small_exact(z) if exact else _exp_small_fast(z)
-
-
-@njit
+@njit(inline="always")
 def _fmin(a, b):
     """min(a, b) exactly as numba's builtin computes it (``b if b < a else a``), written out:
     the builtin is a call to a separately compiled overload, and those calls are what stopped
-    the loop vectorizer on the substep loop ("call instruction cannot be vectorized").
-    Inlined by LLVM before the vectorizer runs (:func:`_inline_here`); a compare and a
-    select, so the same bits under either arithmetic's flags."""
-    _inline_here()
+    the loop vectorizer on the substep loop ("call instruction cannot be vectorized")."""
     return b if b < a else a
 
 
-@njit
+@njit(inline="always")
 def _fmax(a, b):
     """max(a, b) as numba's builtin: ``b if b > a else a`` (see :func:`_fmin`)."""
-    _inline_here()
     return b if b > a else a
 
 
@@ -526,40 +464,6 @@ def _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0,
             f_res * v, voc * ip, e_batt, e_cvar)
 
 
-@njit(fastmath={"contract"})
-def _stage_fast(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0, dbts,
-                atl0, datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j, sin_a, cos_a, acc):
-    """:func:`_stage` in the fast arithmetic: one compiled copy for the four stages of
-    every fast substep, inlined by LLVM."""
-    _inline_here()
-    return _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0, dbts,
-                  atl0, datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j, sin_a, cos_a, acc, False)
-
-
-@njit
-def _stage_exact(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0, dbts,
-                 atl0, datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j, sin_a, cos_a, acc):
-    """:func:`_stage` with the plant's arithmetic."""
-    _inline_here()
-    return _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0, dbts,
-                  atl0, datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j, sin_a, cos_a, acc, True)
-
-
-@njit
-def _stage_tile(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0, dbts,
-                atl0, datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j, sin_a, cos_a, acc, exact):
-    """:func:`_stage_exact` or :func:`_stage_fast` (``exact`` a literal here: numba compiles
-    one copy of this for each, and LLVM drops the other branch once inlined)."""
-    _inline_here()
-    if exact:
-        return _stage_exact(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats,
-                            bts0, dbts, atl0, datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j,
-                            sin_a, cos_a, acc)
-    return _stage_fast(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0,
-                       dbts, atl0, datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j, sin_a, cos_a,
-                       acc)
-
-
 @njit(inline="always")
 def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4, exact):
     """One RK4 substep of lane ``j`` (rk4_substep with prepare), in place when the lane is
@@ -576,12 +480,12 @@ def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4,
     # battery.cell_params_cached (the refresh pass made d = 0 where it re-evaluated)
     d = s - E[E_REF, j]
     # (fast: the cache reaches 4x as far, FAST_CACHE_REACH; R_tl's series then has degree 8)
-    e_voc = E[E_VOC, j] * _exp_cached(-35.0 * d, exact)
-    e_rs = E[E_RS, j] * _exp_cached(-24.37 * d, exact)
-    e_rts = E[E_RTS, j] * _exp_cached(-29.14 * d, exact)
-    e_cts = E[E_CTS, j] * _exp_cached(-13.51 * d, exact)
-    e_rtl = E[E_RTL, j] * (_exp_small_exact(-155.2 * d) if exact else _exp_8(-155.2 * d))
-    e_ctl = E[E_CTL, j] * _exp_cached(-27.12 * d, exact)
+    e_voc = E[E_VOC, j] * _exp_small(-35.0 * d)
+    e_rs = E[E_RS, j] * _exp_small(-24.37 * d)
+    e_rts = E[E_RTS, j] * _exp_small(-29.14 * d)
+    e_cts = E[E_CTS, j] * _exp_small(-13.51 * d)
+    e_rtl = E[E_RTL, j] * (_exp_small(-155.2 * d) if exact else _exp_8(-155.2 * d))
+    e_ctl = E[E_CTL, j] * _exp_small(-27.12 * d)
     # s**2 and s**3 as numba computes them (int_power: s*s and s*(s*s)) but without its
     # loop, which would be a loop inside the lane loop and stop vectorization
     s2 = s * s
@@ -712,22 +616,22 @@ def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4,
     hh = 0.5 * hs
     acc = (q_gts, q_gtl, q_cvts, q_cvtl)
     (a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, a11, a12, a13,
-     a14) = _stage_tile(
+     a14) = _stage(
         soc, vts, vtl, im, omega, s, c_voc, c_dvoc, c_rs, c_drs, c_ats, c_dats, c_bts,
         c_dbts, c_atl, c_datl, c_btl, c_dbtl, i_ref, i_lo, i_hi, fbm, K, j, sa1, ca1, acc,
         exact)
     (b1, b2, b3, b4, b5, b6, b7, b8, b9, b10, b11, b12, b13,
-     b14) = _stage_tile(
+     b14) = _stage(
         soc + hh * a1, vts + hh * a2, vtl + hh * a3, im + hh * a4, omega + hh * a5, s, c_voc,
         c_dvoc, c_rs, c_drs, c_ats, c_dats, c_bts, c_dbts, c_atl, c_datl, c_btl, c_dbtl,
         i_ref, i_lo, i_hi, fbm, K, j, sa2, ca2, acc, exact)
     (c1, c2, c3, c4, c5, c6, c7, c8, c9, c10, c11, c12, c13,
-     c14) = _stage_tile(
+     c14) = _stage(
         soc + hh * b1, vts + hh * b2, vtl + hh * b3, im + hh * b4, omega + hh * b5, s, c_voc,
         c_dvoc, c_rs, c_drs, c_ats, c_dats, c_bts, c_dbts, c_atl, c_datl, c_btl, c_dbtl,
         i_ref, i_lo, i_hi, fbm, K, j, sa2, ca2, acc, exact)
     (d1, d2, d3, d4, d5, d6, d7, d8, d9, d10, d11, d12, d13,
-     d14) = _stage_tile(
+     d14) = _stage(
         soc + hs * c1, vts + hs * c2, vtl + hs * c3, im + hs * c4, omega + hs * c5, s, c_voc,
         c_dvoc, c_rs, c_drs, c_ats, c_dats, c_bts, c_dbts, c_atl, c_datl, c_btl, c_dbtl,
         i_ref, i_lo, i_hi, fbm, K, j, sa4, ca4, acc, exact)
@@ -833,38 +737,13 @@ def _flat_table(nsub, h):
     return _grade_table(1, nsub, h, flat, flat, 0.0)
 
 
-@njit(fastmath={"contract"})
-def _substep_fast(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4):
-    """:func:`_substep` in the fast arithmetic, inlined by LLVM (one compiled copy)."""
-    _inline_here()
-    return _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4, False)
-
-
-@njit
-def _substep_exact(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4):
-    """:func:`_substep` with the plant's arithmetic, inlined by LLVM."""
-    _inline_here()
-    return _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4, True)
-
-
-@njit
-def _substep_tile(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4, exact):
-    """:func:`_substep_exact` or :func:`_substep_fast` (``exact`` a literal, as in
-    :func:`_stage_tile`)."""
-    _inline_here()
-    if exact:
-        return _substep_exact(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4,
-                              ca4)
-    return _substep_fast(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4)
-
-
 @njit(inline="always")
 def _lane_substep(T, K, E, M, j, step, hs, qs, sa1, ca1, sa2, ca2, sa4, ca4, exact):
     """:func:`_substep` of lane ``j`` and its bookkeeping (a lane whose increment was not
     finite dies at ``step``). (Calling it for lanes ``j`` and ``j + W/2`` in one iteration,
     two dependency chains per vector iteration, measured no better than 8-wide vectors.)"""
-    ok = _substep_tile(T, K, E, M, j, hs, K[K_TORQUE, j], K[K_BLEND, j], qs, sa1, ca1,
-                       sa2, ca2, sa4, ca4, exact)
+    ok = _substep(T, K, E, M, j, hs, K[K_TORQUE, j], K[K_BLEND, j], qs, sa1, ca1,
+                  sa2, ca2, sa4, ca4, exact)
     alive = M[M_ALIVE, j]
     done = M[M_DONE, j]
     dead = (not ok) & (alive > 0.5)
@@ -873,10 +752,10 @@ def _lane_substep(T, K, E, M, j, step, hs, qs, sa1, ca1, sa2, ca2, sa4, ca4, exa
 
 
 @njit(inline="always")
-def _step(T, K, E, M, B, R, step, h, nsub, qs, SG, base, nl, exact):
-    """One plant step of the first ``nl`` lanes: ``nsub`` RK4 substeps (the grade's sin and
-    cos from rows ``base + sub`` of :func:`_grade_table`), roll-back of lanes whose increment
-    was not finite (``M_DONE`` = ``step``, lane dead), SOC clamp."""
+def _step(T, K, E, M, B, R, step, h, nsub, qs, SG, base, exact):
+    """One plant step of every lane: ``nsub`` RK4 substeps (the grade's sin and cos from
+    rows ``base + sub`` of :func:`_grade_table`), roll-back of lanes whose increment was not
+    finite (``M_DONE`` = ``step``, lane dead), SOC clamp."""
     if nsub > 1:
         for r in range(NT):
             for j in range(W):
@@ -886,7 +765,7 @@ def _step(T, K, E, M, B, R, step, h, nsub, qs, SG, base, nl, exact):
         r = base + sub
         sa1, ca1, sa2, ca2, sa4, ca4 = SG[r, 0], SG[r, 1], SG[r, 2], SG[r, 3], SG[r, 4], SG[r, 5]
         _refresh_exps(T, E, R, exact)
-        for j in range(nl):
+        for j in range(W):
             _lane_substep(T, K, E, M, j, step, hs, qs, sa1, ca1, sa2, ca2, sa4, ca4, exact)
     any_dead_now = False
     for j in range(W):
@@ -901,40 +780,10 @@ def _step(T, K, E, M, B, R, step, h, nsub, qs, SG, base, nl, exact):
 
 
 @njit(inline="always")
-def _live_lanes(cnt, M, exact):
-    """How many lanes a tile advances: all ``W`` (fast), or ``cnt`` rounded up to ``VEC``
-    (exact); the lanes past that are marked dead so that a tile stops when its own
-    configurations are done."""
-    nl = VEC * ((cnt + VEC - 1) // VEC) if exact else W + 0 * cnt
-    for j in range(nl, W):
-        M[M_ALIVE, j] = 0.0
-    return nl
-
-
-@njit(fastmath={"contract"})
-def _step_fast(T, K, E, M, B, R, step, h, nsub, qs, SG, base, nl):
-    """:func:`_step` in the fast arithmetic (see :func:`_cycle_tile_fast`) on all ``W``
-    lanes (a constant trip count: which lane a configuration takes cannot change how LLVM
-    contracts its arithmetic; ``nl`` is not used): one compiled copy for the cycle and the
-    acceleration tiles, inlined into both by LLVM."""
-    _inline_here()
-    _step(T, K, E, M, B, R, step, h, nsub, qs, SG, base, W, False)
-
-
-@njit
-def _step_exact(T, K, E, M, B, R, step, h, nsub, qs, SG, base, nl):
-    """:func:`_step` with the plant's arithmetic on the first ``nl`` lanes (IEEE operations
-    only, so the same bits in a vector lane or in scalar code)."""
-    _inline_here()
-    _step(T, K, E, M, B, R, step, h, nsub, qs, SG, base, nl, True)
-
-
-@njit(inline="always")
 def _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, qs, CY,
-                step_fn, exact):
+                exact):
     """batch.cycle_one for configurations lo..lo+cnt-1 advanced together (``exact``: a
-    constant, see :func:`_cycle_tile_fast`; ``step_fn``: :func:`_step_exact` or
-    :func:`_step_fast` to match, passed in so that each tile compiles only its own)."""
+    constant, see :func:`_cycle_tile_fast`)."""
     _prefer_512_bit()
     T = np.empty((NT, W))
     K = np.empty((NK, W))
@@ -943,7 +792,6 @@ def _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every
     B = np.empty((NT, W))
     R = np.empty(W, np.int64)
     _load_tile(lo, cnt, X0, P, np.zeros(X0.shape[0]), BLEND, T, K, E, M)
-    nl = _live_lanes(cnt, M, exact)
     for j in range(W):
         g = G[lo + min(j, cnt - 1)]
         M[M_KP, j] = g[D_KP]
@@ -979,7 +827,7 @@ def _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every
                 M[M_INT, j] += dt * (M[M_KI, j] * e + M[M_KAW, j] * (u - u_unsat))
                 K[K_TORQUE, j] = u
                 K[K_IUNSAT, j] = u / K[K_K, j]
-        step_fn(T, K, E, M, B, R, step, h, nsub, qs, SG, step * nsub, nl)
+        _step(T, K, E, M, B, R, step, h, nsub, qs, SG, step * nsub, exact)
         if step % 64 == 63:
             n_alive = 0.0
             for j in range(W):
@@ -1002,8 +850,7 @@ def _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every
 
 
 @njit(inline="always")
-def _accel_tile(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, qs, targets, TA, AC,
-                step_fn, exact):
+def _accel_tile(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, qs, targets, TA, AC, exact):
     """batch.accel_one for configurations lo..lo+cnt-1 advanced together (flat, torque mode
     at ``TORQUE``, no brake blending); a lane stops once it reached the last target."""
     _prefer_512_bit()
@@ -1014,14 +861,13 @@ def _accel_tile(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, qs, targets, TA,
     B = np.empty((NT, W))
     R = np.empty(W, np.int64)
     _load_tile(lo, cnt, X0, P, TORQUE, np.zeros(X0.shape[0]), T, K, E, M)
-    nl = _live_lanes(cnt, M, exact)
     m = targets.shape[0]
     ta = np.full((m, W), np.nan)
     for j in range(W):
         M[M_DONE, j] = max_steps
         M[M_VPREV, j] = T[T_OMEGA, j] * K[K_RG, j]
     for step in range(max_steps):
-        step_fn(T, K, E, M, B, R, step, h, nsub, qs, SG, step * 0, nl)
+        _step(T, K, E, M, B, R, step, h, nsub, qs, SG, 0, exact)
         for k in range(m):
             tk = targets[k]
             for j in range(W):
@@ -1066,7 +912,7 @@ def _cycle_tile_fast(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_
     assumption, so the finiteness checks hold): within docs/sweep.md's tolerance of the
     plant."""
     _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, qs, CY,
-                _step_fast, False)
+                False)
 
 
 @njit
@@ -1074,14 +920,14 @@ def _cycle_tile_exact(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv
                       CY):
     """:func:`_cycle_tile` with the plant's arithmetic (bit for bit the rows)."""
     _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, qs, CY,
-                _step_exact, True)
+                True)
 
 
 @njit(fastmath={"contract"})
 def _accel_tile_fast(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, qs, targets, TA, AC):
     """:func:`_accel_tile` in :func:`_cycle_tile_fast`'s arithmetic."""
     _accel_tile(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, qs, targets, TA, AC,
-                _step_fast, False)
+                False)
 
 
 @njit
@@ -1089,7 +935,7 @@ def _accel_tile_exact(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, qs, target
                       AC):
     """:func:`_accel_tile` with the plant's arithmetic (bit for bit the rows)."""
     _accel_tile(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, qs, targets, TA, AC,
-                _step_exact, True)
+                True)
 
 
 # ---- drivers over tiles: prange (the CLI) or serial (a Dask task owns one core); the
@@ -1118,25 +964,22 @@ def cycle_serial(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs
 
 @njit(parallel=True)
 def cycle_parallel_exact(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs,
-                         CY, width):
-    """:func:`_cycle_tile_exact` over tiles of ``width`` <= W configurations (W, or fewer to
-    spread a few configurations over the threads: each tile advances its own lanes only)."""
+                         CY):
     n = P.shape[0]
     SG = _grade_table(nsteps, nsub, h, gx, gy, np.nan)
-    for b in prange((n + width - 1) // width):
-        lo = b * width
-        _cycle_tile_exact(lo, min(width, n - lo), X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps,
+    for b in prange((n + W - 1) // W):
+        lo = b * W
+        _cycle_tile_exact(lo, min(W, n - lo), X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps,
                           drv_every, qs, CY)
 
 
 @njit
-def cycle_serial_exact(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs, CY,
-                       width):
+def cycle_serial_exact(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs, CY):
     n = P.shape[0]
     SG = _grade_table(nsteps, nsub, h, gx, gy, np.nan)
-    for b in range((n + width - 1) // width):
-        lo = b * width
-        _cycle_tile_exact(lo, min(width, n - lo), X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps,
+    for b in range((n + W - 1) // W):
+        lo = b * W
+        _cycle_tile_exact(lo, min(W, n - lo), X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps,
                           drv_every, qs, CY)
 
 
@@ -1162,21 +1005,20 @@ def accel_serial(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC):
 
 
 @njit(parallel=True)
-def accel_parallel_exact(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC, width):
-    """:func:`_accel_tile_exact` over tiles of ``width`` <= W configurations."""
+def accel_parallel_exact(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC):
     n = P.shape[0]
     SG = _flat_table(nsub, h)
-    for b in prange((n + width - 1) // width):
-        lo = b * width
-        _accel_tile_exact(lo, min(width, n - lo), X0, P, TORQUE, nsub, SG, h, max_steps, qs,
+    for b in prange((n + W - 1) // W):
+        lo = b * W
+        _accel_tile_exact(lo, min(W, n - lo), X0, P, TORQUE, nsub, SG, h, max_steps, qs,
                           targets, TA, AC)
 
 
 @njit
-def accel_serial_exact(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC, width):
+def accel_serial_exact(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC):
     n = P.shape[0]
     SG = _flat_table(nsub, h)
-    for b in range((n + width - 1) // width):
-        lo = b * width
-        _accel_tile_exact(lo, min(width, n - lo), X0, P, TORQUE, nsub, SG, h, max_steps, qs,
+    for b in range((n + W - 1) // W):
+        lo = b * W
+        _accel_tile_exact(lo, min(W, n - lo), X0, P, TORQUE, nsub, SG, h, max_steps, qs,
                           targets, TA, AC)
