@@ -162,9 +162,15 @@ def main(job: Path) -> int:
     r["process"] = process_facts(pid)
     save()
 
-    # 3. An external ECU: can-utils' cansend, one process per frame.
+    # 3. An external ECU: can-utils' cansend, one process per frame, from a shell loop as a
+    # bench script would send them (a Python subprocess per frame took longer than the
+    # plant's 100-ms command timeout in this guest on a slow host: the plant never ran)
     r["cansend_t0"] = time.monotonic()
-    r["cansend"] = [sh("cansend", "vcan0", f)["rc"] for f in frames]
+    loop = subprocess.run(["sh", "-c", 'while read -r f; do cansend vcan0 "$f"; echo "$?"; done'],
+                          input="\n".join(frames) + "\n", capture_output=True, text=True,
+                          timeout=120)
+    r["cansend"] = [int(x) for x in loop.stdout.split()]
+    r["cansend_err"] = loop.stderr[-2000:]
     r["cansend_t1"] = time.monotonic()
     time.sleep(1.5)
     r["show_after_ecu"] = show()
