@@ -23,6 +23,7 @@ import sys
 import time
 from pathlib import Path
 
+import can
 import numpy as np
 import pytest
 from crccheck.crc import Crc8SaeJ1850
@@ -173,8 +174,20 @@ def test_cangen_flood_is_filtered_or_counted_and_the_plant_keeps_running(
     # were dropped by the kernel: at most phase 1's share (2 ids in 2048) got through
     assert loop["rx_frames"] == sum(reasons.values()) + loop["control_rejected"]
     assert loop["rx_frames"] <= summary["sent"] + N_FLOOD + N_FLOOD * 8 // 2048 + 20
-    assert reasons["OK"] >= summary["sent"]
-    assert reasons["OK"] <= summary["sent"] + 20  # rare random frames with a valid CRC
+    # the plant's CAN log holds the command frames in the order the loop judged them:
+    # the ECU's frames all arrived, and each one is accepted unless the frame before it
+    # was a random one whose CRC happened to pass (1 in 256), which moved the counter
+    # reference; such random frames may themselves be accepted
+    ecu_frames = {motor_command(TORQUE, c) for c in range(16)}
+    commands = [bytes(m.data) for m in can.LogReader(plant.run_dir / "can.blf")
+                if m.arbitration_id == 0x100]
+    assert len(commands) == sum(reasons.values())
+    assert sum(c in ecu_frames for c in commands) == summary["sent"]
+    lucky = [len(c) == 8 and c not in ecu_frames and Crc8SaeJ1850.calc(c[:7]) == c[7]
+             for c in commands]
+    after_lucky = sum(c in ecu_frames and lucky[i - 1] for i, c in enumerate(commands) if i)
+    assert summary["sent"] - after_lucky <= reasons["OK"] <= summary["sent"] + sum(lucky), \
+        (reasons, after_lucky, sum(lucky))
     assert reasons["WRONG_LENGTH"] > 0 and reasons["BAD_CHECKSUM"] > 0
     # what the socket's receive buffer held; the kernel drops the rest of a burst
     assert rejected >= 1000, reasons
