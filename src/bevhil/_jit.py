@@ -23,6 +23,8 @@ from typing import Any
 import numba
 from numba.extending import intrinsic as _numba_intrinsic
 
+from bevhil import _inline_copies
+
 JIT_OPTIONS = dict(cache=True, fastmath=False, nogil=True, error_model="numpy")
 
 
@@ -46,6 +48,8 @@ def cache_dir() -> Path:
 
 CACHE_DIR = cache_dir()
 numba.config.CACHE_DIR = str(CACHE_DIR)  # type: ignore[attr-defined]  # numba.config fills itself at import
+#: whether numba's IR inliner skips its copies of fresh IR (bevhil._inline_copies)
+INLINE_COPIES_SKIPPED = _inline_copies.install()
 
 
 def njit(*args: Any, **kwargs: Any) -> Any:
