@@ -30,9 +30,11 @@ from bevhil.vcan import provision, runner, sdguest, sdroot
 
 ROOT = Path(__file__).resolve().parents[2]
 GUEST_CHECKS = Path(__file__).with_name("guest_checks.py")
-#: MotorCommands sent by cansend: torque request, how many.
+#: MotorCommands canplayer replays: torque request, how many, how far apart (s): 3 s of
+#: commands, so the plant runs through three or more STATUS= lines (one a second)
 TORQUE_NM = 100.0
-N_FRAMES = 60
+N_FRAMES = 300
+FRAME_PERIOD_S = 0.010
 #: Boot, warm start, watchdog (5 s), RestartSec (5 s), a second start and the stop take
 #: about a minute; a cold numba cache adds one more inside UML.
 GUEST_TIMEOUT_S = 600.0
@@ -52,8 +54,10 @@ def motor_command(torque_nm: float, counter: int) -> bytes:
     return head + bytes([Crc8SaeJ1850.calc(head)])
 
 
-def cansend_frames() -> list[str]:
-    return [f"100#{motor_command(TORQUE_NM, k).hex().upper()}" for k in range(N_FRAMES)]
+def ecu_log() -> list[str]:
+    """The ECU's MotorCommands as a candump -L log (what canplayer replays), 10 ms apart."""
+    return [f"({k * FRAME_PERIOD_S:.6f}) vcan0 100#{motor_command(TORQUE_NM, k).hex().upper()}"
+            for k in range(N_FRAMES)]
 
 
 @dataclasses.dataclass
@@ -111,7 +115,7 @@ def bench(tmp_path_factory) -> Bench:
         numba_dir = "bevhil-" + _jit.CACHE_DIR.name.split("-", 1)[1]
         (job / "params.json").write_text(json.dumps({"checkout": str(ROOT),
                                                      "numba_dir": numba_dir}))
-        (job / "frames.txt").write_text("\n".join(cansend_frames()) + "\n")
+        (job / "ecu.log").write_text("\n".join(ecu_log()) + "\n")
         seeded["numba"] = _seed_numba_cache(job)
 
     try:

@@ -3,7 +3,7 @@ installs bevhil the README's way, drives ``bevhil@bench`` through systemd, and w
 what systemd, the kernel and bevhil reported to ``JOB/results.json``. It asserts nothing:
 tests/systemd/test_bench_unit.py asserts on the results on the host.
 
-    python3 guest_checks.py JOB     (JOB: params.json and frames.txt in, results out)
+    python3 guest_checks.py JOB     (JOB: params.json and ecu.log in, results out)
 """
 
 from __future__ import annotations
@@ -82,7 +82,6 @@ def process_facts(pid: str) -> dict:
 def main(job: Path) -> int:
     (job / "started").write_text(f"{time.time():.6f}")
     params = json.loads((job / "params.json").read_text())
-    frames = (job / "frames.txt").read_text().split()
     r: dict = {"params": params, "t_begin": time.monotonic()}
     out = job / "results.json"
 
@@ -162,16 +161,13 @@ def main(job: Path) -> int:
     r["process"] = process_facts(pid)
     save()
 
-    # 3. An external ECU: can-utils' cansend, one process per frame, from a shell loop as a
-    # bench script would send them (a Python subprocess per frame took longer than the
-    # plant's 100-ms command timeout in this guest on a slow host: the plant never ran)
-    r["cansend_t0"] = time.monotonic()
-    loop = subprocess.run(["sh", "-c", 'while read -r f; do cansend vcan0 "$f"; echo "$?"; done'],
-                          input="\n".join(frames) + "\n", capture_output=True, text=True,
-                          timeout=120)
-    r["cansend"] = [int(x) for x in loop.stdout.split()]
-    r["cansend_err"] = loop.stderr[-2000:]
-    r["cansend_t1"] = time.monotonic()
+    # 3. An external ECU: can-utils' canplayer replays a log of MotorCommands 10 ms apart,
+    # from one process, as a bench replays a recorded ECU. (cansend, a process per frame,
+    # took 40-100 ms a frame in this guest on a slow host: the plant went in and out of
+    # SafeState on the 100-ms command timeout, and the 1-s STATUS= lines missed Running.)
+    r["ecu_t0"] = time.monotonic()
+    r["canplayer"] = sh("canplayer", "-I", str(job / "ecu.log"), timeout=120)
+    r["ecu_t1"] = r["canplayer"]["t1"]
     time.sleep(1.5)
     r["show_after_ecu"] = show()
 

@@ -102,9 +102,9 @@ def test_status_line_shows_state_soc_and_lateness(bench):
     texts = [(t, text) for t, text in r["status_texts"]
              if text and text not in ("warming up", "running")]
     assert texts and all(STATUS.match(text) for _, text in texts), texts
-    # the plant waits in SafeState for an ECU, and runs while cansend feeds it
-    before = {text.split(":")[0] for t, text in texts if t < r["cansend_t0"]}
-    during = {text.split(":")[0] for t, text in texts if r["cansend_t0"] < t < r["stall"]["t0"]}
+    # the plant waits in SafeState for an ECU, and runs while canplayer feeds it
+    before = {text.split(":")[0] for t, text in texts if t < r["ecu_t0"]}
+    during = {text.split(":")[0] for t, text in texts if r["ecu_t0"] < t < r["stall"]["t0"]}
     assert "safe_state" in before and "running" in during, texts
 
 
@@ -145,9 +145,9 @@ def test_loop_runs_sched_fifo_pinned_with_locked_memory_and_hardening_on(bench):
                                                                           "SCHED_FIFO")
 
 
-def test_cansend_drives_the_plant_through_the_unit(bench):
+def test_canplayer_drives_the_plant_through_the_unit(bench):
     r = bench.results
-    assert r["cansend"] == [0] * N_FRAMES
+    assert r["canplayer"]["rc"] == 0, r["canplayer"]["err"]
     db = cantools.database.load_file(str(ROOT / "dbc" / "bevhil.dbc"), strict=True)
 
     def decode(fid, data):
