@@ -56,10 +56,31 @@ KERNELS = textwrap.dedent('''
 ''')
 
 
-def _plain_names(llvm: str) -> str:
-    """The LLVM IR without the numbers numba gives names in the order it compiles
-    (``B<n>v<n>`` in symbols, ``_v<n>`` in the inlined variables)."""
-    return re.sub(r"_v\d+", "", re.sub(r"B\d+v\d+", "", llvm))
+_LOCAL = re.compile(r"%([-\w.$]+)|^([-\w.$]+):", re.M)
+
+
+class _Renamer:
+    """``re.sub`` callback: each local name its number of first appearance."""
+
+    def __init__(self) -> None:
+        self.names: dict[str, str] = {}
+
+    def __call__(self, m: re.Match[str]) -> str:
+        new = self.names.setdefault(m.group(1) or m.group(2), f"v{len(self.names)}")
+        return f"%{new}" if m.group(1) else f"{new}:"
+
+
+def _canonical(llvm: str) -> list[str]:
+    """The functions' bodies of an LLVM module, every local value and block label renamed
+    by its first appearance and numba's ``B<n>v<n>`` taken out of the symbols: numba
+    numbers them (inlined variables, block labels, versions) by counters that run over
+    everything the process compiled before. (Runs of blanks are one: LLVM pads the
+    ``; preds`` comments to a column after the label.)"""
+    bodies = []
+    llvm = re.sub(r"B\d+v\d+", "", llvm)
+    for body in re.findall(r"^define .*?^}$", llvm, flags=re.S | re.M):
+        bodies.append(re.sub(r"[ \t]+", " ", _LOCAL.sub(_Renamer(), body)))
+    return bodies
 
 
 def _compile_and_run(ns: dict) -> tuple[str, list[float]]:
@@ -67,7 +88,7 @@ def _compile_and_run(ns: dict) -> tuple[str, list[float]]:
     out = ns["tile"](T, 50, 0.01)
     llvm = next(iter(ns["tile"].inspect_llvm().values()))
     # the names numba numbers in the order it compiles (B<n>v<n>) aside
-    return _plain_names(llvm), [float(x) for x in out.ravel()]
+    return llvm, [float(x) for x in out.ravel()]
 
 
 def test_installed_for_this_numba():
@@ -102,7 +123,8 @@ def test_the_inlined_code_is_the_same_with_and_without_the_copies(tmp_path):
     ns = runpy.run_path(str(src))
     llvm, out = _compile_and_run(ns)
     assert np.array_equal(np.array(out).view(np.int64), np.array(plain_out).view(np.int64))
-    assert llvm == _plain_names(plain_llvm)
+    assert _canonical(llvm) == _canonical(plain_llvm)
+    assert len(_canonical(llvm)) >= 2  # the kernel and its CPython wrapper
     # the helpers were inlined: no call to them is left, their comparisons are here
     assert not re.search(r"call .*@\S*(stage|fmin|substep)", llvm)
     assert llvm.count("fcmp") >= 6

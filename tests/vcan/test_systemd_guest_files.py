@@ -32,7 +32,9 @@ def test_root_key_names_every_input_and_changes_with_them(modules):
     spec = sdroot.RootSpec(checkout=ROOT, modules=modules)
     key = spec.key()
     assert key["releases"] == ["7.2.7"]
-    assert "numba>=0.59" in key["requirements"] and "setuptools>=68" in key["requirements"]
+    # runtime dependencies and the build backend's, as pyproject.toml has them
+    assert "numba>=0.59" in key["requirements"]
+    assert any(r.startswith("setuptools>=") for r in key["requirements"]), key["requirements"]
     assert spec.digest() == sdroot.RootSpec(checkout=ROOT, modules=modules).digest()
     other = dataclasses.replace(spec, packages=(*spec.packages, "vim"))
     assert other.digest() != spec.digest()
