@@ -165,9 +165,7 @@ def main(job: Path) -> int:
     # from one process, as a bench replays a recorded ECU. (cansend, a process per frame,
     # took 40-100 ms a frame in this guest on a slow host: the plant went in and out of
     # SafeState on the 100-ms command timeout, and the 1-s STATUS= lines missed Running.)
-    r["ecu_t0"] = time.monotonic()
     r["canplayer"] = sh("canplayer", "-I", str(job / "ecu.log"), timeout=120)
-    r["ecu_t1"] = r["canplayer"]["t1"]
     time.sleep(1.5)
     r["show_after_ecu"] = show()
 

@@ -103,8 +103,9 @@ def test_status_line_shows_state_soc_and_lateness(bench):
              if text and text not in ("warming up", "running")]
     assert texts and all(STATUS.match(text) for _, text in texts), texts
     # the plant waits in SafeState for an ECU, and runs while canplayer feeds it
-    before = {text.split(":")[0] for t, text in texts if t < r["ecu_t0"]}
-    during = {text.split(":")[0] for t, text in texts if r["ecu_t0"] < t < r["stall"]["t0"]}
+    ecu_t0 = r["canplayer"]["t0"]
+    before = {text.split(":")[0] for t, text in texts if t < ecu_t0}
+    during = {text.split(":")[0] for t, text in texts if ecu_t0 < t < r["stall"]["t0"]}
     assert "safe_state" in before and "running" in during, texts
 
 
