@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import shutil
 import subprocess
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -32,9 +33,12 @@ def test_root_key_names_every_input_and_changes_with_them(modules):
     spec = sdroot.RootSpec(checkout=ROOT, modules=modules)
     key = spec.key()
     assert key["releases"] == ["7.2.7"]
-    # runtime dependencies and the build backend's, as pyproject.toml has them
+    # runtime dependencies and the build backend's, exactly as pyproject.toml has them
+    pyproject = tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))
     assert "numba>=0.59" in key["requirements"]
-    assert any(r.startswith("setuptools>=") for r in key["requirements"]), key["requirements"]
+    assert key["requirements"] == [*pyproject["project"]["dependencies"],
+                                   *pyproject["build-system"]["requires"]]
+    assert any(r.startswith("setuptools>=") for r in key["requirements"])
     assert spec.digest() == sdroot.RootSpec(checkout=ROOT, modules=modules).digest()
     other = dataclasses.replace(spec, packages=(*spec.packages, "vim"))
     assert other.digest() != spec.digest()
