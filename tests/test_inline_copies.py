@@ -53,6 +53,12 @@ KERNELS = textwrap.dedent('''
             for j in range(T.shape[1]):
                 substep(T, j, h)
         return T
+
+    def run():
+        """tile's LLVM IR and its results, as floats."""
+        T = np.linspace(-1.0, 1.0, 16).reshape(2, 8).copy()
+        out = tile(T, 50, 0.01)
+        return next(iter(tile.inspect_llvm().values())), [float(x) for x in out.ravel()]
 ''')
 
 
@@ -83,14 +89,6 @@ def _canonical(llvm: str) -> list[str]:
     return bodies
 
 
-def _compile_and_run(ns: dict) -> tuple[str, list[float]]:
-    T = np.linspace(-1.0, 1.0, 16).reshape(2, 8).copy()
-    out = ns["tile"](T, 50, 0.01)
-    llvm = next(iter(ns["tile"].inspect_llvm().values()))
-    # the names numba numbers in the order it compiles (B<n>v<n>) aside
-    return llvm, [float(x) for x in out.ravel()]
-
-
 def test_installed_for_this_numba():
     if _inline_copies._version() not in _inline_copies.TESTED:
         pytest.skip(f"numba {numba.__version__} is not one _inline_copies was read against")
@@ -103,16 +101,10 @@ def test_the_inlined_code_is_the_same_with_and_without_the_copies(tmp_path):
     src = tmp_path / "kernels.py"
     src.write_text(KERNELS)
     child = textwrap.dedent(f'''
-        import json, re, runpy, sys
-        import numpy as np
-        sys.path.insert(0, {str(tmp_path)!r})
+        import json, runpy
         from bevhil import _jit
         assert _jit.INLINE_COPIES_SKIPPED is False
-        ns = runpy.run_path({str(src)!r})
-        T = np.linspace(-1.0, 1.0, 16).reshape(2, 8).copy()
-        out = ns["tile"](T, 50, 0.01)
-        llvm = next(iter(ns["tile"].inspect_llvm().values()))
-        print(json.dumps([llvm, [float(x) for x in out.ravel()]]))
+        print(json.dumps(runpy.run_path({str(src)!r})["run"]()))
     ''')
     env = dict(os.environ, BEVHIL_NUMBA_INLINE_COPIES="1")
     r = subprocess.run([sys.executable, "-c", child], capture_output=True, text=True, env=env,
@@ -120,8 +112,7 @@ def test_the_inlined_code_is_the_same_with_and_without_the_copies(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     plain_llvm, plain_out = json.loads(r.stdout.strip().splitlines()[-1])
 
-    ns = runpy.run_path(str(src))
-    llvm, out = _compile_and_run(ns)
+    llvm, out = runpy.run_path(str(src))["run"]()
     assert np.array_equal(np.array(out).view(np.int64), np.array(plain_out).view(np.int64))
     assert _canonical(llvm) == _canonical(plain_llvm)
     assert len(_canonical(llvm)) >= 2  # the kernel and its CPython wrapper
