@@ -69,12 +69,14 @@ def cycle_rows(b, parallel):
 
 def cycle_lanes(b, parallel, exact=False):
     CY = np.zeros((b.n, bk.NCY))
+    args = (b.X0, b.P, b.G, b.BLEND, int(b.NSUB[0]), b.cycle.grade_x, b.cycle.grade_rad,
+            b.cycle.t, b.cycle.v, b.h, b.nsteps, b.drv_every, b.qs, CY)
     if exact:
         fn = lanes.cycle_parallel_exact if parallel else lanes.cycle_serial_exact
+        fn(*args, lanes.W)
     else:
         fn = lanes.cycle_parallel if parallel else lanes.cycle_serial
-    fn(b.X0, b.P, b.G, b.BLEND, int(b.NSUB[0]), b.cycle.grade_x, b.cycle.grade_rad, b.cycle.t,
-       b.cycle.v, b.h, b.nsteps, b.drv_every, b.qs, CY)
+        fn(*args)
     return CY
 
 

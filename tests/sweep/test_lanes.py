@@ -19,6 +19,7 @@ from bevhil.sweep.metrics import (
     derive,
     ill_conditioned,
     prepare_batch,
+    redo_width,
     run_kernels,
 )
 
@@ -126,6 +127,18 @@ def test_lanes_equal_rows_on_udds_where_batteries_run_empty():
     assert (ref["CY"][:, 0] < b.nsteps).sum() >= 2  # runs that end early are in the set
     for key in ("CY", "TA", "AC"):
         np.testing.assert_array_equal(got[key], ref[key], err_msg=key)
+    # exact tiles narrower than W (a redo spreads its configurations over the threads in
+    # tiles of a multiple of VEC, and a tile advances only its own lanes): the same bits
+    assert np.all(b.NSUB == b.NSUB[0])
+    for width in (lanes.VEC, 3 * lanes.VEC):
+        cy, ta, ac = np.zeros_like(ref["CY"]), np.zeros_like(ref["TA"]), np.zeros_like(ref["AC"])
+        lanes.cycle_parallel_exact(b.X0, b.P, b.G, b.BLEND, int(b.NSUB[0]), b.cycle.grade_x,
+                                   b.cycle.grade_rad, b.cycle.t, b.cycle.v, b.h, b.nsteps,
+                                   b.drv_every, b.qs, cy, width)
+        lanes.accel_parallel_exact(b.X0, b.P, b.TORQUE, int(b.NSUB[0]), b.h, b.accel_steps,
+                                   b.qs, b.targets, ta, ac, width)
+        for key, v in (("CY", cy), ("TA", ta), ("AC", ac)):
+            np.testing.assert_array_equal(v, ref[key], err_msg=f"{key}, width {width}")
     # the fast tiles: the ill-conditioned runs (they include every one that ends early, and
     # without the redo they would be off by up to 46% here) bit for bit, the others within
     # the tolerance
@@ -181,6 +194,14 @@ def test_distance_terrain_takes_the_row_kernels():
     ref = run_kernels(b, parallel=False, kernel="rows")
     for key in got:
         np.testing.assert_array_equal(got[key], ref[key])
+
+
+def test_redo_width_spreads_a_few_configurations_over_the_threads():
+    assert redo_width(12, 2) == lanes.VEC  # two tiles of 8 and 4 lanes, one a thread
+    assert redo_width(12, 1) == 2 * lanes.VEC  # serial: one tile of 12 (16 lanes)
+    assert redo_width(40, 2) == 3 * lanes.VEC
+    assert redo_width(1000, 2) == lanes.W
+    assert redo_width(1, 8) == lanes.VEC
 
 
 def test_unknown_kernel_is_one_line():

@@ -130,6 +130,10 @@ from bevhil.sweep.batch import (
 )
 
 W = 32  # lanes per tile (4 AVX-512 or 8 AVX2 vectors)
+#: the exact tiles advance only the first ``VEC * ceil(cnt / VEC)`` lanes of a tile of
+#: ``cnt`` configurations (one AVX-512 vector of doubles, two AVX2 ones): a redo of a few
+#: configurations costs its own lanes, not a whole tile (docs/sweep.md, "Tolerance")
+VEC = 8
 
 # ---- tile rows: state T ----
 T_SOC, T_VTS, T_VTL, T_IM, T_OMEGA, T_POS = 0, 1, 2, 3, 4, 5
@@ -233,11 +237,19 @@ def _refresh_exps(T, E, R, exact):
     passes: the lanes due (a few every few dozen steps) are gathered into ``R`` first, then
     only those call exp. In one loop LLVM vectorizes the lane loop, speculates the six exps
     for every lane (scalarized libm calls, 192 a substep) and masks the stores: a quarter
-    of the kernel's time."""
+    of the kernel's time. The gather is scalar code (a store at a moving index), so it
+    runs only where a vectorized count says a lane is due: most substeps none is."""
+    reach = EXP_CACHE_REACH if exact else FAST_CACHE_REACH
+    due = 0
+    for j in range(W):
+        s = _fmin(_fmax(T[T_SOC, j], 0.0), 1.0)
+        keep = (E[E_VALID, j] == 1.0) & (abs(s - E[E_REF, j]) <= reach)
+        due += 0 if keep else 1
+    if due == 0:
+        return
     n = 0
     for j in range(W):
         s = _fmin(_fmax(T[T_SOC, j], 0.0), 1.0)
-        reach = EXP_CACHE_REACH if exact else FAST_CACHE_REACH
         keep = (E[E_VALID, j] == 1.0) & (abs(s - E[E_REF, j]) <= reach)
         R[n] = j
         n += 0 if keep else 1
@@ -392,12 +404,16 @@ def _fmax(a, b):
 
 @njit(inline="always")
 def _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0, dbts, atl0,
-           datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j, sin_a, cos_a, acc, exact):
+           datl, btl0, dbtl, i_ref, i_lo, i_hi, fbm, K, j, sin_a, cos_a, acc, exact,
+           settled):
     """model.dynamics_at for one lane (torque mode): the derivatives of the 12 tile states.
     ``acc`` = (g_ts, g_tl, cv_ts, cv_tl): the loss and capacitance-variation coefficients.
     ``exact`` (a constant where inlined): libm's ``tanh(v / v_eps)``, else
-    :func:`_tanh_poly` of ``v * (1 / v_eps)``. (At most 30 arguments: beyond that CPython
-    passes them as a tuple, which numba's inliner does not take.)"""
+    :func:`_tanh_poly` of ``v * (1 / v_eps)``. ``settled`` (a constant: the fast
+    quasi-static copy): ``im`` is I_ref, so I' = 0 and ``L_a I'`` are left out instead of
+    computed as ``(I_ref - I_ref) / tau_c`` (the same values wherever I_ref is finite).
+    (At most 30 arguments: beyond that CPython passes them as a tuple, which numba's
+    inliner does not take.)"""
     gts, gtl, cvts, cvtl = acc
     k = K[K_K, j]
     ra = K[K_RA, j]
@@ -426,8 +442,10 @@ def _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0,
     a_tl = atl0 + datl * ds
     b_tl = btl0 + dbtl * ds
     e_th = voc - vts - vtl
-    di = (i_ref - im) * inv_tau
-    vm = ra * im + la * di + k * omega
+    di_loop = (i_ref - im) * inv_tau
+    di = 0.0 if settled else di_loop
+    vm_loop = ra * im + la * di + k * omega
+    vm = ra * im + k * omega if settled else vm_loop
     p_conv = ca + cb * abs(im) + cc * im * im
     p_pack = vm * im + p_conv
     # battery.pack_current_for_power as selects
@@ -462,6 +480,14 @@ def _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0,
     e_cvar = dsoc * (cvts * vts * vts + cvtl * vtl * vtl) if exact else 0.0
     return (dsoc, dvts, dvtl, di, domega, v, v_t * ip, ra * im * im, p_conv, f_brake * v,
             f_res * v, voc * ip, e_batt, e_cvar)
+
+
+@njit(inline="always")
+def _i_in(im, h, di, settled):
+    """The motor current ``im + h * di`` at a stage or the step's end, or ``im`` (I_ref,
+    ``settled``: the fast quasi-static copy, where ``di`` is 0)."""
+    i_next = im + h * di
+    return im if settled else i_next
 
 
 @njit(inline="always")
@@ -612,6 +638,9 @@ def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4,
 
     im_x = T[T_IM, j]
     im = i_ref if qs else im_x
+    # the fast quasi-static copy leaves the current loop out (``_stage``): I stays I_ref
+    # through the substep instead of I_ref + h (I_ref - I_ref) / tau_c
+    settled = qs and not exact
     q0 = T[T_POS, j]
     hh = 0.5 * hs
     acc = (q_gts, q_gtl, q_cvts, q_cvtl)
@@ -619,22 +648,25 @@ def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4,
      a14) = _stage(
         soc, vts, vtl, im, omega, s, c_voc, c_dvoc, c_rs, c_drs, c_ats, c_dats, c_bts,
         c_dbts, c_atl, c_datl, c_btl, c_dbtl, i_ref, i_lo, i_hi, fbm, K, j, sa1, ca1, acc,
-        exact)
+        exact, settled)
     (b1, b2, b3, b4, b5, b6, b7, b8, b9, b10, b11, b12, b13,
      b14) = _stage(
-        soc + hh * a1, vts + hh * a2, vtl + hh * a3, im + hh * a4, omega + hh * a5, s, c_voc,
+        soc + hh * a1, vts + hh * a2, vtl + hh * a3, _i_in(im, hh, a4, settled), omega + hh * a5,
+        s, c_voc,
         c_dvoc, c_rs, c_drs, c_ats, c_dats, c_bts, c_dbts, c_atl, c_datl, c_btl, c_dbtl,
-        i_ref, i_lo, i_hi, fbm, K, j, sa2, ca2, acc, exact)
+        i_ref, i_lo, i_hi, fbm, K, j, sa2, ca2, acc, exact, settled)
     (c1, c2, c3, c4, c5, c6, c7, c8, c9, c10, c11, c12, c13,
      c14) = _stage(
-        soc + hh * b1, vts + hh * b2, vtl + hh * b3, im + hh * b4, omega + hh * b5, s, c_voc,
+        soc + hh * b1, vts + hh * b2, vtl + hh * b3, _i_in(im, hh, b4, settled), omega + hh * b5,
+        s, c_voc,
         c_dvoc, c_rs, c_drs, c_ats, c_dats, c_bts, c_dbts, c_atl, c_datl, c_btl, c_dbtl,
-        i_ref, i_lo, i_hi, fbm, K, j, sa2, ca2, acc, exact)
+        i_ref, i_lo, i_hi, fbm, K, j, sa2, ca2, acc, exact, settled)
     (d1, d2, d3, d4, d5, d6, d7, d8, d9, d10, d11, d12, d13,
      d14) = _stage(
-        soc + hs * c1, vts + hs * c2, vtl + hs * c3, im + hs * c4, omega + hs * c5, s, c_voc,
+        soc + hs * c1, vts + hs * c2, vtl + hs * c3, _i_in(im, hs, c4, settled), omega + hs * c5,
+        s, c_voc,
         c_dvoc, c_rs, c_drs, c_ats, c_dats, c_bts, c_dbts, c_atl, c_datl, c_btl, c_dbtl,
-        i_ref, i_lo, i_hi, fbm, K, j, sa4, ca4, acc, exact)
+        i_ref, i_lo, i_hi, fbm, K, j, sa4, ca4, acc, exact, settled)
     n1 = a1 + 2.0 * b1 + 2.0 * c1 + d1
     n2 = a2 + 2.0 * b2 + 2.0 * c2 + d2
     n3 = a3 + 2.0 * b3 + 2.0 * c3 + d3
@@ -650,10 +682,14 @@ def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4,
     n13 = a13 + 2.0 * b13 + 2.0 * c13 + d13
     n14 = a14 + 2.0 * b14 + 2.0 * c14 + d14
     # x * 0 is 0 for finite x, NaN otherwise (math.isfinite becomes llvm.is.fpclass,
-    # which does not vectorize)
-    z = (n1 * 0.0 + n2 * 0.0 + n3 * 0.0 + n4 * 0.0 + n5 * 0.0 + n6 * 0.0 + n7 * 0.0
-         + n8 * 0.0 + n9 * 0.0 + n10 * 0.0 + n11 * 0.0 + n12 * 0.0 + n13 * 0.0
-         + n14 * 0.0)
+    # which does not vectorize). The fast copies test the sum (14 operations instead of
+    # 27): it is not finite where any term is not, and otherwise only if it overflows,
+    # which no finite state comes near (and a run that ends early is redone exactly)
+    z_each = (n1 * 0.0 + n2 * 0.0 + n3 * 0.0 + n4 * 0.0 + n5 * 0.0 + n6 * 0.0 + n7 * 0.0
+              + n8 * 0.0 + n9 * 0.0 + n10 * 0.0 + n11 * 0.0 + n12 * 0.0 + n13 * 0.0
+              + n14 * 0.0)
+    z_sum = (n1 + n2 + n3 + n4 + n5 + n6 + n7 + n8 + n9 + n10 + n11 + n12 + n13 + n14) * 0.0
+    z = z_each if exact else z_sum
     finite = z == 0.0
     alive = M[M_ALIVE, j] > 0.5
     go = finite & alive
@@ -670,7 +706,7 @@ def _substep(T, K, E, M, j, hs, torque, blend, qs, sa1, ca1, sa2, ca2, sa4, ca4,
     T[T_VTS, j] = nw if go else vts
     nw = vtl + h6 * n3
     T[T_VTL, j] = nw if go else vtl
-    nw = im + h6 * n4
+    nw = _i_in(im, h6, n4, settled)
     T[T_IM, j] = nw if go else im
     nw = omega + h6 * n5
     T[T_OMEGA, j] = nw if go else omega
@@ -752,8 +788,8 @@ def _lane_substep(T, K, E, M, j, step, hs, qs, sa1, ca1, sa2, ca2, sa4, ca4, exa
 
 
 @njit(inline="always")
-def _step(T, K, E, M, B, R, step, h, nsub, qs, SG, base, exact):
-    """One plant step of every lane: ``nsub`` RK4 substeps (the grade's sin and cos from
+def _step(T, K, E, M, B, R, step, h, nsub, qs, SG, base, nl, exact):
+    """One plant step of the first ``nl`` lanes: ``nsub`` RK4 substeps (the grade's sin and cos from
     rows ``base + sub`` of :func:`_grade_table`), roll-back of lanes whose increment was not
     finite (``M_DONE`` = ``step``, lane dead), SOC clamp."""
     if nsub > 1:
@@ -765,7 +801,7 @@ def _step(T, K, E, M, B, R, step, h, nsub, qs, SG, base, exact):
         r = base + sub
         sa1, ca1, sa2, ca2, sa4, ca4 = SG[r, 0], SG[r, 1], SG[r, 2], SG[r, 3], SG[r, 4], SG[r, 5]
         _refresh_exps(T, E, R, exact)
-        for j in range(W):
+        for j in range(nl):
             _lane_substep(T, K, E, M, j, step, hs, qs, sa1, ca1, sa2, ca2, sa4, ca4, exact)
     any_dead_now = False
     for j in range(W):
@@ -777,6 +813,20 @@ def _step(T, K, E, M, B, R, step, h, nsub, qs, SG, base, exact):
             if M[M_DONE, j] == step and M[M_ALIVE, j] < 0.5:
                 for r in range(NT):
                     T[r, j] = B[r, j]
+
+
+@njit(inline="always")
+def _live_lanes(cnt, M, exact):
+    """How many lanes a tile advances: all ``W`` (fast: a constant trip count, so which lane
+    a configuration takes cannot change how LLVM contracts its arithmetic), or ``cnt``
+    rounded up to ``VEC`` (exact: IEEE operations only, the same bits in a vector lane or
+    in scalar code); the lanes past that are marked dead, so that a tile stops when its own
+    configurations are done."""
+    nl = VEC * ((cnt + VEC - 1) // VEC)
+    nl = nl if exact else W
+    for j in range(nl, W):
+        M[M_ALIVE, j] = 0.0
+    return nl
 
 
 @njit(inline="always")
@@ -792,6 +842,7 @@ def _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every
     B = np.empty((NT, W))
     R = np.empty(W, np.int64)
     _load_tile(lo, cnt, X0, P, np.zeros(X0.shape[0]), BLEND, T, K, E, M)
+    nl = _live_lanes(cnt, M, exact)
     for j in range(W):
         g = G[lo + min(j, cnt - 1)]
         M[M_KP, j] = g[D_KP]
@@ -827,7 +878,7 @@ def _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every
                 M[M_INT, j] += dt * (M[M_KI, j] * e + M[M_KAW, j] * (u - u_unsat))
                 K[K_TORQUE, j] = u
                 K[K_IUNSAT, j] = u / K[K_K, j]
-        _step(T, K, E, M, B, R, step, h, nsub, qs, SG, step * nsub, exact)
+        _step(T, K, E, M, B, R, step, h, nsub, qs, SG, step * nsub, nl, exact)
         if step % 64 == 63:
             n_alive = 0.0
             for j in range(W):
@@ -861,13 +912,14 @@ def _accel_tile(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, qs, targets, TA,
     B = np.empty((NT, W))
     R = np.empty(W, np.int64)
     _load_tile(lo, cnt, X0, P, TORQUE, np.zeros(X0.shape[0]), T, K, E, M)
+    nl = _live_lanes(cnt, M, exact)
     m = targets.shape[0]
     ta = np.full((m, W), np.nan)
     for j in range(W):
         M[M_DONE, j] = max_steps
         M[M_VPREV, j] = T[T_OMEGA, j] * K[K_RG, j]
     for step in range(max_steps):
-        _step(T, K, E, M, B, R, step, h, nsub, qs, SG, 0, exact)
+        _step(T, K, E, M, B, R, step, h, nsub, qs, SG, 0, nl, exact)
         for k in range(m):
             tk = targets[k]
             for j in range(W):
@@ -901,45 +953,72 @@ def _accel_tile(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, qs, targets, TA,
         AC[lo + j, AC_V_END] = T[T_OMEGA, j] * K[K_RG, j]
 
 
-# ---- one compiled copy per arithmetic: ``exact`` is a constant in each, so LLVM folds the
-# selects on it before it vectorizes (the flag costs nothing in the loop) -----------------
+# ---- one compiled copy per arithmetic and plant: ``exact`` and ``qs`` are constants in
+# each, so LLVM folds the selects on them before it vectorizes (the flags cost nothing in
+# the loop) and the fast quasi-static copy leaves the current loop out --------------------
 
 @njit(fastmath={"contract"})
-def _cycle_tile_fast(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, qs,
-                     CY):
-    """:func:`_cycle_tile` with reciprocals, the series tanh and fused multiply-adds (numba's
-    ``fastmath={"contract"}``: ``a * b + c`` may round once; nothing reordered, no finite-math
-    assumption, so the finiteness checks hold): within docs/sweep.md's tolerance of the
-    plant."""
-    _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, qs, CY,
+def _cycle_tile_fast_qs(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, CY):
+    """:func:`_cycle_tile` of the quasi-static plant with reciprocals, the series tanh and
+    fused multiply-adds (numba's ``fastmath={"contract"}``: ``a * b + c`` may round once;
+    nothing reordered, no finite-math assumption, so the finiteness checks hold), the
+    current loop left out (``_stage``'s ``settled``): within docs/sweep.md's tolerance of
+    the plant."""
+    _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, True, CY,
+                False)
+
+
+@njit(fastmath={"contract"})
+def _cycle_tile_fast_full(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every,
+                          CY):
+    """:func:`_cycle_tile_fast_qs` for the full plant (the current loop integrated)."""
+    _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, False, CY,
                 False)
 
 
 @njit
-def _cycle_tile_exact(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, qs,
-                      CY):
-    """:func:`_cycle_tile` with the plant's arithmetic (bit for bit the rows)."""
-    _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, qs, CY,
+def _cycle_tile_exact_qs(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every,
+                         CY):
+    """:func:`_cycle_tile` of the quasi-static plant with the plant's arithmetic (bit for
+    bit the rows)."""
+    _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, True, CY,
+                True)
+
+
+@njit
+def _cycle_tile_exact_full(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every,
+                           CY):
+    """:func:`_cycle_tile_exact_qs` for the full plant."""
+    _cycle_tile(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, False, CY,
                 True)
 
 
 @njit(fastmath={"contract"})
-def _accel_tile_fast(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, qs, targets, TA, AC):
-    """:func:`_accel_tile` in :func:`_cycle_tile_fast`'s arithmetic."""
-    _accel_tile(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, qs, targets, TA, AC,
-                False)
+def _accel_tile_fast_qs(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, targets, TA, AC):
+    """:func:`_accel_tile` in :func:`_cycle_tile_fast_qs`'s arithmetic and plant."""
+    _accel_tile(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, True, targets, TA, AC, False)
+
+
+@njit(fastmath={"contract"})
+def _accel_tile_fast_full(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, targets, TA, AC):
+    """:func:`_accel_tile` in :func:`_cycle_tile_fast_full`'s arithmetic and plant."""
+    _accel_tile(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, False, targets, TA, AC, False)
 
 
 @njit
-def _accel_tile_exact(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, qs, targets, TA,
-                      AC):
-    """:func:`_accel_tile` with the plant's arithmetic (bit for bit the rows)."""
-    _accel_tile(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, qs, targets, TA, AC,
-                True)
+def _accel_tile_exact_qs(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, targets, TA, AC):
+    """:func:`_accel_tile` of the quasi-static plant with the plant's arithmetic."""
+    _accel_tile(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, True, targets, TA, AC, True)
+
+
+@njit
+def _accel_tile_exact_full(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, targets, TA, AC):
+    """:func:`_accel_tile` of the full plant with the plant's arithmetic."""
+    _accel_tile(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, False, targets, TA, AC, True)
 
 
 # ---- drivers over tiles: prange (the CLI) or serial (a Dask task owns one core); the
-# ``_exact`` ones bit for bit the rows --------------------------------------------------
+# ``_exact`` ones bit for bit the rows. ``qs`` picks the plant's copy of the tile ---------
 
 @njit(parallel=True)
 def cycle_parallel(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs, CY):
@@ -948,8 +1027,11 @@ def cycle_parallel(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, 
     SG = _grade_table(nsteps, nsub, h, gx, gy, np.nan)
     for b in prange((n + W - 1) // W):
         lo = b * W
-        _cycle_tile_fast(lo, min(W, n - lo), X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps,
-                         drv_every, qs, CY)
+        cnt = min(W, n - lo)
+        if qs:
+            _cycle_tile_fast_qs(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, CY)
+        else:
+            _cycle_tile_fast_full(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, CY)
 
 
 @njit
@@ -958,29 +1040,39 @@ def cycle_serial(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs
     SG = _grade_table(nsteps, nsub, h, gx, gy, np.nan)
     for b in range((n + W - 1) // W):
         lo = b * W
-        _cycle_tile_fast(lo, min(W, n - lo), X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps,
-                         drv_every, qs, CY)
+        cnt = min(W, n - lo)
+        if qs:
+            _cycle_tile_fast_qs(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, CY)
+        else:
+            _cycle_tile_fast_full(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, CY)
 
 
 @njit(parallel=True)
-def cycle_parallel_exact(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs,
-                         CY):
+def cycle_parallel_exact(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs, CY,
+        width):
     n = P.shape[0]
     SG = _grade_table(nsteps, nsub, h, gx, gy, np.nan)
-    for b in prange((n + W - 1) // W):
-        lo = b * W
-        _cycle_tile_exact(lo, min(W, n - lo), X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps,
-                          drv_every, qs, CY)
+    for b in prange((n + width - 1) // width):
+        lo = b * width
+        cnt = min(width, n - lo)
+        if qs:
+            _cycle_tile_exact_qs(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, CY)
+        else:
+            _cycle_tile_exact_full(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, CY)
 
 
 @njit
-def cycle_serial_exact(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs, CY):
+def cycle_serial_exact(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs, CY,
+        width):
     n = P.shape[0]
     SG = _grade_table(nsteps, nsub, h, gx, gy, np.nan)
-    for b in range((n + W - 1) // W):
-        lo = b * W
-        _cycle_tile_exact(lo, min(W, n - lo), X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps,
-                          drv_every, qs, CY)
+    for b in range((n + width - 1) // width):
+        lo = b * width
+        cnt = min(width, n - lo)
+        if qs:
+            _cycle_tile_exact_qs(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, CY)
+        else:
+            _cycle_tile_exact_full(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, CY)
 
 
 @njit(parallel=True)
@@ -990,8 +1082,11 @@ def accel_parallel(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC):
     SG = _flat_table(nsub, h)
     for b in prange((n + W - 1) // W):
         lo = b * W
-        _accel_tile_fast(lo, min(W, n - lo), X0, P, TORQUE, nsub, SG, h, max_steps, qs,
-                         targets, TA, AC)
+        cnt = min(W, n - lo)
+        if qs:
+            _accel_tile_fast_qs(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, targets, TA, AC)
+        else:
+            _accel_tile_fast_full(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, targets, TA, AC)
 
 
 @njit
@@ -1000,25 +1095,34 @@ def accel_serial(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC):
     SG = _flat_table(nsub, h)
     for b in range((n + W - 1) // W):
         lo = b * W
-        _accel_tile_fast(lo, min(W, n - lo), X0, P, TORQUE, nsub, SG, h, max_steps, qs,
-                         targets, TA, AC)
+        cnt = min(W, n - lo)
+        if qs:
+            _accel_tile_fast_qs(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, targets, TA, AC)
+        else:
+            _accel_tile_fast_full(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, targets, TA, AC)
 
 
 @njit(parallel=True)
-def accel_parallel_exact(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC):
+def accel_parallel_exact(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC, width):
     n = P.shape[0]
     SG = _flat_table(nsub, h)
-    for b in prange((n + W - 1) // W):
-        lo = b * W
-        _accel_tile_exact(lo, min(W, n - lo), X0, P, TORQUE, nsub, SG, h, max_steps, qs,
-                          targets, TA, AC)
+    for b in prange((n + width - 1) // width):
+        lo = b * width
+        cnt = min(width, n - lo)
+        if qs:
+            _accel_tile_exact_qs(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, targets, TA, AC)
+        else:
+            _accel_tile_exact_full(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, targets, TA, AC)
 
 
 @njit
-def accel_serial_exact(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC):
+def accel_serial_exact(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC, width):
     n = P.shape[0]
     SG = _flat_table(nsub, h)
-    for b in range((n + W - 1) // W):
-        lo = b * W
-        _accel_tile_exact(lo, min(W, n - lo), X0, P, TORQUE, nsub, SG, h, max_steps, qs,
-                          targets, TA, AC)
+    for b in range((n + width - 1) // width):
+        lo = b * width
+        cnt = min(width, n - lo)
+        if qs:
+            _accel_tile_exact_qs(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, targets, TA, AC)
+        else:
+            _accel_tile_exact_full(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, targets, TA, AC)

@@ -33,6 +33,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from bevhil.config.schema import Config
@@ -203,6 +204,16 @@ def ill_conditioned(b: BatchInputs, cy: np.ndarray) -> np.ndarray:
     return np.asarray(bad, dtype=bool)
 
 
+def redo_width(n: int, threads: int) -> int:
+    """Configurations per exact tile for ``n`` of them on ``threads`` threads: a whole tile
+    (``lanes.W``) where there are enough to give every thread whole tiles, else fewer (a
+    multiple of ``lanes.VEC``) so that every thread gets a share. An exact tile advances
+    only its own lanes, so the redo of a few configurations after the fast pass costs
+    their lanes spread over the threads instead of a whole tile on one thread."""
+    share = -(-n // max(1, threads))
+    return int(min(lanes.W, lanes.VEC * -(-share // lanes.VEC)))
+
+
 def run_kernels(b: BatchInputs, parallel: bool = True,
                 kernel: str = "lanes") -> dict[str, np.ndarray]:
     """Run every experiment for every row of ``b``; raw kernel outputs.
@@ -229,31 +240,30 @@ def run_kernels(b: BatchInputs, parallel: bool = True,
            b.cycle.t, b.cycle.v, b.h, b.nsteps, b.drv_every, b.qs, b.targets, b.accel_steps,
            b.v_grade, b.v_cap, b.alpha_max, CY, TA, AC, ST)
         return {"CY": CY, "TA": TA, "AC": AC, "ST": ST}
-    if kernel == "lanes":
-        cyc = lanes.cycle_parallel if parallel else lanes.cycle_serial
-        acc = lanes.accel_parallel if parallel else lanes.accel_serial
-    else:
-        cyc = lanes.cycle_parallel_exact if parallel else lanes.cycle_serial_exact
-        acc = lanes.accel_parallel_exact if parallel else lanes.accel_serial_exact
+    cyx = lanes.cycle_parallel_exact if parallel else lanes.cycle_serial_exact
+    acx = lanes.accel_parallel_exact if parallel else lanes.accel_serial_exact
     for nsub in np.unique(b.NSUB):
         rows = np.flatnonzero(b.NSUB == nsub)
         g = b if rows.size == n else b.take(rows)
         cy = np.zeros((g.n, bk.NCY))
         ta = np.zeros((g.n, b.targets.shape[0]))
         ac = np.zeros((g.n, bk.NAC))
-        cyc(g.X0, g.P, g.G, g.BLEND, int(nsub), g.cycle.grade_x, g.cycle.grade_rad, g.cycle.t,
-            g.cycle.v, g.h, g.nsteps, g.drv_every, g.qs, cy)
-        acc(g.X0, g.P, g.TORQUE, int(nsub), g.h, g.accel_steps, g.qs, g.targets, ta, ac)
-        redo = (np.flatnonzero(ill_conditioned(g, cy)) if kernel == "lanes"
-                else np.zeros(0, dtype=np.intp))
+        if kernel == "lanes":
+            cyc = lanes.cycle_parallel if parallel else lanes.cycle_serial
+            acc = lanes.accel_parallel if parallel else lanes.accel_serial
+            cyc(g.X0, g.P, g.G, g.BLEND, int(nsub), g.cycle.grade_x, g.cycle.grade_rad,
+                g.cycle.t, g.cycle.v, g.h, g.nsteps, g.drv_every, g.qs, cy)
+            acc(g.X0, g.P, g.TORQUE, int(nsub), g.h, g.accel_steps, g.qs, g.targets, ta, ac)
+            redo = np.flatnonzero(ill_conditioned(g, cy))
+        else:
+            redo = np.arange(g.n)
         if len(redo):
-            e = g.take(redo)
-            cyx = lanes.cycle_parallel_exact if parallel else lanes.cycle_serial_exact
-            acx = lanes.accel_parallel_exact if parallel else lanes.accel_serial_exact
+            e = g if len(redo) == g.n else g.take(redo)
             c2, t2, a2 = np.zeros((e.n, bk.NCY)), np.zeros_like(ta[redo]), np.zeros((e.n, bk.NAC))
+            w = redo_width(e.n, numba.get_num_threads() if parallel else 1)
             cyx(e.X0, e.P, e.G, e.BLEND, int(nsub), e.cycle.grade_x, e.cycle.grade_rad,
-                e.cycle.t, e.cycle.v, e.h, e.nsteps, e.drv_every, e.qs, c2)
-            acx(e.X0, e.P, e.TORQUE, int(nsub), e.h, e.accel_steps, e.qs, e.targets, t2, a2)
+                e.cycle.t, e.cycle.v, e.h, e.nsteps, e.drv_every, e.qs, c2, w)
+            acx(e.X0, e.P, e.TORQUE, int(nsub), e.h, e.accel_steps, e.qs, e.targets, t2, a2, w)
             cy[redo], ta[redo], ac[redo] = c2, t2, a2
         CY[rows], TA[rows], AC[rows] = cy, ta, ac
     st = bk.steady_parallel if parallel else bk.steady_serial
