@@ -1,6 +1,6 @@
 """Sweep throughput: the lane tiles against the row kernels, the loop and FASTSim, in one run.
 
-    .venv/bin/python bench/bench_sweep.py [--n 2048] [--loop 20] [--udds-n 256]
+    .venv/bin/python bench/bench_sweep.py [--n 2048] [--loop 20] [--udds-n 256] [--repeat 3]
         [--vector-variants] [--config configs/paper-2010.toml]
 
 Prints, for the paper's "hard" cycle (30 s) at 10 ms steps, full drive-cycle simulations per
@@ -27,14 +27,17 @@ AVX-512 (``NUMBA_CPU_FEATURES=<host>,-avx512f``: AVX2, 4 doubles). Each compiles
 minute or two.
 
 The configurations differ (mass and gear ratio spread). Asserts nothing about time;
-compile time is excluded (one warm-up call each). Checks that lanes and rows agree (exact
-tiles: bit for bit; fast: within 1e-8 relative, on the raw cycle outputs).
+compile time is excluded (one warm-up call each); each figure is the best of ``--repeat``
+timed calls (the one least disturbed by other tenants of a shared machine). Checks that
+lanes and rows agree (exact tiles: bit for bit; fast: within 1e-8 relative, on the raw
+cycle outputs).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import subprocess
 import sys
@@ -80,11 +83,30 @@ def cycle_lanes(b, parallel, exact=False):
     return CY
 
 
+REPEAT = 3  # timed calls per figure: the best is printed (--repeat)
+
+
+def best_time(fn, *args):
+    """The shortest wall time of REPEAT calls of ``fn(*args)`` (the least disturbed by the
+    other tenants of a shared machine, as ``timeit`` takes the minimum), the process CPU
+    time (all threads) of that call, and the last result."""
+    best, cpu, out = math.inf, math.inf, None
+    for _ in range(REPEAT):
+        t0, c0 = time.perf_counter(), time.process_time()
+        out = fn(*args)
+        t, c = time.perf_counter() - t0, time.process_time() - c0
+        if t < best:
+            best, cpu = t, c
+    return best, cpu, out
+
+
 def rate(fn, b, parallel, warm=4):
+    """Configurations per second of ``fn`` on ``b`` (best of REPEAT), per CPU second (the
+    threads' CPU time: what each core did while it ran; times the cores, what the machine
+    does with no other tenant), and its output."""
     fn(b.rows(0, min(b.n, warm)), parallel)  # compile / load from the cache
-    t0 = time.perf_counter()
-    out = fn(b, parallel)
-    return b.n / (time.perf_counter() - t0), out
+    t, cpu, out = best_time(fn, b, parallel)
+    return b.n / t, b.n / cpu, out
 
 
 def fastsim_udds(runs: int) -> tuple[float | None, str]:
@@ -110,7 +132,7 @@ def lane_rate_child(config: str, n: int) -> None:
     out = {"cpu": numba.config.CPU_NAME or "host", "vectorize": numba.config.LOOP_VECTORIZE}
     for plant in ("quasi-static", "full"):
         b = prepare_batch(cfgs, MetricOptions(cycle="hard", step_s=0.01, plant=plant))
-        out[plant], _ = rate(cycle_lanes, b, False)
+        out[plant], _, _ = rate(cycle_lanes, b, False)
     print(json.dumps(out))
 
 
@@ -138,15 +160,19 @@ def vector_variants(config: str, n: int) -> None:
 
 
 def main() -> int:
+    global REPEAT
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=2048, help="configurations per batched call")
     ap.add_argument("--loop", type=int, default=20, help="simulate() calls in the loop")
     ap.add_argument("--udds-n", type=int, default=256, help="configurations on UDDS")
     ap.add_argument("--fastsim-runs", type=int, default=20)
+    ap.add_argument("--repeat", type=int, default=REPEAT,
+                    help="timed calls per figure, the best printed")
     ap.add_argument("--config", default="configs/paper-2010.toml")
     ap.add_argument("--vector-variants", action="store_true")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
+    REPEAT = max(1, a.repeat)
     if a.child:
         lane_rate_child(a.config, a.n)
         return 0
@@ -172,7 +198,7 @@ def main() -> int:
         for kname, fn, tol in (("rows", cycle_rows, 0.0), ("lanes-exact", exact_lanes, 0.0),
                                ("lanes", cycle_lanes, 1e-8)):
             for parallel in (False, True):
-                r, cy = rate(fn, b, parallel)
+                r, rc, cy = rate(fn, b, parallel)
                 label = f"{kname} {plant}, {'prange' if parallel else 'serial'}"
                 if ref is None:
                     ref, dev = cy, 0.0
@@ -180,14 +206,13 @@ def main() -> int:
                     dev = float(np.max(np.abs(cy - ref) / np.maximum(np.abs(ref), 1e-6)))
                     assert dev <= tol, f"{label}: {dev:.2e} from rows serial"
                 print(f"  {label:44s}{r:10.1f} sims/s   x{r / loop:6.1f} vs loop"
-                      f"   (max rel. dev. from rows serial {dev:.1e})")
+                      f"   {rc:9.1f} per CPU-s   (max rel. dev. from rows serial {dev:.1e})")
         for kernel in ("lanes-exact", "lanes"):
             run_kernels(b.rows(0, 4), True, kernel)
-            t0 = time.perf_counter()
-            run_kernels(b, True, kernel)
-            mr = b.n / (time.perf_counter() - t0)
+            t, cpu, _ = best_time(run_kernels, b, True, kernel)
+            mr = b.n / t
             print(f"  {'all metrics, ' + kernel + ' ' + plant + ', prange':44s}{mr:10.1f} "
-                  "configs/s")
+                  f"configs/s   {b.n / cpu:9.1f} per CPU-s")
 
     print("UDDS (1369 s), quasi-static, every metric per configuration:")
     try:
@@ -199,16 +224,13 @@ def main() -> int:
         for kernel in ("lanes-exact", "lanes"):
             run_kernels(ub.rows(0, 4), False, kernel)
             run_kernels(ub.rows(0, 4), True, kernel)
-            t0 = time.perf_counter()
-            run_kernels(ub, False, kernel)
-            u1 = ub.n / (time.perf_counter() - t0)
-            t0 = time.perf_counter()
-            run_kernels(ub, True, kernel)
-            u2 = ub.n / (time.perf_counter() - t0)
+            u1 = ub.n / best_time(run_kernels, ub, False, kernel)[0]
+            t, cpu, _ = best_time(run_kernels, ub, True, kernel)
+            u2 = ub.n / t
             print(f"  {'bevhil ' + kernel + ', 0.1 s steps, serial (1 core)':44s}{u1:10.1f}"
                   " configs/s")
             print(f"  {'bevhil ' + kernel + ', 0.1 s steps, prange (all cores)':44s}"
-                  f"{u2:10.1f} configs/s")
+                  f"{u2:10.1f} configs/s   {ub.n / cpu:9.1f} per CPU-s")
         fs, why = fastsim_udds(a.fastsim_runs)
         if fs is None:
             print(f"  FASTSim skipped: {why}")
