@@ -20,8 +20,9 @@ vector math library (numba's SVML path needs an SVML-patched llvmlite, which the
 are not): :func:`_tanh` calls it as the intrinsic ``llvm.tanh.f64``, which the vectorizer
 takes and the backend splits back into libm calls, one per lane (same values).
 
-Two compiled copies of the same source (``exact`` a constant in each, LLVM folds the
-selects on it): the exact tiles (``*_exact`` drivers) compute
+One compiled copy of the same source per arithmetic and plant (``exact`` and ``qs``
+constants in each, LLVM folds the selects on them; the fast quasi-static copy leaves the
+current loop out, docs/sweep.md): the exact tiles (``*_exact`` drivers) compute
 :func:`bevhil.plant.model.prepare` / ``dynamics_at`` and
 :func:`bevhil.integrate.rk4.rk4_substep` operation for operation, for torque mode (the only
 mode the sweep's experiments use); the fast ones (the default drivers) use reciprocals of
