@@ -412,7 +412,8 @@ def _stage(soc, vts, vtl, im, omega, s0, voc0, dvoc, rs0, drs, ats0, dats, bts0,
     ``exact`` (a constant where inlined): libm's ``tanh(v / v_eps)``, else
     :func:`_tanh_poly` of ``v * (1 / v_eps)``. ``settled`` (a constant: the fast
     quasi-static copy): ``im`` is I_ref, so I' = 0 and ``L_a I'`` are left out instead of
-    computed as ``(I_ref - I_ref) / tau_c`` (the same values wherever I_ref is finite).
+    computed as ``(I_ref - I_ref) / tau_c`` (0 wherever I_ref is finite; what changes is
+    how the fused multiply-adds round, 1e-16 relative on a cycle's outputs).
     (At most 30 arguments: beyond that CPython passes them as a tuple, which numba's
     inliner does not take.)"""
     gts, gtl, cvts, cvtl = acc
