@@ -1020,11 +1020,13 @@ def _accel_tile_exact_full(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, targe
 
 
 # ---- drivers over tiles: prange (the CLI) or serial (a Dask task owns one core); the
-# ``_exact`` ones bit for bit the rows. ``qs`` picks the plant's copy of the tile ---------
+# ``_exact`` ones bit for bit the rows. ``qs`` picks the plant's copy of the tile. Each
+# loop is written once: ``prange`` is ``range`` in a function compiled without
+# ``parallel=True``, and numba inlines the loop before it converts it to a parallel one ----
 
-@njit(parallel=True)
-def cycle_parallel(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs, CY):
-    """:func:`_cycle_tile` over every tile of the rows of ``P``; one ``nsub`` for all."""
+@njit(inline="always")
+def _cycle_tiles_fast(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs, CY):
+    """:func:`_cycle_tile_fast_qs` or ``_full`` over every tile of ``W`` rows of ``P``."""
     n = P.shape[0]
     SG = _grade_table(nsteps, nsub, h, gx, gy, np.nan)
     for b in prange((n + W - 1) // W):
@@ -1036,22 +1038,10 @@ def cycle_parallel(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, 
             _cycle_tile_fast_full(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, CY)
 
 
-@njit
-def cycle_serial(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs, CY):
-    n = P.shape[0]
-    SG = _grade_table(nsteps, nsub, h, gx, gy, np.nan)
-    for b in range((n + W - 1) // W):
-        lo = b * W
-        cnt = min(W, n - lo)
-        if qs:
-            _cycle_tile_fast_qs(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, CY)
-        else:
-            _cycle_tile_fast_full(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, CY)
-
-
-@njit(parallel=True)
-def cycle_parallel_exact(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs, CY,
-        width):
+@njit(inline="always")
+def _cycle_tiles_exact(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs, CY,
+                       width):
+    """:func:`_cycle_tile_exact_qs` or ``_full`` over every tile of ``width`` rows."""
     n = P.shape[0]
     SG = _grade_table(nsteps, nsub, h, gx, gy, np.nan)
     for b in prange((n + width - 1) // width):
@@ -1063,68 +1053,75 @@ def cycle_parallel_exact(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_e
             _cycle_tile_exact_full(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, CY)
 
 
-@njit
-def cycle_serial_exact(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs, CY,
-        width):
+@njit(inline="always")
+def _accel_tiles_fast(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC):
+    """:func:`_accel_tile_fast_qs` or ``_full`` over every tile of ``W`` rows of ``P``."""
     n = P.shape[0]
-    SG = _grade_table(nsteps, nsub, h, gx, gy, np.nan)
-    for b in range((n + width - 1) // width):
+    SG = _flat_table(nsub, h)
+    for b in prange((n + W - 1) // W):
+        lo = b * W
+        cnt = min(W, n - lo)
+        if qs:
+            _accel_tile_fast_qs(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, targets, TA, AC)
+        else:
+            _accel_tile_fast_full(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, targets, TA, AC)
+
+
+@njit(inline="always")
+def _accel_tiles_exact(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC, width):
+    """:func:`_accel_tile_exact_qs` or ``_full`` over every tile of ``width`` rows."""
+    n = P.shape[0]
+    SG = _flat_table(nsub, h)
+    for b in prange((n + width - 1) // width):
         lo = b * width
         cnt = min(width, n - lo)
         if qs:
-            _cycle_tile_exact_qs(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, CY)
+            _accel_tile_exact_qs(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, targets, TA, AC)
         else:
-            _cycle_tile_exact_full(lo, cnt, X0, P, G, BLEND, nsub, SG, ct, cv, h, nsteps, drv_every, CY)
+            _accel_tile_exact_full(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, targets, TA, AC)
+
+
+@njit(parallel=True)
+def cycle_parallel(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs, CY):
+    """:func:`_cycle_tile` over every tile of the rows of ``P``; one ``nsub`` for all."""
+    _cycle_tiles_fast(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs, CY)
+
+
+@njit
+def cycle_serial(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs, CY):
+    _cycle_tiles_fast(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs, CY)
+
+
+@njit(parallel=True)
+def cycle_parallel_exact(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs, CY,
+                         width):
+    _cycle_tiles_exact(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs, CY,
+                       width)
+
+
+@njit
+def cycle_serial_exact(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs, CY,
+                       width):
+    _cycle_tiles_exact(X0, P, G, BLEND, nsub, gx, gy, ct, cv, h, nsteps, drv_every, qs, CY,
+                       width)
 
 
 @njit(parallel=True)
 def accel_parallel(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC):
     """:func:`_accel_tile` over every tile of the rows of ``P``; one ``nsub`` for all."""
-    n = P.shape[0]
-    SG = _flat_table(nsub, h)
-    for b in prange((n + W - 1) // W):
-        lo = b * W
-        cnt = min(W, n - lo)
-        if qs:
-            _accel_tile_fast_qs(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, targets, TA, AC)
-        else:
-            _accel_tile_fast_full(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, targets, TA, AC)
+    _accel_tiles_fast(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC)
 
 
 @njit
 def accel_serial(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC):
-    n = P.shape[0]
-    SG = _flat_table(nsub, h)
-    for b in range((n + W - 1) // W):
-        lo = b * W
-        cnt = min(W, n - lo)
-        if qs:
-            _accel_tile_fast_qs(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, targets, TA, AC)
-        else:
-            _accel_tile_fast_full(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, targets, TA, AC)
+    _accel_tiles_fast(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC)
 
 
 @njit(parallel=True)
 def accel_parallel_exact(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC, width):
-    n = P.shape[0]
-    SG = _flat_table(nsub, h)
-    for b in prange((n + width - 1) // width):
-        lo = b * width
-        cnt = min(width, n - lo)
-        if qs:
-            _accel_tile_exact_qs(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, targets, TA, AC)
-        else:
-            _accel_tile_exact_full(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, targets, TA, AC)
+    _accel_tiles_exact(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC, width)
 
 
 @njit
 def accel_serial_exact(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC, width):
-    n = P.shape[0]
-    SG = _flat_table(nsub, h)
-    for b in range((n + width - 1) // width):
-        lo = b * width
-        cnt = min(width, n - lo)
-        if qs:
-            _accel_tile_exact_qs(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, targets, TA, AC)
-        else:
-            _accel_tile_exact_full(lo, cnt, X0, P, TORQUE, nsub, SG, h, max_steps, targets, TA, AC)
+    _accel_tiles_exact(X0, P, TORQUE, nsub, h, max_steps, qs, targets, TA, AC, width)
