@@ -9,7 +9,8 @@ so two separate bench runs cannot show it. Here ``git archive BASE src/bevhil`` 
 unpacked into a temporary folder as a package named ``bevhil_base`` (its imports
 rewritten), both are imported into this process, and the serial cycle kernel
 (``lanes.cycle_serial``, the paper car on the "hard" cycle at 10 ms, ``--n``
-configurations spread in mass and gear) of each is called in turn, ``--reps`` times.
+configurations spread in mass and gear as in ``bench_sweep.py``) of each is called in
+turn, ``--reps`` times.
 Printed per plant: the least thread CPU time per simulation of each (time.thread_time_ns:
 the time the thread ran, which excludes the time the hypervisor gave to someone else),
 their ratio, and the largest relative difference of their raw cycle outputs. Compile time
@@ -35,7 +36,9 @@ import numpy as np
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 sys.path.insert(0, os.path.join(ROOT, "src"))
 
-from bevhil.config import load_config, with_overrides  # noqa: E402
+from bench_sweep import configs  # noqa: E402  (the same spread of the paper car)
+
+from bevhil.config import load_config  # noqa: E402
 
 
 def unpack_base(rev: str, dest: str) -> str:
@@ -80,11 +83,7 @@ def main() -> int:
     ap.add_argument("--reps", type=int, default=8, help="calls of each, alternating")
     ap.add_argument("--plant", action="append", choices=("quasi-static", "full"))
     a = ap.parse_args()
-    base_cfg = load_config(os.path.join(ROOT, "configs", "paper-2010.toml"))
-    rng = np.random.default_rng(1)
-    cfgs = [with_overrides(base_cfg, vehicle={"mass_kg": float(rng.uniform(1300, 1900)),
-                                              "gear_ratio": float(rng.uniform(7, 11))})
-            for _ in range(a.n)]
+    cfgs = configs(load_config(os.path.join(ROOT, "configs", "paper-2010.toml")), a.n)
     with tempfile.TemporaryDirectory() as tmp:
         commit = unpack_base(a.base, tmp)
         sys.path.insert(0, tmp)
