@@ -15,6 +15,7 @@ then drops frames at the qdisc and ``send`` returns ENOBUFS, as on real CAN hard
 
 from __future__ import annotations
 
+import errno
 import os
 import platform
 import re
@@ -137,10 +138,17 @@ def test_interface_down_and_deleted_while_the_plant_runs(
     tx_down = loop["tx_errors_by_errno"].get("ENETDOWN", 0)
     assert loop["bus_errors"].get("ENETDOWN", 0) >= 1 or tx_down >= 1
     # `del` first takes the device down (NETDEV_DOWN: ENETDOWN), then unregisters it
-    # (NETDEV_UNREGISTER: ENODEV); the receive reports whichever error is pending when it
-    # runs, so the loss after `del` reads as either (seen: {'ENETDOWN': 2} once in CI)
-    rx_lost = loop["bus_errors"].get("ENODEV", 0) + loop["bus_errors"].get("ENETDOWN", 0)
-    assert rx_lost >= 1, loop["bus_errors"]
+    # (NETDEV_UNREGISTER: ENODEV); whichever call of the loop runs next takes the pending
+    # error: a receive (seen: {'ENETDOWN': 2} once in CI) or a send (seen: no receive error
+    # at all once in CI, both losses found by sends). So each loss is checked in the log:
+    # seen by a receive or a send, with one of the errors that mean the bus is gone
+    lost = re.findall(r": (receive|send) failed: (.*?); bus lost at", err)
+    assert len(lost) == loop["bus_faults"], err[-3000:]
+    for call, text in lost:
+        code = re.search(r"\[Err(?:no| Code) (\d+)\]", text)
+        assert code, f"loss without an errno: {call}: {text}"
+        assert int(code[1]) in (errno.ENETDOWN, errno.ENODEV, errno.ENXIO), (call, text)
+    assert set(loop["bus_errors"]) <= {"ENETDOWN", "ENODEV"}, loop["bus_errors"]
     tx = loop["tx_errors_by_errno"]
     assert tx.get("ENETDOWN", 0) > 0  # sends while down
     assert tx.get("ENXIO", 0) > 0  # sends on the unbound socket after `del`
