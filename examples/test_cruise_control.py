@@ -81,7 +81,11 @@ def test_a_battery_status_dropout_makes_the_controller_stop_asking_for_torque(be
     bevhil_plant.run_controller(lambda p: guarded(p, ctrl, guard, log), duration_s=3.0)
     fault = bevhil_plant.fault("stop", message="BatteryStatus", duration_s=0.5)
     bevhil_plant.run_controller(lambda p: guarded(p, ctrl, guard, log), duration_s=1.5)
-    assert fault.ended and guard.stale_events == 1
+    # the dropout is one stale stretch; a host that holds the test's receive back for over
+    # the guard's 50 ms adds short ones of its own (seen with both cores busy): the guard
+    # is right to stop asking then too, so this counts at least one, and the run of zeros
+    # below is the dropout's
+    assert fault.ended and guard.stale_events >= 1
     t_on, t_off = fault.applied_s, fault.ended_s
     assert t_off - t_on == pytest.approx(0.5, abs=0.02)
     # while BatteryStatus was silent the controller asked for nothing, and before and after

@@ -150,14 +150,23 @@ def test_ramp_drifts_at_its_rate(bench):
                               during=0.5)
     frames = bench.tap.between(*d, VEH)
     g = np.array([DBC.decode_message(VEH, bytes(m.data))["Grade"] for m in frames])
-    # 20 ms frames, 10 %/s: +0.2 % a frame, on the plant's clock (not the bus's): a frame
-    # that went out a few cycles late after a stall carries the value of its own cycle
-    # after a stall the loop skips cycles, and the next frame is that many periods on
+    # 20 ms frames, 10 %/s: +0.2 % a frame, on the plant's clock (not the bus's), 0.01 % (the
+    # signal's resolution) a 1-ms cycle. After a stall the loop skips the missed cycles, the
+    # frames due on them go out late in the next cycle with the value of that cycle, and
+    # the plant steps the missed cycles (schedule.py): a late frame is a few cycles ahead of
+    # its slot and the next one back on the grid (CI: steps 0.27 then 0.13, a frame 7
+    # cycles late), or a slot is merged into a later one (a step of 0.4 or more)
     step = np.diff(g)
-    periods = np.round(step / 0.2)
-    assert step.size >= 15 and np.all(periods >= 1) and np.mean(periods == 1) >= 0.75
-    assert np.allclose(step, 0.2 * periods, atol=0.011)
-    assert g[-1] - g[0] == pytest.approx(0.2 * periods.sum(), abs=0.06)
+    cycles = step / 0.01
+    assert step.size >= 15 and np.all(step > 0.005), step  # rising, never a frame back
+    assert np.allclose(cycles, np.round(cycles), atol=0.1), step  # whole cycles
+    assert np.mean(np.abs(step - 0.2) <= 0.005) >= 0.75, step  # mostly 20 cycles apart
+    # and over the phase, 10 %/s on the plant clock: the drift over the frames that
+    # were on time against the number of 20-ms slots between them
+    on = np.flatnonzero(np.abs(step - 0.2) <= 0.005)
+    i0, i1 = on[0], on[-1] + 1  # both ends of an on-time pair: on their slots
+    slots = np.round((g[i1] - g[i0]) / 0.2)
+    assert g[i1] - g[i0] == pytest.approx(0.2 * slots, abs=0.011)
     assert np.all(bench.values(a, VEH, "Grade") == 0.0)
 
 
