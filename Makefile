@@ -22,7 +22,8 @@ demo: $(STAMP)
 sysdeps:
 	@bash scripts/install-sysdeps
 
-# Lint (ruff) and type-check (mypy, src/bevhil), both configured in pyproject.toml, host tests, then the vcan group in one guest (scripts/vcan-run, docs/vcan.md), then the
+# Lint (ruff) and type-check (mypy, src/bevhil), both configured in pyproject.toml, host tests
+# (two pytest-xdist workers: the live-loop modules in one group, tests/conftest.py), then the vcan group in one guest (scripts/vcan-run, docs/vcan.md), then the
 # systemd group: one boot of a guest with systemd as PID 1 (tests/systemd, docs/deployment.md).
 # pytest exits 5 when it collects nothing: only for the vcan group is that a pass.
 # Where vcan cannot be brought up at all (vcan-run exits 125 and says why), the vcan group
@@ -32,7 +33,7 @@ sysdeps:
 test: $(STAMP) sysdeps
 	$(PY) -m ruff check src tests bench examples
 	$(PY) -m mypy
-	$(PY) -m pytest -m "not vcan and not systemd"
+	$(PY) -m pytest -n 2 --dist loadgroup -m "not vcan and not systemd"
 	@$(PY) -m bevhil.vcan.sdroot . > .systemd-root-prebuild.log 2>&1 & pre=$$!; \
 	rc=0; scripts/vcan-run -- $(PY) -m pytest -m vcan || rc=$$?; \
 	wait $$pre || echo "make test: systemd root prebuild failed (.systemd-root-prebuild.log)"; \
