@@ -28,7 +28,8 @@ minute or two.
 
 The configurations differ (mass and gear ratio spread). Asserts nothing about time;
 compile time is excluded (one warm-up call each); each figure is the best of ``--repeat``
-timed calls (the one least disturbed by other tenants of a shared machine). Checks that
+timed calls (the one least disturbed by other tenants of a shared machine), the median of
+them beside it where the figure is a target. Checks that
 lanes and rows agree (exact tiles: bit for bit; fast: within 1e-8 relative, on the raw
 cycle outputs).
 """
@@ -89,24 +90,26 @@ REPEAT = 3  # timed calls per figure: the best is printed (--repeat)
 def best_time(fn, *args):
     """The shortest wall time of REPEAT calls of ``fn(*args)`` (the least disturbed by the
     other tenants of a shared machine, as ``timeit`` takes the minimum), the process CPU
-    time (all threads) of that call, and the last result."""
-    best, cpu, out = math.inf, math.inf, None
+    time (all threads) of that call, the last result, and the median wall time (how
+    disturbed the calls were)."""
+    best, cpu, out, walls = math.inf, math.inf, None, []
     for _ in range(REPEAT):
         t0, c0 = time.perf_counter(), time.process_time()
         out = fn(*args)
         t, c = time.perf_counter() - t0, time.process_time() - c0
+        walls.append(t)
         if t < best:
             best, cpu = t, c
-    return best, cpu, out
+    return best, cpu, out, float(np.median(walls))
 
 
 def rate(fn, b, parallel, warm=4):
     """Configurations per second of ``fn`` on ``b`` (best of REPEAT), per CPU second (the
     threads' CPU time: what each core did while it ran; times the cores, what the machine
-    does with no other tenant), and its output."""
+    does with no other tenant), its output, and the median of the REPEAT rates."""
     fn(b.rows(0, min(b.n, warm)), parallel)  # compile / load from the cache
-    t, cpu, out = best_time(fn, b, parallel)
-    return b.n / t, b.n / cpu, out
+    t, cpu, out, med = best_time(fn, b, parallel)
+    return b.n / t, b.n / cpu, out, b.n / med
 
 
 def fastsim_udds(runs: int) -> tuple[float | None, str]:
@@ -132,7 +135,7 @@ def lane_rate_child(config: str, n: int) -> None:
     out = {"cpu": numba.config.CPU_NAME or "host", "vectorize": numba.config.LOOP_VECTORIZE}
     for plant in ("quasi-static", "full"):
         b = prepare_batch(cfgs, MetricOptions(cycle="hard", step_s=0.01, plant=plant))
-        out[plant], _, _ = rate(cycle_lanes, b, False)
+        out[plant] = rate(cycle_lanes, b, False)[0]
     print(json.dumps(out))
 
 
@@ -198,7 +201,7 @@ def main() -> int:
         for kname, fn, tol in (("rows", cycle_rows, 0.0), ("lanes-exact", exact_lanes, 0.0),
                                ("lanes", cycle_lanes, 1e-8)):
             for parallel in (False, True):
-                r, rc, cy = rate(fn, b, parallel)
+                r, rc, cy, rm = rate(fn, b, parallel)
                 label = f"{kname} {plant}, {'prange' if parallel else 'serial'}"
                 if ref is None:
                     ref, dev = cy, 0.0
@@ -206,13 +209,14 @@ def main() -> int:
                     dev = float(np.max(np.abs(cy - ref) / np.maximum(np.abs(ref), 1e-6)))
                     assert dev <= tol, f"{label}: {dev:.2e} from rows serial"
                 print(f"  {label:44s}{r:10.1f} sims/s   x{r / loop:6.1f} vs loop"
-                      f"   {rc:9.1f} per CPU-s   (max rel. dev. from rows serial {dev:.1e})")
+                      f"   {rc:9.1f} per CPU-s   median {rm:9.1f}"
+                      f"   (max rel. dev. from rows serial {dev:.1e})")
         for kernel in ("lanes-exact", "lanes"):
             run_kernels(b.rows(0, 4), True, kernel)
-            t, cpu, _ = best_time(run_kernels, b, True, kernel)
+            t, cpu, _, med = best_time(run_kernels, b, True, kernel)
             mr = b.n / t
             print(f"  {'all metrics, ' + kernel + ' ' + plant + ', prange':44s}{mr:10.1f} "
-                  f"configs/s   {b.n / cpu:9.1f} per CPU-s")
+                  f"configs/s   {b.n / cpu:9.1f} per CPU-s   median {b.n / med:9.1f}")
 
     print("UDDS (1369 s), quasi-static, every metric per configuration:")
     try:
@@ -225,7 +229,7 @@ def main() -> int:
             run_kernels(ub.rows(0, 4), False, kernel)
             run_kernels(ub.rows(0, 4), True, kernel)
             u1 = ub.n / best_time(run_kernels, ub, False, kernel)[0]
-            t, cpu, _ = best_time(run_kernels, ub, True, kernel)
+            t, cpu, _, _ = best_time(run_kernels, ub, True, kernel)
             u2 = ub.n / t
             print(f"  {'bevhil ' + kernel + ', 0.1 s steps, serial (1 core)':44s}{u1:10.1f}"
                   " configs/s")
