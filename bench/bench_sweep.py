@@ -113,18 +113,23 @@ def rate(fn, b, parallel, warm=4):
 
 
 def fastsim_udds(runs: int) -> tuple[float | None, str]:
-    """FASTSim 3 Renault Zoe on UDDS (1 s steps): runs/s on one core, or None and why."""
+    """FASTSim 3 Renault Zoe on UDDS (1 s steps): runs/s on one core, the best of REPEAT
+    timings of ``runs`` runs each (as bevhil's figures: the least disturbed), or None and
+    why."""
     try:
         import fastsim  # noqa: PLC0415  (optional: the bench's comparison only)
     except ImportError as exc:
         return None, f"fastsim not importable ({exc})"
     veh = fastsim.Vehicle.from_resource("2022_Renault_Zoe_ZE50_R135.yaml")
     cyc = fastsim.Cycle.from_resource("udds.csv")
-    fastsim.SimDrive(veh, cyc).walk()  # warm-up
-    t0 = time.perf_counter()
-    for _ in range(runs):
-        fastsim.SimDrive(veh, cyc).walk()
-    return runs / (time.perf_counter() - t0), f"fastsim {fastsim.__version__}, Renault Zoe ZE50"
+
+    def drive():
+        for _ in range(runs):
+            fastsim.SimDrive(veh, cyc).run()  # (``walk``, its older name, is deprecated)
+
+    fastsim.SimDrive(veh, cyc).run()  # warm-up
+    t, _, _, _ = best_time(drive)
+    return runs / t, f"fastsim {fastsim.__version__}, Renault Zoe ZE50, best of {REPEAT}"
 
 
 def lane_rate_child(config: str, n: int) -> None:
