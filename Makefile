@@ -22,9 +22,10 @@ demo: $(STAMP)
 sysdeps:
 	@bash scripts/install-sysdeps
 
-# Lint (ruff) and type-check (mypy, src/bevhil), both configured in pyproject.toml, host tests
-# (two pytest-xdist workers: the live-loop modules in one group, tests/conftest.py), then the vcan group in one guest (scripts/vcan-run, docs/vcan.md), then the
-# systemd group: one boot of a guest with systemd as PID 1 (tests/systemd, docs/deployment.md).
+# Lint (ruff) and type-check (mypy, src/bevhil), both configured in pyproject.toml; host
+# tests on two pytest-xdist workers (the live-loop modules one group, tests/conftest.py);
+# then the vcan group in one guest (scripts/vcan-run, docs/vcan.md); then the systemd
+# group: one boot of a guest with systemd as PID 1 (tests/systemd, docs/deployment.md).
 # pytest exits 5 when it collects nothing: only for the vcan group is that a pass.
 # Where vcan cannot be brought up at all (vcan-run exits 125 and says why), the vcan group
 # is skipped with that reason on a developer's machine and fails under CI=true; the systemd

@@ -154,7 +154,7 @@ def test_ramp_drifts_at_its_rate(bench):
     # signal's resolution) a 1-ms cycle. After a stall the loop skips the missed cycles, the
     # frames due on them go out late in the next cycle with the value of that cycle, and
     # the plant steps the missed cycles (schedule.py): a late frame is a few cycles ahead of
-    # its slot and the next one back on the grid (CI: steps 0.27 then 0.13, a frame 7
+    # its slot and the next one back on the grid (seen here: steps 0.27 then 0.13, a frame 7
     # cycles late), or a slot is merged into a later one (a step of 0.4 or more)
     step = np.diff(g)
     cycles = step / 0.01
