@@ -279,8 +279,9 @@ def test_a_scenario_with_too_many_overlapping_faults(tmp_path):
     p.write_text("".join('[[fault]]\nat = 1.0\nkind = "drop"\nmessage = "BatteryStatus"\n'
                          for _ in range(fk.NFAULT + 1)))
     cfg = with_overrides(Config(), faults={"scenario": str(p)})
-    with pytest.raises(FaultSpecError, match=f"at most {fk.NFAULT} faults at once"):
-        HilLoop(cfg, can.Bus(interface="virtual", channel="sc-too-many"))
+    with can.Bus(interface="virtual", channel="sc-too-many") as bus, \
+            pytest.raises(FaultSpecError, match=f"at most {fk.NFAULT} faults at once"):
+        HilLoop(cfg, bus)
 
 
 def test_a_long_scenario_is_loaded_as_rows_free(tmp_path):

@@ -11,8 +11,13 @@ from bevhil.rt.loop import HilLoop
 def test_warm_caches_changes_nothing_and_the_next_cycle_is_the_same():
     import can
 
-    a = HilLoop(Config(), can.Bus(interface="virtual", channel="warm-a"), duration_s=0.01)
-    b = HilLoop(Config(), can.Bus(interface="virtual", channel="warm-b"), duration_s=0.01)
+    with can.Bus(interface="virtual", channel="warm-a") as bus_a, \
+            can.Bus(interface="virtual", channel="warm-b") as bus_b:
+        _check_warm(HilLoop(Config(), bus_a, duration_s=0.01),
+                    HilLoop(Config(), bus_b, duration_s=0.01))
+
+
+def _check_warm(a: HilLoop, b: HilLoop) -> None:
     from bevhil.node import kernel as kn
     from bevhil.plant import indices as ix
 
