@@ -28,8 +28,8 @@ minute or two.
 
 The configurations differ (mass and gear ratio spread). Asserts nothing about time;
 compile time is excluded (one warm-up call each); each figure is the best of ``--repeat``
-timed calls (the one least disturbed by other tenants of a shared machine), the median of
-them beside it where the figure is a target. Checks that
+timed calls (the one least disturbed by other tenants of a shared machine), the rate at
+their median wall time beside it for the hard cycle's figures. Checks that
 lanes and rows agree (exact tiles: bit for bit; fast: within 1e-8 relative, on the raw
 cycle outputs).
 """
@@ -106,7 +106,7 @@ def best_time(fn, *args):
 def rate(fn, b, parallel, warm=4):
     """Configurations per second of ``fn`` on ``b`` (best of REPEAT), per CPU second (the
     threads' CPU time: what each core did while it ran; times the cores, what the machine
-    does with no other tenant), its output, and the median of the REPEAT rates."""
+    does with no other tenant), its output, and the rate at the median wall time."""
     fn(b.rows(0, min(b.n, warm)), parallel)  # compile / load from the cache
     t, cpu, out, med = best_time(fn, b, parallel)
     return b.n / t, b.n / cpu, out, b.n / med
